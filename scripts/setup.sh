@@ -1,0 +1,35 @@
+#!/usr/bin/env bash
+# One-time, idempotent set-up: a project-local Python environment (.venv, git-ignored)
+# with the pinned onnxruntime and pycolmap, and a release build of the Rust workspace.
+# Re-running it only redoes what changed.
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$root"
+
+python="${PYTHON:-python3}"
+req="scripts/requirements.txt"
+stamp=".venv/.requirements.sha256"
+want="$(sha256sum "$req" | cut -d' ' -f1)"
+
+if [ ! -x .venv/bin/python ]; then
+  echo "setup: creating .venv with $("$python" --version)"
+  "$python" -m venv .venv
+fi
+if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
+  echo "setup: installing $(grep -v '^#' "$req" | tr '\n' ' ')"
+  .venv/bin/python -m pip install --quiet --disable-pip-version-check -r "$req"
+  echo "$want" > "$stamp"
+else
+  echo "setup: .venv is up to date"
+fi
+
+lib="$(ls .venv/lib/python3*/site-packages/onnxruntime/capi/libonnxruntime.so.* 2>/dev/null | head -n1 || true)"
+if [ -z "$lib" ]; then
+  echo "setup: onnxruntime's shared library is missing from .venv; delete .venv and run scripts/setup.sh again" >&2
+  exit 1
+fi
+.venv/bin/python -c "import pycolmap, onnxruntime; print('setup: pycolmap', pycolmap.__version__, '/ onnxruntime', onnxruntime.__version__)"
+
+echo "setup: building the Rust workspace (release)"
+cargo build --release --workspace --quiet
+echo "setup: done. Binaries: target/release/mapper, target/release/localizer"

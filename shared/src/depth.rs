@@ -1,0 +1,116 @@
+//! Monocular depth prediction: a relative depth map of unknown scale and offset, used by
+//! the depth consistency verification (DCV, paper Sec. 2.4) for ordering only.
+
+use ::image::RgbImage;
+
+use crate::image::{resize_exact, resize_to_longest_side, sample_bilinear, to_network_input, Resized};
+use crate::model_runtime::{ModelCatalog, ModelSpec, OnnxModel, Task};
+use crate::{Error, Result};
+
+/// Relative depth at the network's resolution, sampled in original-image coordinates.
+#[derive(Clone, Debug)]
+pub struct DepthMap {
+    pub width: usize,
+    pub height: usize,
+    pub values: Vec<f32>,
+    scale_x: f32,
+    scale_y: f32,
+}
+
+impl DepthMap {
+    /// Bilinear relative depth at original-image pixel (x, y).
+    pub fn depth_at(&self, x: f32, y: f32) -> f32 {
+        let mx = (x + 0.5) / self.scale_x - 0.5;
+        let my = (y + 0.5) / self.scale_y - 0.5;
+        sample_bilinear(&self.values, self.width, self.height, mx, my)
+    }
+
+    /// The depth resampled to the original image size, row-major ("resize the output back").
+    pub fn at_image_resolution(&self, width: u32, height: u32) -> Vec<f32> {
+        let mut out = Vec::with_capacity((width * height) as usize);
+        for y in 0..height {
+            for x in 0..width {
+                out.push(self.depth_at(x as f32, y as f32));
+            }
+        }
+        out
+    }
+
+    /// Mean depth over the band of rows [y0, y1) given as fractions of the height.
+    pub fn band_mean(&self, y0: f32, y1: f32) -> f32 {
+        let (a, b) = ((y0 * self.height as f32) as usize, ((y1 * self.height as f32) as usize).min(self.height));
+        let rows = &self.values[a * self.width..b * self.width];
+        rows.iter().sum::<f32>() / rows.len().max(1) as f32
+    }
+}
+
+pub struct DepthPredictor {
+    model: OnnxModel,
+    max_image_size: u32,
+}
+
+impl DepthPredictor {
+    pub fn from_catalog(catalog: &ModelCatalog, name: Option<&str>, max_image_size: u32) -> Result<Option<Self>> {
+        let spec = match name {
+            Some(n) => Some(catalog.get(n).filter(|m| m.task == Task::MonocularDepth).ok_or_else(|| {
+                Error::Invalid(format!("no monocular_depth model named '{n}' in {}", catalog.manifest_path.display()))
+            })?),
+            None => catalog.by_task(Task::MonocularDepth).next(),
+        };
+        spec.map(|s| Self::load(catalog, s, max_image_size)).transpose()
+    }
+
+    pub fn load(catalog: &ModelCatalog, spec: &ModelSpec, max_image_size: u32) -> Result<Self> {
+        let model = OnnxModel::load(catalog, spec)?;
+        if model.outputs.len() != 1 {
+            return Err(model.contract(format!("a depth model has one output, found {}", model.outputs.len())));
+        }
+        let s = &model.outputs[0].shape;
+        let ok = match s.len() {
+            4 => s[1] == 1 || s[1] == -1,
+            3 => true,
+            _ => false,
+        };
+        if !ok {
+            return Err(model.contract(format!("depth output has shape {s:?}; expected [1, 1, H, W] or [1, H, W]")));
+        }
+        Ok(DepthPredictor { model, max_image_size })
+    }
+
+    pub fn sha256(&self) -> &str {
+        &self.model.sha256
+    }
+
+    pub fn name(&self) -> &str {
+        self.model.name()
+    }
+
+    /// Relative depth of an image. Fixed-size models get the image resized to their size
+    /// (aspect not kept); the map is sampled back in original coordinates.
+    pub fn predict(&self, image: &RgbImage) -> Result<DepthMap> {
+        let resized: Resized = match self.model.spec.fixed_size {
+            Some([h, w]) => resize_exact(image, w, h),
+            None => resize_to_longest_side(image, self.max_image_size),
+        };
+        let (w, h) = (resized.image.width() as usize, resized.image.height() as usize);
+        let input = to_network_input(&resized.image, self.model.spec.size_multiple.unwrap_or(1));
+        let values = self.model.run(&input, |out| {
+            let d = out.single()?;
+            let s = d.shape().to_vec();
+            let (mh, mw) = (s[s.len() - 2], s[s.len() - 1]);
+            if d.len() != mh * mw || mh < h || mw < w {
+                return Err(self.model.contract(format!("depth output {s:?} does not cover the {h}x{w} input")));
+            }
+            let data: Vec<f32> = d.iter().copied().collect();
+            let mut values = Vec::with_capacity(w * h);
+            for y in 0..h {
+                values.extend_from_slice(&data[y * mw..y * mw + w]);
+            }
+            if values.iter().any(|v| !v.is_finite()) {
+                return Err(self.model.contract("depth output contains non-finite values".into()));
+            }
+            Ok(values)
+        })?;
+        Ok(DepthMap { width: w, height: h, values, scale_x: resized.scale_x, scale_y: resized.scale_y })
+    }
+}

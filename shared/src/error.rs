@@ -1,0 +1,42 @@
+//! The library's error type. Every variant names the file or model it is about, so
+//! that the binaries can print one clear message and exit non-zero.
+
+use std::path::PathBuf;
+
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error("cannot read image {path}: {reason}")]
+    ImageRead { path: PathBuf, reason: String },
+
+    #[error("cannot read {path}: {source}")]
+    Io { path: PathBuf, #[source] source: std::io::Error },
+
+    #[error("model manifest {path}: {reason}")]
+    Manifest { path: PathBuf, reason: String },
+
+    #[error("model '{name}' ({path}): sha256 is {actual} but the manifest says {expected}; the file is not the model the manifest describes (re-copy it, or fix the manifest's sha256)")]
+    ModelHash { name: String, path: PathBuf, expected: String, actual: String },
+
+    #[error("model '{name}' ({path}): {reason}")]
+    ModelContract { name: String, path: PathBuf, reason: String },
+
+    #[error("ONNX Runtime library not found ({reason}). Run scripts/setup.sh to create .venv with onnxruntime, or set SEMLOC_ORT_LIB to the path of libonnxruntime.so")]
+    RuntimeMissing { reason: String },
+
+    #[error("ONNX Runtime error in model '{name}': {reason}")]
+    Runtime { name: String, reason: String },
+
+    #[error("unknown extractor '{name}'; available: {available}")]
+    UnknownExtractor { name: String, available: String },
+
+    #[error("{0}")]
+    Invalid(String),
+}
+
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+impl Error {
+    pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        Error::Io { path: path.into(), source }
+    }
+}

@@ -1,0 +1,343 @@
+//! Learned extractors that are dense ONNX networks: a score map and a descriptor map per image.
+//!
+//! Three decoders cover the common exports:
+//! - R2D2: `descriptors [1,D,H,W]`, `reliability [1,1,H,W]`, `repeatability [1,1,H,W]` at full
+//!   resolution, run on an image pyramid (factor 2^(1/4)), 3x3 NMS on repeatability.
+//! - DISK: `descriptors [1,D,H,W]`, `heatmap [1,1,H,W]`, 5x5 NMS, logits > 0.
+//! - SuperPoint: `logits [1,65,H/8,W/8]` (64 cell positions + dustbin) and a coarse
+//!   `descriptors [1,D,H/8,W/8]` map, 9x9 NMS on the softmaxed heatmap.
+
+use ::image::RgbImage;
+use ndarray::ArrayViewD;
+
+use super::nms::local_maxima;
+use super::{l2_normalize_rows, top_k_by, ExtractionConfig, FeatureSet, Keypoint, LocalFeatureExtractor, ENHANCED_SUFFIX};
+use crate::image::{fit_longest_side, resize_exact, resize_to_longest_side, sample_bilinear, to_network_input, Resized};
+use crate::model_runtime::{ModelCatalog, ModelSpec, OnnxModel};
+use crate::{Error, Result};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum DenseDecoder {
+    R2d2,
+    Disk,
+    SuperPoint,
+}
+
+/// SuperPoint's cell size and detection settings (as in the reference implementation).
+const SUPERPOINT_CELL: usize = 8;
+const SUPERPOINT_NMS_RADIUS: usize = 4;
+const SUPERPOINT_THRESHOLD: f32 = 0.005;
+const SUPERPOINT_BORDER: usize = 4;
+
+/// The decoder a manifest entry asks for, or, when it names none, the one its name implies.
+/// (The graph's outputs decide for unnamed models in [`DenseExtractor::load`].)
+pub fn decoder_of(spec: &ModelSpec) -> Option<DenseDecoder> {
+    let key = spec.decoder.as_deref().unwrap_or(&spec.name).to_ascii_lowercase();
+    if key.starts_with("r2d2") {
+        Some(DenseDecoder::R2d2)
+    } else if key.starts_with("disk") {
+        Some(DenseDecoder::Disk)
+    } else if key.starts_with("superpoint") {
+        Some(DenseDecoder::SuperPoint)
+    } else {
+        None
+    }
+}
+
+fn decoder_from_outputs(model: &OnnxModel) -> Option<DenseDecoder> {
+    let has = |role: &str| model.output_info(role).is_some();
+    if has("descriptors") && has("reliability") && has("repeatability") {
+        Some(DenseDecoder::R2d2)
+    } else if has("descriptors") && has("heatmap") {
+        Some(DenseDecoder::Disk)
+    } else if model.outputs.iter().any(|o| o.shape.len() == 4 && o.shape[1] == 65) {
+        Some(DenseDecoder::SuperPoint)
+    } else {
+        None
+    }
+}
+
+pub struct DenseExtractor {
+    name: String,
+    model: OnnxModel,
+    decoder: DenseDecoder,
+    /// Paper Eq. 2: multiply each descriptor by its keypoint score.
+    enhanced: bool,
+    config: ExtractionConfig,
+    dim: usize,
+    /// SuperPoint graph output names (logits, descriptors), resolved at load.
+    superpoint_outputs: Option<(String, String)>,
+}
+
+impl DenseExtractor {
+    pub fn load(catalog: &ModelCatalog, spec: &ModelSpec, enhanced: bool, config: ExtractionConfig) -> Result<Self> {
+        let model = OnnxModel::load(catalog, spec)?;
+        let decoder = match spec.decoder.as_deref() {
+            Some(_) => decoder_of(spec).ok_or_else(|| {
+                model.contract(format!("unknown decoder '{}' (use r2d2, disk or superpoint)", spec.decoder.as_deref().unwrap_or("")))
+            })?,
+            None => decoder_from_outputs(&model).or_else(|| decoder_of(spec)).ok_or_else(|| {
+                let outs: Vec<String> = model.outputs.iter().map(|o| format!("{} {:?}", o.name, o.shape)).collect();
+                model.contract(format!(
+                    "outputs {outs:?} fit no local-feature decoder: R2D2 needs descriptors+reliability+repeatability, DISK descriptors+heatmap, SuperPoint a 65-channel logits map and a descriptor map"
+                ))
+            })?,
+        };
+        if enhanced && decoder != DenseDecoder::R2d2 {
+            return Err(model.contract("the enhanced descriptor (Eq. 2) is defined for R2D2-type models only".into()));
+        }
+        let mut superpoint_outputs = None;
+        let dim = match decoder {
+            DenseDecoder::R2d2 => {
+                let d = model.require_output("descriptors", 4)?.shape[1];
+                for role in ["reliability", "repeatability"] {
+                    let s = &model.require_output(role, 4)?.shape;
+                    if s[1] != 1 && s[1] != -1 {
+                        return Err(model.contract(format!("output '{role}' must have one channel, has shape {s:?}")));
+                    }
+                }
+                d
+            }
+            DenseDecoder::Disk => {
+                let d = model.require_output("descriptors", 4)?.shape[1];
+                model.require_output("heatmap", 4)?;
+                d
+            }
+            DenseDecoder::SuperPoint => {
+                let logits = match spec.outputs.get("logits") {
+                    Some(n) => model.require_output(n, 4)?.clone(),
+                    None => model
+                        .outputs
+                        .iter()
+                        .find(|o| o.shape.len() == 4 && o.shape[1] == 65)
+                        .cloned()
+                        .ok_or_else(|| model.contract("no 65-channel cell-logits output".into()))?,
+                };
+                if logits.shape[1] != 65 {
+                    return Err(model.contract(format!("SuperPoint logits '{}' must have 65 channels, has {:?}", logits.name, logits.shape)));
+                }
+                let desc = match spec.outputs.get("descriptors") {
+                    Some(n) => model.require_output(n, 4)?.clone(),
+                    None => model
+                        .outputs
+                        .iter()
+                        .find(|o| o.name != logits.name && o.shape.len() == 4)
+                        .cloned()
+                        .ok_or_else(|| model.contract("no coarse descriptor output beside the logits".into()))?,
+                };
+                superpoint_outputs = Some((logits.name.clone(), desc.name.clone()));
+                desc.shape[1]
+            }
+        };
+        if dim <= 0 {
+            return Err(model.contract("descriptor dimension must be fixed in the graph".into()));
+        }
+        let name = if enhanced { format!("{}{ENHANCED_SUFFIX}", spec.name) } else { spec.name.clone() };
+        Ok(DenseExtractor { name, model, decoder, enhanced, config, dim: dim as usize, superpoint_outputs })
+    }
+
+    pub fn decoder(&self) -> DenseDecoder {
+        self.decoder
+    }
+
+    fn size_multiple(&self) -> u32 {
+        self.model.spec.size_multiple.unwrap_or(match self.decoder {
+            DenseDecoder::SuperPoint => SUPERPOINT_CELL as u32,
+            _ => 1,
+        })
+    }
+
+    /// Pyramid of scales for R2D2: 1, 2^(-1/4), ... down to `min_pyramid_scale`.
+    fn pyramid_scales(&self) -> Vec<f32> {
+        let factor = 2f32.powf(0.25);
+        let mut scales = vec![];
+        let mut s = 1.0f32;
+        while s + 1e-3 >= self.config.min_pyramid_scale {
+            scales.push(s);
+            s /= factor;
+        }
+        scales
+    }
+
+    fn extract_r2d2(&self, image: &RgbImage) -> Result<FeatureSet> {
+        let (bw, bh) = fit_longest_side(image.width(), image.height(), self.config.max_image_size);
+        let mut candidates: Vec<(Keypoint, Vec<f32>)> = Vec::new();
+        for s in self.pyramid_scales() {
+            let lw = ((bw as f32 * s).round() as u32).max(16);
+            let lh = ((bh as f32 * s).round() as u32).max(16);
+            let level = resize_exact(image, lw, lh);
+            let input = to_network_input(&level.image, self.size_multiple());
+            let found = self.model.run(&input, |out| {
+                let desc = out.get("descriptors")?;
+                let rel = out.get("reliability")?;
+                let rep = out.get("repeatability")?;
+                let (rel, rep) = (plane(&rel, &self.model)?, plane(&rep, &self.model)?);
+                let width = rep.1;
+                let peaks = local_maxima(rep.0, width, lw as usize, lh as usize, 1, self.config.repeatability_threshold);
+                let mut found = Vec::with_capacity(peaks.len());
+                for (x, y, repeatability) in peaks {
+                    let reliability = rel.0[y * width + x];
+                    if reliability < self.config.reliability_threshold {
+                        continue;
+                    }
+                    let (ox, oy) = level.to_original(x as f32, y as f32);
+                    let kp = Keypoint {
+                        x: ox,
+                        y: oy,
+                        scale: level.scale_x,
+                        score: reliability * repeatability,
+                        reliability,
+                        repeatability,
+                    };
+                    found.push((kp, descriptor_at(&desc, x, y)));
+                }
+                Ok(found)
+            })?;
+            candidates.extend(found);
+        }
+        top_k_by(&mut candidates, self.config.max_keypoints, |c| c.0.score);
+        Ok(self.finish(candidates))
+    }
+
+    fn extract_disk(&self, image: &RgbImage) -> Result<FeatureSet> {
+        let base = resize_to_longest_side(image, self.config.max_image_size);
+        let (bw, bh) = base.image.dimensions();
+        let input = to_network_input(&base.image, self.size_multiple());
+        let mut candidates = self.model.run(&input, |out| {
+            let desc = out.get("descriptors")?;
+            let heat = out.get("heatmap")?;
+            let (heat, width) = plane(&heat, &self.model)?;
+            let peaks = local_maxima(heat, width, bw as usize, bh as usize, 2, f32::MIN_POSITIVE);
+            let mut peaks: Vec<_> = peaks.into_iter().filter(|p| p.2 > 0.0).collect();
+            top_k_by(&mut peaks, self.config.max_keypoints, |p| p.2);
+            Ok(peaks
+                .into_iter()
+                .map(|(x, y, v)| (keypoint(&base, x as f32, y as f32, v), descriptor_at(&desc, x, y)))
+                .collect::<Vec<_>>())
+        })?;
+        top_k_by(&mut candidates, self.config.max_keypoints, |c| c.0.score);
+        Ok(self.finish(candidates))
+    }
+
+    fn extract_superpoint(&self, image: &RgbImage) -> Result<FeatureSet> {
+        let (logits_name, desc_name) = self.superpoint_outputs.clone().unwrap_or_default();
+        let base = resize_to_longest_side(image, self.config.max_image_size);
+        let (bw, bh) = (base.image.width() as usize, base.image.height() as usize);
+        let input = to_network_input(&base.image, self.size_multiple());
+        let (_, _, ph, pw) = input.dim();
+        let candidates = self.model.run(&input, |out| {
+            let logits = out.get(&logits_name)?;
+            let desc = out.get(&desc_name)?;
+            let (hc, wc) = (logits.shape()[2], logits.shape()[3]);
+            if hc * SUPERPOINT_CELL != ph || wc * SUPERPOINT_CELL != pw {
+                return Err(self.model.contract(format!(
+                    "SuperPoint logits are {hc}x{wc} cells for a {ph}x{pw} input; expected cells of {SUPERPOINT_CELL} pixels"
+                )));
+            }
+            // Softmax over the 65 channels of each cell, dustbin dropped, cells unfolded to pixels.
+            let mut heat = vec![0f32; ph * pw];
+            for cy in 0..hc {
+                for cx in 0..wc {
+                    let maxv = (0..65).map(|c| logits[[0, c, cy, cx]]).fold(f32::NEG_INFINITY, f32::max);
+                    let denom: f32 = (0..65).map(|c| (logits[[0, c, cy, cx]] - maxv).exp()).sum();
+                    for c in 0..64 {
+                        let (dy, dx) = (c / SUPERPOINT_CELL, c % SUPERPOINT_CELL);
+                        heat[(cy * SUPERPOINT_CELL + dy) * pw + cx * SUPERPOINT_CELL + dx] =
+                            (logits[[0, c, cy, cx]] - maxv).exp() / denom;
+                    }
+                }
+            }
+            let mut peaks: Vec<_> = local_maxima(&heat, pw, bw, bh, SUPERPOINT_NMS_RADIUS, SUPERPOINT_THRESHOLD)
+                .into_iter()
+                .filter(|&(x, y, _)| {
+                    x >= SUPERPOINT_BORDER && y >= SUPERPOINT_BORDER && x + SUPERPOINT_BORDER < bw && y + SUPERPOINT_BORDER < bh
+                })
+                .collect();
+            top_k_by(&mut peaks, self.config.max_keypoints, |p| p.2);
+            let (dd, dh, dw) = (desc.shape()[1], desc.shape()[2], desc.shape()[3]);
+            let planes: Vec<Vec<f32>> =
+                (0..dd).map(|c| desc.slice(ndarray::s![0, c, .., ..]).iter().copied().collect()).collect();
+            Ok(peaks
+                .into_iter()
+                .map(|(x, y, v)| {
+                    // Descriptor cells are centred on 8x8 pixel blocks.
+                    let (fx, fy) = ((x as f32 + 0.5) / SUPERPOINT_CELL as f32 - 0.5, (y as f32 + 0.5) / SUPERPOINT_CELL as f32 - 0.5);
+                    let d: Vec<f32> = planes.iter().map(|p| sample_bilinear(p, dw, dh, fx, fy)).collect();
+                    (keypoint(&base, x as f32, y as f32, v), d)
+                })
+                .collect::<Vec<_>>())
+        })?;
+        Ok(self.finish(candidates))
+    }
+
+    /// Normalises descriptors and, for the enhanced descriptor, applies d' = d x s (Eq. 2).
+    fn finish(&self, candidates: Vec<(Keypoint, Vec<f32>)>) -> FeatureSet {
+        let mut set = FeatureSet::new(&self.name, self.dim);
+        set.keypoints.reserve(candidates.len());
+        set.descriptors.reserve(candidates.len() * self.dim);
+        for (k, d) in candidates {
+            set.keypoints.push(k);
+            set.descriptors.extend_from_slice(&d);
+        }
+        l2_normalize_rows(&mut set.descriptors, self.dim);
+        if self.enhanced {
+            for (k, row) in set.keypoints.iter().zip(set.descriptors.chunks_mut(self.dim)) {
+                let s = self.config.descriptor_score.of(k);
+                row.iter_mut().for_each(|v| *v *= s);
+            }
+        }
+        set
+    }
+}
+
+fn keypoint(base: &Resized, x: f32, y: f32, score: f32) -> Keypoint {
+    let (ox, oy) = base.to_original(x, y);
+    Keypoint { x: ox, y: oy, scale: base.scale_x, score, reliability: 1.0, repeatability: score }
+}
+
+/// The single channel of a [1,1,H,W] output as a row-major slice and its width.
+fn plane<'a>(t: &'a ArrayViewD<'_, f32>, model: &OnnxModel) -> Result<(&'a [f32], usize)> {
+    let s = t.shape();
+    if s.len() != 4 || s[0] != 1 || s[1] != 1 {
+        return Err(model.contract(format!("expected a [1,1,H,W] map, got {s:?}")));
+    }
+    let width = s[3];
+    let slice = t.as_slice().ok_or_else(|| Error::Invalid(format!("model '{}': output is not contiguous", model.name())))?;
+    Ok((slice, width))
+}
+
+/// The descriptor column at pixel (x, y) of a [1,D,H,W] map.
+fn descriptor_at(desc: &ArrayViewD<'_, f32>, x: usize, y: usize) -> Vec<f32> {
+    let d = desc.shape()[1];
+    (0..d).map(|c| desc[[0, c, y, x]]).collect()
+}
+
+impl LocalFeatureExtractor for DenseExtractor {
+    fn name(&self) -> &str {
+        &self.name
+    }
+
+    fn descriptor_dim(&self) -> usize {
+        self.dim
+    }
+
+    fn fingerprint(&self) -> String {
+        let c = &self.config;
+        let mut f = format!("{}:{}:{}:{}", self.name, self.model.sha256, c.max_image_size, c.max_keypoints);
+        if self.decoder == DenseDecoder::R2d2 {
+            f += &format!(":{}:{}:{}", c.reliability_threshold, c.repeatability_threshold, c.min_pyramid_scale);
+        }
+        if self.enhanced {
+            f += &format!(":{:?}", c.descriptor_score);
+        }
+        f
+    }
+
+    fn extract(&self, image: &RgbImage) -> Result<FeatureSet> {
+        match self.decoder {
+            DenseDecoder::R2d2 => self.extract_r2d2(image),
+            DenseDecoder::Disk => self.extract_disk(image),
+            DenseDecoder::SuperPoint => self.extract_superpoint(image),
+        }
+    }
+}

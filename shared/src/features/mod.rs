@@ -1,0 +1,208 @@
+//! Local features: keypoints with descriptors, from one or several extractors at once.
+//!
+//! Every extractor implements [`LocalFeatureExtractor`] and is chosen by name
+//! ([`build_extractors`]). Learned extractors are ONNX networks described by the model
+//! manifest (`r2d2`, `disk`, SuperPoint-style exports: [`dense`]); the `classic`
+//! extractor ([`classic`]) needs no model file so that the tools run anywhere.
+//! Keypoints are always returned in original-image pixel coordinates.
+
+pub mod classic;
+pub mod dense;
+pub mod nms;
+
+use ::image::RgbImage;
+use serde::{Deserialize, Serialize};
+
+use crate::model_runtime::{ModelCatalog, Task};
+use crate::{Error, Result};
+
+/// Name of the extractor that needs no model file.
+pub const CLASSIC: &str = "classic";
+/// Suffix that turns an R2D2-type extractor into the paper's enhanced descriptor (Eq. 2).
+pub const ENHANCED_SUFFIX: &str = "-enhanced";
+
+/// One detected keypoint, in original-image pixels (centre of the top-left pixel at 0, 0).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Keypoint {
+    pub x: f32,
+    pub y: f32,
+    /// Size of one network pixel at the detection level, in original pixels.
+    pub scale: f32,
+    /// The detector's ranking score (R2D2: reliability x repeatability; DISK: heatmap logit).
+    pub score: f32,
+    /// R2D2 reliability (descriptor confidence); 1 for extractors without one.
+    pub reliability: f32,
+    /// R2D2 repeatability (detector response); the score for other extractors.
+    pub repeatability: f32,
+}
+
+/// The keypoints and descriptors of one extractor on one image.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct FeatureSet {
+    pub extractor: String,
+    pub dim: usize,
+    pub keypoints: Vec<Keypoint>,
+    /// Row-major, `keypoints.len() x dim`.
+    pub descriptors: Vec<f32>,
+}
+
+impl FeatureSet {
+    pub fn new(extractor: &str, dim: usize) -> Self {
+        FeatureSet { extractor: extractor.to_string(), dim, keypoints: Vec::new(), descriptors: Vec::new() }
+    }
+
+    pub fn len(&self) -> usize {
+        self.keypoints.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.keypoints.is_empty()
+    }
+
+    pub fn descriptor(&self, i: usize) -> &[f32] {
+        &self.descriptors[i * self.dim..(i + 1) * self.dim]
+    }
+}
+
+/// Which keypoint score `s` multiplies the R2D2 descriptor in the enhanced descriptor d' = d x s (Eq. 2).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DescriptorScore {
+    #[default]
+    Reliability,
+    Repeatability,
+    Product,
+}
+
+impl DescriptorScore {
+    pub fn of(self, k: &Keypoint) -> f32 {
+        match self {
+            DescriptorScore::Reliability => k.reliability,
+            DescriptorScore::Repeatability => k.repeatability,
+            DescriptorScore::Product => k.reliability * k.repeatability,
+        }
+    }
+}
+
+/// Settings shared by all extractors.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(default)]
+pub struct ExtractionConfig {
+    /// Longest image side the networks see (default 1024).
+    pub max_image_size: u32,
+    /// Keypoints kept per extractor and image.
+    pub max_keypoints: usize,
+    /// R2D2: keep keypoints with reliability at least this.
+    pub reliability_threshold: f32,
+    /// R2D2: keep keypoints with repeatability at least this.
+    pub repeatability_threshold: f32,
+    /// R2D2: smallest pyramid level, as a fraction of the largest.
+    pub min_pyramid_scale: f32,
+    /// R2D2-enhanced: which score multiplies the descriptor.
+    pub descriptor_score: DescriptorScore,
+}
+
+impl Default for ExtractionConfig {
+    fn default() -> Self {
+        ExtractionConfig {
+            max_image_size: 1024,
+            max_keypoints: 4096,
+            reliability_threshold: 0.7,
+            repeatability_threshold: 0.7,
+            min_pyramid_scale: 0.3,
+            descriptor_score: DescriptorScore::Reliability,
+        }
+    }
+}
+
+/// A local feature extractor. Implementations are `Sync` and keep their sessions, so
+/// one instance serves every image.
+pub trait LocalFeatureExtractor: Send + Sync {
+    /// The name it was chosen by (`r2d2`, `r2d2-enhanced`, `disk`, `classic`, ...).
+    fn name(&self) -> &str;
+    fn descriptor_dim(&self) -> usize;
+    /// sha256 of the model file, with the settings that change its output, for feature
+    /// caches; `None` only for extractors with no model.
+    fn fingerprint(&self) -> String;
+    /// Keypoints and descriptors of one image (original resolution; the extractor resizes).
+    fn extract(&self, image: &RgbImage) -> Result<FeatureSet>;
+}
+
+/// The extractor names a catalog offers: every local-feature model, `-enhanced` for
+/// R2D2-type ones, and `classic`.
+pub fn available_extractors(catalog: Option<&ModelCatalog>) -> Vec<String> {
+    let mut names = Vec::new();
+    if let Some(c) = catalog {
+        for m in c.by_task(Task::LocalFeatures) {
+            names.push(m.name.clone());
+            if dense::decoder_of(m) == Some(dense::DenseDecoder::R2d2) {
+                names.push(format!("{}{ENHANCED_SUFFIX}", m.name));
+            }
+        }
+    }
+    names.push(CLASSIC.to_string());
+    names
+}
+
+/// The default set: every learned local-feature model in the catalog, else `classic`.
+pub fn default_extractor_names(catalog: Option<&ModelCatalog>) -> Vec<String> {
+    let learned: Vec<String> = catalog
+        .map(|c| c.by_task(Task::LocalFeatures).map(|m| m.name.clone()).collect())
+        .unwrap_or_default();
+    if learned.is_empty() {
+        vec![CLASSIC.to_string()]
+    } else {
+        learned
+    }
+}
+
+/// Builds the named extractors (several may share one network: each keeps its own session).
+pub fn build_extractors(
+    names: &[String],
+    catalog: Option<&ModelCatalog>,
+    config: &ExtractionConfig,
+) -> Result<Vec<Box<dyn LocalFeatureExtractor>>> {
+    let mut out: Vec<Box<dyn LocalFeatureExtractor>> = Vec::new();
+    for name in names {
+        let name = name.trim();
+        if name == CLASSIC {
+            out.push(Box::new(classic::ClassicExtractor::new(config.clone())));
+            continue;
+        }
+        let (model_name, enhanced) = match name.strip_suffix(ENHANCED_SUFFIX) {
+            Some(base) => (base, true),
+            None => (name, false),
+        };
+        let spec = catalog
+            .and_then(|c| c.get(model_name).filter(|m| m.task == Task::LocalFeatures).map(|m| (c, m)));
+        let Some((catalog, spec)) = spec else {
+            return Err(Error::UnknownExtractor {
+                name: name.to_string(),
+                available: available_extractors(catalog).join(", "),
+            });
+        };
+        out.push(Box::new(dense::DenseExtractor::load(catalog, spec, enhanced, config.clone())?));
+    }
+    Ok(out)
+}
+
+/// Runs several extractors on one image; each keeps its own keypoint set.
+pub fn extract_all(extractors: &[Box<dyn LocalFeatureExtractor>], image: &RgbImage) -> Result<Vec<FeatureSet>> {
+    extractors.iter().map(|e| e.extract(image)).collect()
+}
+
+/// Keeps the `k` entries with the highest score (stable for equal scores).
+pub(crate) fn top_k_by<T>(items: &mut Vec<T>, k: usize, score: impl Fn(&T) -> f32) {
+    items.sort_by(|a, b| score(b).total_cmp(&score(a)));
+    items.truncate(k);
+}
+
+/// L2-normalises each `dim`-long row in place (rows of zeros stay zero).
+pub fn l2_normalize_rows(data: &mut [f32], dim: usize) {
+    for row in data.chunks_mut(dim) {
+        let n = row.iter().map(|v| v * v).sum::<f32>().sqrt();
+        if n > 0.0 {
+            row.iter_mut().for_each(|v| *v /= n);
+        }
+    }
+}

@@ -1,0 +1,188 @@
+//! Image decoding and resizing at the edge of the pipeline.
+//!
+//! JPEG, PNG and TIFF are decoded through the `image` crate with the EXIF orientation
+//! applied, so that keypoints live in the frame a person sees. Networks see a copy
+//! resized to a longest side; [`Resized`] maps its pixels back to the original.
+//!
+//! Pixel convention everywhere in the toolkit: the centre of the top-left pixel is
+//! (0, 0), x to the right, y down (COLMAP uses (0.5, 0.5); the bundle converts).
+
+use std::path::Path;
+
+use ::image::{imageops::FilterType, DynamicImage, ImageDecoder, ImageReader, RgbImage};
+use ndarray::Array4;
+
+use crate::{Error, Result};
+
+/// Decodes an image file to RGB8 with its EXIF orientation applied.
+pub fn load_rgb(path: &Path) -> Result<RgbImage> {
+    let fail = |reason: String| Error::ImageRead { path: path.to_path_buf(), reason };
+    let reader = ImageReader::open(path)
+        .map_err(|e| fail(e.to_string()))?
+        .with_guessed_format()
+        .map_err(|e| fail(e.to_string()))?;
+    if reader.format().is_none() {
+        return Err(fail("not a JPEG, PNG or TIFF image".into()));
+    }
+    let mut decoder = reader.into_decoder().map_err(|e| fail(e.to_string()))?;
+    let orientation = decoder.orientation().map_err(|e| fail(e.to_string()))?;
+    let mut image = DynamicImage::from_decoder(decoder).map_err(|e| fail(e.to_string()))?;
+    image.apply_orientation(orientation);
+    let rgb = image.to_rgb8();
+    if rgb.width() < 16 || rgb.height() < 16 {
+        return Err(fail(format!("image is only {}x{} pixels", rgb.width(), rgb.height())));
+    }
+    Ok(rgb)
+}
+
+/// True for file names the toolkit treats as images (by extension).
+pub fn has_image_extension(path: &Path) -> bool {
+    path.extension()
+        .and_then(|e| e.to_str())
+        .map(|e| matches!(e.to_ascii_lowercase().as_str(), "jpg" | "jpeg" | "png" | "tif" | "tiff"))
+        .unwrap_or(false)
+}
+
+/// An image resized from an original, with the map back to original pixel coordinates.
+#[derive(Clone, Debug)]
+pub struct Resized {
+    pub image: RgbImage,
+    /// Original width divided by resized width.
+    pub scale_x: f32,
+    /// Original height divided by resized height.
+    pub scale_y: f32,
+}
+
+impl Resized {
+    /// Original-image coordinates of a point given in resized-image coordinates
+    /// (pixel centres at integers in both).
+    pub fn to_original(&self, x: f32, y: f32) -> (f32, f32) {
+        ((x + 0.5) * self.scale_x - 0.5, (y + 0.5) * self.scale_y - 0.5)
+    }
+
+    /// Resized-image coordinates of a point given in original-image coordinates.
+    pub fn from_original(&self, x: f32, y: f32) -> (f32, f32) {
+        ((x + 0.5) / self.scale_x - 0.5, (y + 0.5) / self.scale_y - 0.5)
+    }
+}
+
+/// Resizes so that the longest side is at most `max_side` (never enlarges).
+pub fn resize_to_longest_side(image: &RgbImage, max_side: u32) -> Resized {
+    let (w, h) = image.dimensions();
+    let (nw, nh) = fit_longest_side(w, h, max_side);
+    resize_exact(image, nw, nh)
+}
+
+/// The size of a `width` x `height` image scaled down so its longest side is at most `max_side`.
+pub fn fit_longest_side(width: u32, height: u32, max_side: u32) -> (u32, u32) {
+    let longest = width.max(height);
+    if longest <= max_side {
+        return (width, height);
+    }
+    let s = max_side as f64 / longest as f64;
+    (((width as f64 * s).round() as u32).max(1), ((height as f64 * s).round() as u32).max(1))
+}
+
+/// Resizes to exactly `width` x `height` (aspect ratio not kept), e.g. for fixed-size networks.
+pub fn resize_exact(image: &RgbImage, width: u32, height: u32) -> Resized {
+    let (w, h) = image.dimensions();
+    let resized = if (w, h) == (width, height) {
+        image.clone()
+    } else {
+        ::image::imageops::resize(image, width, height, FilterType::Triangle)
+    };
+    Resized { image: resized, scale_x: w as f32 / width as f32, scale_y: h as f32 / height as f32 }
+}
+
+/// The network input contract of the model manifest: float32 NCHW, batch 1, RGB in [0, 1].
+/// The image is padded at the right and bottom (edge pixels repeated) so that both sides
+/// are multiples of `size_multiple`; padding never moves a pixel, so coordinates stay valid.
+pub fn to_network_input(image: &RgbImage, size_multiple: u32) -> Array4<f32> {
+    let m = size_multiple.max(1);
+    let (w, h) = image.dimensions();
+    let pw = w.div_ceil(m) * m;
+    let ph = h.div_ceil(m) * m;
+    let mut input = Array4::<f32>::zeros((1, 3, ph as usize, pw as usize));
+    let raw = image.as_raw();
+    for y in 0..ph as usize {
+        let sy = y.min(h as usize - 1);
+        for x in 0..pw as usize {
+            let sx = x.min(w as usize - 1);
+            let p = (sy * w as usize + sx) * 3;
+            for c in 0..3 {
+                input[[0, c, y, x]] = raw[p + c] as f32 / 255.0;
+            }
+        }
+    }
+    input
+}
+
+/// Bilinear sample of a single-channel row-major map at (x, y), clamped at the border.
+pub fn sample_bilinear(map: &[f32], width: usize, height: usize, x: f32, y: f32) -> f32 {
+    let x = x.clamp(0.0, (width - 1) as f32);
+    let y = y.clamp(0.0, (height - 1) as f32);
+    let x0 = x.floor() as usize;
+    let y0 = y.floor() as usize;
+    let x1 = (x0 + 1).min(width - 1);
+    let y1 = (y0 + 1).min(height - 1);
+    let fx = x - x0 as f32;
+    let fy = y - y0 as f32;
+    let at = |xx: usize, yy: usize| map[yy * width + xx];
+    let top = at(x0, y0) * (1.0 - fx) + at(x1, y0) * fx;
+    let bottom = at(x0, y1) * (1.0 - fx) + at(x1, y1) * fx;
+    top * (1.0 - fy) + bottom * fy
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn resize_maps_coordinates_back_to_original() {
+        let img = RgbImage::new(2000, 1000);
+        let r = resize_to_longest_side(&img, 1000);
+        assert_eq!(r.image.dimensions(), (1000, 500));
+        let (x, y) = r.to_original(499.5, 249.5);
+        assert!((x - 999.5).abs() < 1e-3 && (y - 499.5).abs() < 1e-3, "{x} {y}");
+        let (bx, by) = r.from_original(x, y);
+        assert!((bx - 499.5).abs() < 1e-3 && (by - 249.5).abs() < 1e-3);
+    }
+
+    #[test]
+    fn small_images_are_not_enlarged() {
+        let img = RgbImage::new(300, 200);
+        let r = resize_to_longest_side(&img, 1024);
+        assert_eq!(r.image.dimensions(), (300, 200));
+        assert_eq!((r.scale_x, r.scale_y), (1.0, 1.0));
+    }
+
+    #[test]
+    fn network_input_is_padded_to_multiple_without_moving_pixels() {
+        let mut img = RgbImage::new(17, 9);
+        img.put_pixel(16, 8, ::image::Rgb([255, 0, 51]));
+        let t = to_network_input(&img, 8);
+        assert_eq!(t.shape(), &[1, 3, 16, 24]);
+        assert_eq!(t[[0, 0, 8, 16]], 1.0);
+        assert!((t[[0, 2, 8, 16]] - 0.2).abs() < 1e-6);
+        // edge replicated into the padding
+        assert_eq!(t[[0, 0, 15, 23]], 1.0);
+    }
+
+    #[test]
+    fn bilinear_sample_interpolates() {
+        let map = [0.0, 1.0, 2.0, 3.0];
+        assert!((sample_bilinear(&map, 2, 2, 0.5, 0.5) - 1.5).abs() < 1e-6);
+        assert_eq!(sample_bilinear(&map, 2, 2, 5.0, -3.0), 1.0);
+    }
+
+    #[test]
+    fn non_image_file_is_a_clear_error() {
+        let dir = std::env::temp_dir().join(format!("semloc-img-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("notes.jpg");
+        std::fs::write(&p, b"this is not a jpeg").unwrap();
+        let err = load_rgb(&p).unwrap_err().to_string();
+        assert!(err.contains("notes.jpg"), "{err}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}

@@ -1,0 +1,1 @@
+//! Plots for benchmarks and reports (PNG through plotters).

@@ -1,0 +1,181 @@
+//! The real networks of ../shared/models on real images, and test-built graphs for the
+//! slots that have no weights here (SuperPoint, global descriptor).
+
+mod support;
+
+use shared::depth::DepthPredictor;
+use shared::features::{build_extractors, ExtractionConfig, FeatureSet};
+use shared::model_runtime::{ModelCatalog, OnnxModel};
+use shared::retrieval::GlobalDescriptorModel;
+use shared::semantics::Segmenter;
+use support::*;
+
+fn catalog() -> ModelCatalog {
+    ModelCatalog::load(&models_dir()).expect("the shared manifest loads")
+}
+
+fn small(max: u32) -> ExtractionConfig {
+    ExtractionConfig { max_image_size: max, max_keypoints: 2000, ..Default::default() }
+}
+
+fn assert_unit_norm(set: &FeatureSet) {
+    for i in 0..set.len() {
+        let d = set.descriptor(i);
+        assert!(d.iter().all(|v| v.is_finite()), "{}: non-finite descriptor", set.extractor);
+        let n = d.iter().map(|v| v * v).sum::<f32>().sqrt();
+        assert!((n - 1.0).abs() < 1e-3, "{}: descriptor {i} has norm {n}", set.extractor);
+    }
+}
+
+#[test]
+fn r2d2_and_disk_give_sane_keypoints_and_unit_descriptors() {
+    let cat = catalog();
+    let img = shared::image::load_rgb(&sacre_coeur_images()[0]).unwrap();
+    let extractors = build_extractors(&["r2d2".into(), "disk".into()], Some(&cat), &small(512)).unwrap();
+    for e in &extractors {
+        let set = e.extract(&img).unwrap();
+        assert_eq!(set.dim, 128);
+        assert!((300..=2000).contains(&set.len()), "{}: {} keypoints", e.name(), set.len());
+        assert_unit_norm(&set);
+        for k in &set.keypoints {
+            assert!(k.x >= -0.5 && k.y >= -0.5 && k.x < img.width() as f32 && k.y < img.height() as f32, "{k:?}");
+        }
+        // keypoints are spread over the image, not piled in one corner
+        let mean_x = set.keypoints.iter().map(|k| k.x).sum::<f32>() / set.len() as f32;
+        assert!(mean_x > 0.2 * img.width() as f32 && mean_x < 0.8 * img.width() as f32);
+    }
+}
+
+#[test]
+fn enhanced_r2d2_scales_descriptors_by_reliability() {
+    let cat = catalog();
+    let img = shared::image::load_rgb(&sacre_coeur_images()[1]).unwrap();
+    let ex = build_extractors(&["r2d2".into(), "r2d2-enhanced".into()], Some(&cat), &small(384)).unwrap();
+    let plain = ex[0].extract(&img).unwrap();
+    let enhanced = ex[1].extract(&img).unwrap();
+    assert_eq!(plain.keypoints, enhanced.keypoints);
+    for i in 0..plain.len() {
+        let s = plain.keypoints[i].reliability;
+        for (a, b) in plain.descriptor(i).iter().zip(enhanced.descriptor(i)) {
+            assert!((a * s - b).abs() < 1e-5);
+        }
+    }
+}
+
+#[test]
+fn espnet_finds_road_at_the_bottom_and_cars_at_the_sides() {
+    let cat = catalog();
+    let seg = Segmenter::from_catalog(&cat, None, 1024).unwrap().expect("espnet is in the manifest");
+    let road = seg.labels.index_of("road").unwrap();
+    let car = seg.labels.index_of("car").unwrap();
+    assert!(seg.labels.is_dynamic(car) && !seg.labels.is_dynamic(road));
+    let mut best_car_side = 0f32;
+    for path in cityscapes_images() {
+        let img = shared::image::load_rgb(&path).unwrap();
+        let map = seg.segment(&img).unwrap();
+        // Cityscapes frames end in the ego car's bonnet (void) in the last ~12% of rows:
+        // the road in front of it is the band from 60% to 80% of the height.
+        let bottom_centre = map.fraction_in(road, 0.35, 0.65, 0.6, 0.8);
+        assert!(bottom_centre > 0.6, "{}: road covers {bottom_centre} of the bottom centre", path.display());
+        // Parked vehicles on the left or right third. ESPNet labels the yellow van of
+        // frame 000294 "bus" (82% of its pixels), so vehicles are counted over the
+        // vehicle classes; plain "car" must still be found at the sides of some frame.
+        let vehicles: Vec<u8> = ["car", "truck", "bus"].iter().map(|n| seg.labels.index_of(n).unwrap()).collect();
+        let side = |label: u8| map.fraction_in(label, 0.0, 0.35, 0.3, 0.7).max(map.fraction_in(label, 0.65, 1.0, 0.3, 0.7));
+        let vehicle_side: f32 = vehicles.iter().map(|&v| side(v)).sum();
+        assert!(vehicle_side > 0.05, "{}: vehicles cover {vehicle_side} of the sides", path.display());
+        best_car_side = best_car_side.max(side(car));
+        // labels sampled in original coordinates agree with the map
+        assert_eq!(map.label_at(img.width() as f32 / 2.0, img.height() as f32 * 0.7), road);
+    }
+    assert!(best_car_side > 0.1, "label 'car' covers at most {best_car_side} of a side");
+}
+
+#[test]
+fn pydnet_depth_grows_towards_the_top_of_street_images() {
+    let cat = catalog();
+    let depth = DepthPredictor::from_catalog(&cat, None, 640).unwrap().expect("pydnet is in the manifest");
+    for path in cityscapes_images() {
+        let img = shared::image::load_rgb(&path).unwrap();
+        let d = depth.predict(&img).unwrap();
+        let (top, bottom) = (d.band_mean(0.0, 0.25), d.band_mean(0.75, 1.0));
+        assert!(top > bottom, "{}: top band {top} not above bottom band {bottom}", path.display());
+        let full = d.at_image_resolution(img.width(), img.height());
+        assert_eq!(full.len(), (img.width() * img.height()) as usize);
+    }
+}
+
+#[test]
+fn superpoint_export_loads_through_the_manifest() {
+    // No SuperPoint weights can be obtained here: this is a randomly initialised graph
+    // with the common export's layout (65 cell logits + coarse 256-d descriptors).
+    let dir = model_dir_with("sp", "superpoint.onnx", &onnx::superpoint_like(1), "name = \"superpoint\"\ntask = \"local_features\"\nsize_multiple = 8");
+    let cat = ModelCatalog::load(dir.path()).unwrap();
+    let ex = build_extractors(&["superpoint".into()], Some(&cat), &small(320)).unwrap();
+    assert_eq!(ex[0].descriptor_dim(), 256);
+    let img = shared::image::load_rgb(&sacre_coeur_images()[2]).unwrap();
+    let set = ex[0].extract(&img).unwrap();
+    assert!(set.len() > 50, "{} keypoints", set.len());
+    assert_unit_norm(&set);
+    let again = ex[0].extract(&img).unwrap();
+    assert_eq!(set, again, "extraction is deterministic");
+}
+
+#[test]
+fn global_descriptor_slot_runs_a_test_built_graph() {
+    let dir = model_dir_with("gd", "global.onnx", &onnx::global_descriptor_like(2, 64), "name = \"toy-global\"\ntask = \"global_descriptor\"");
+    let cat = ModelCatalog::load(dir.path()).unwrap();
+    let g = GlobalDescriptorModel::from_catalog(&cat, None, 256).unwrap().unwrap();
+    assert_eq!(g.dim(), 64);
+    let imgs = sacre_coeur_images();
+    let a = g.describe(&shared::image::load_rgb(&imgs[0]).unwrap()).unwrap();
+    let b = g.describe(&shared::image::load_rgb(&imgs[3]).unwrap()).unwrap();
+    let norm = a.iter().map(|v| v * v).sum::<f32>().sqrt();
+    assert!((norm - 1.0).abs() < 1e-4);
+    assert_ne!(a, b);
+}
+
+#[test]
+fn model_with_wrong_hash_is_refused_by_name() {
+    let bytes = onnx::global_descriptor_like(3, 8);
+    let dir = TempDir::new("hash");
+    std::fs::write(dir.path().join("g.onnx"), &bytes).unwrap();
+    std::fs::write(
+        dir.path().join("models.toml"),
+        format!("[[model]]\nname = \"g\"\nfile = \"g.onnx\"\nsha256 = \"{}\"\ntask = \"global_descriptor\"\n", "0".repeat(64)),
+    )
+    .unwrap();
+    let cat = ModelCatalog::load(dir.path()).unwrap();
+    let err = OnnxModel::load(&cat, cat.get("g").unwrap()).unwrap_err().to_string();
+    assert!(err.contains("sha256") && err.contains("g.onnx"), "{err}");
+}
+
+#[test]
+fn model_whose_outputs_do_not_fit_its_task_is_refused() {
+    // A global-descriptor graph declared as segmentation, then as local features.
+    let bytes = onnx::global_descriptor_like(4, 20);
+    let labels: Vec<String> = (0..20).map(|i| format!("\"c{i}\"")).collect();
+    let dir = model_dir_with("contract", "m.onnx", &bytes, &format!("name = \"seg\"\ntask = \"semantic_segmentation\"\nlabels = [{}]", labels.join(",")));
+    let cat = ModelCatalog::load(dir.path()).unwrap();
+    let err = Segmenter::from_catalog(&cat, None, 256).err().expect("refused").to_string();
+    assert!(err.contains("'seg'") && err.contains("[1, classes, H, W]"), "{err}");
+
+    let dir = model_dir_with("contract2", "m.onnx", &bytes, "name = \"feat\"\ntask = \"local_features\"");
+    let cat = ModelCatalog::load(dir.path()).unwrap();
+    let err = build_extractors(&["feat".into()], Some(&cat), &small(256)).err().expect("refused").to_string();
+    assert!(err.contains("fit no local-feature decoder"), "{err}");
+}
+
+#[test]
+fn unknown_extractor_lists_the_available_ones() {
+    let cat = catalog();
+    let err = build_extractors(&["sift9000".into()], Some(&cat), &small(256)).err().unwrap().to_string();
+    assert!(err.contains("sift9000") && err.contains("r2d2-enhanced") && err.contains("classic"), "{err}");
+}
+
+#[test]
+fn missing_manifest_names_the_directory() {
+    let dir = TempDir::new("nomanifest");
+    let err = ModelCatalog::load(dir.path()).unwrap_err().to_string();
+    assert!(err.contains("models.toml"), "{err}");
+}
