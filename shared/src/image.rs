@@ -117,6 +117,65 @@ pub fn to_network_input(image: &RgbImage, size_multiple: u32) -> Array4<f32> {
     input
 }
 
+/// Warps an image by a homography `h` (source to destination pixel coordinates) into a
+/// `width` x `height` canvas with bilinear sampling; pixels from outside the source are black.
+pub fn warp_homography(image: &RgbImage, h: &nalgebra::Matrix3<f64>, width: u32, height: u32) -> RgbImage {
+    let inv = h.try_inverse().unwrap_or_else(nalgebra::Matrix3::identity);
+    let (sw, sh) = (image.width() as f64, image.height() as f64);
+    let mut out = RgbImage::new(width, height);
+    for (x, y, px) in out.enumerate_pixels_mut() {
+        let Some((sx, sy)) = crate::geometry::apply_homography(&inv, x as f64, y as f64) else { continue };
+        if sx < 0.0 || sy < 0.0 || sx > sw - 1.0 || sy > sh - 1.0 {
+            continue;
+        }
+        let (x0, y0) = (sx.floor() as u32, sy.floor() as u32);
+        let (x1, y1) = ((x0 + 1).min(image.width() - 1), (y0 + 1).min(image.height() - 1));
+        let (fx, fy) = (sx - x0 as f64, sy - y0 as f64);
+        for c in 0..3 {
+            let g = |xx: u32, yy: u32| image.get_pixel(xx, yy)[c] as f64;
+            let v = (g(x0, y0) * (1.0 - fx) + g(x1, y0) * fx) * (1.0 - fy) + (g(x0, y1) * (1.0 - fx) + g(x1, y1) * fx) * fy;
+            px[c] = v.round().clamp(0.0, 255.0) as u8;
+        }
+    }
+    out
+}
+
+/// A photometric change: gamma, then brightness gain, then Gaussian blur, then additive
+/// Gaussian noise (8-bit units), deterministic from `seed`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Photometric {
+    pub gamma: f32,
+    pub gain: f32,
+    pub blur_sigma: f32,
+    pub noise_sigma: f32,
+}
+
+pub fn apply_photometric(image: &RgbImage, change: &Photometric, seed: u64) -> RgbImage {
+    use rand::SeedableRng;
+    use rand_distr::{Distribution, Normal};
+    let mut out = image.clone();
+    for p in out.pixels_mut() {
+        for c in 0..3 {
+            let v = (p[c] as f32 / 255.0).powf(change.gamma) * change.gain;
+            p[c] = (v * 255.0).round().clamp(0.0, 255.0) as u8;
+        }
+    }
+    if change.blur_sigma > 0.0 {
+        out = ::image::imageops::blur(&out, change.blur_sigma);
+    }
+    let noise = Normal::new(0.0f32, change.noise_sigma).ok().filter(|_| change.noise_sigma > 0.0);
+    if let Some(noise) = noise {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        for p in out.pixels_mut() {
+            for c in 0..3 {
+                let v = p[c] as f32 + noise.sample(&mut rng);
+                p[c] = v.round().clamp(0.0, 255.0) as u8;
+            }
+        }
+    }
+    out
+}
+
 /// Bilinear sample of a single-channel row-major map at (x, y), clamped at the border.
 pub fn sample_bilinear(map: &[f32], width: usize, height: usize, x: f32, y: f32) -> f32 {
     let x = x.clamp(0.0, (width - 1) as f32);

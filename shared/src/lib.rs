@@ -7,7 +7,9 @@
 //! The binaries `mapper` and `localizer` wire these stages together.
 
 pub mod error;
+pub mod geometry;
 pub mod image;
+pub mod evaluation;
 pub mod model_runtime;
 pub mod features;
 pub mod matching;

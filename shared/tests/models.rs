@@ -179,3 +179,41 @@ fn missing_manifest_names_the_directory() {
     let err = ModelCatalog::load(dir.path()).unwrap_err().to_string();
     assert!(err.contains("models.toml"), "{err}");
 }
+
+/// Mutual matches between an image and its warp by `h`, restricted to keypoints that are
+/// visible in both, and the fraction within 3 px of where `h` puts them.
+fn warp_accuracy(extractor: &dyn shared::features::LocalFeatureExtractor, img: &image::RgbImage, h: &nalgebra::Matrix3<f64>) -> (usize, f64) {
+    use shared::evaluation::{accuracy_at, covisible, match_errors};
+    let warped = shared::image::warp_homography(img, h, img.width(), img.height());
+    let a = extractor.extract(img).unwrap();
+    let b = extractor.extract(&warped).unwrap();
+    let inv = h.try_inverse().unwrap();
+    let a = a.subset(&covisible(&a.keypoints, h, img.width(), img.height()));
+    let b = b.subset(&covisible(&b.keypoints, &inv, img.width(), img.height()));
+    let m = shared::matching::match_feature_sets(&a, &b, &Default::default());
+    let errors = match_errors(&a.keypoints, &b.keypoints, &m, h);
+    (m.len(), accuracy_at(&errors, &[3.0])[0])
+}
+
+#[test]
+fn r2d2_matches_a_rotated_and_scaled_real_image_within_3px() {
+    let cat = catalog();
+    let full = shared::image::load_rgb(&sacre_coeur_images()[0]).unwrap();
+    // Work at the network's resolution, so that 3 px are 3 network pixels.
+    let img = shared::image::resize_to_longest_side(&full, 640).image;
+    let h = shared::geometry::similarity_about(img.width() as f64 / 2.0, img.height() as f64 / 2.0, 20.0, 0.8);
+    let ex = build_extractors(&["r2d2".into()], Some(&cat), &small(640)).unwrap();
+    let (n, within) = warp_accuracy(ex[0].as_ref(), &img, &h);
+    assert!(n >= 200, "only {n} mutual matches");
+    assert!(within >= 0.8, "{:.1}% of {n} mutual matches within 3 px", 100.0 * within);
+}
+
+#[test]
+fn classic_extractor_matches_the_same_warp() {
+    let full = shared::image::load_rgb(&sacre_coeur_images()[0]).unwrap();
+    let img = shared::image::resize_to_longest_side(&full, 640).image;
+    let h = shared::geometry::similarity_about(img.width() as f64 / 2.0, img.height() as f64 / 2.0, 20.0, 0.8);
+    let ex = build_extractors(&["classic".into()], None, &small(640)).unwrap();
+    let (n, within) = warp_accuracy(ex[0].as_ref(), &img, &h);
+    assert!(n >= 200 && within >= 0.6, "{:.1}% of {n} mutual matches within 3 px", 100.0 * within);
+}

@@ -281,10 +281,7 @@ impl DenseExtractor {
         }
         l2_normalize_rows(&mut set.descriptors, self.dim);
         if self.enhanced {
-            for (k, row) in set.keypoints.iter().zip(set.descriptors.chunks_mut(self.dim)) {
-                let s = self.config.descriptor_score.of(k);
-                row.iter_mut().for_each(|v| *v *= s);
-            }
+            super::enhance_descriptors(&mut set, self.config.descriptor_score);
         }
         set
     }

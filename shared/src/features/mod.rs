@@ -62,6 +62,16 @@ impl FeatureSet {
     pub fn descriptor(&self, i: usize) -> &[f32] {
         &self.descriptors[i * self.dim..(i + 1) * self.dim]
     }
+
+    /// The keypoints at `indices`, in that order, with their descriptors.
+    pub fn subset(&self, indices: &[usize]) -> FeatureSet {
+        let mut out = FeatureSet::new(&self.extractor, self.dim);
+        for &i in indices {
+            out.keypoints.push(self.keypoints[i]);
+            out.descriptors.extend_from_slice(self.descriptor(i));
+        }
+        out
+    }
 }
 
 /// Which keypoint score `s` multiplies the R2D2 descriptor in the enhanced descriptor d' = d x s (Eq. 2).
@@ -189,6 +199,17 @@ pub fn build_extractors(
 /// Runs several extractors on one image; each keeps its own keypoint set.
 pub fn extract_all(extractors: &[Box<dyn LocalFeatureExtractor>], image: &RgbImage) -> Result<Vec<FeatureSet>> {
     extractors.iter().map(|e| e.extract(image)).collect()
+}
+
+/// The paper's enhanced R2D2 descriptor (Eq. 2): d' = d x s, with s the keypoint's
+/// descriptor score, applied in place to unit descriptors.
+pub fn enhance_descriptors(set: &mut FeatureSet, score: DescriptorScore) {
+    let dim = set.dim;
+    for (k, row) in set.keypoints.iter().zip(set.descriptors.chunks_mut(dim)) {
+        let s = score.of(k);
+        row.iter_mut().for_each(|v| *v *= s);
+    }
+    set.extractor = format!("{}{ENHANCED_SUFFIX}", set.extractor.trim_end_matches(ENHANCED_SUFFIX));
 }
 
 /// Keeps the `k` entries with the highest score (stable for equal scores).
