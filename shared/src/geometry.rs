@@ -1,7 +1,99 @@
-//! Plain geometry on nalgebra types: homographies for now (poses and cameras join them
-//! with the mapper and localizer).
+//! Plain geometry on nalgebra types: rigid poses (world-to-camera, COLMAP's and
+//! visuallocalization.net's convention), the poses file format, homographies.
 
-use nalgebra::{Matrix3, Vector3};
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use nalgebra::{Matrix3, Quaternion, UnitQuaternion, Vector3};
+use serde::{Deserialize, Serialize};
+
+use crate::{Error, Result};
+
+/// A world-to-camera rigid transform: x_cam = R x_world + t.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Pose {
+    pub rotation: UnitQuaternion<f64>,
+    pub translation: Vector3<f64>,
+}
+
+impl Pose {
+    pub fn identity() -> Self {
+        Pose { rotation: UnitQuaternion::identity(), translation: Vector3::zeros() }
+    }
+
+    /// From COLMAP's (qw, qx, qy, qz) and (tx, ty, tz).
+    pub fn from_qt(q: [f64; 4], t: [f64; 3]) -> Self {
+        Pose {
+            rotation: UnitQuaternion::from_quaternion(Quaternion::new(q[0], q[1], q[2], q[3])),
+            translation: Vector3::new(t[0], t[1], t[2]),
+        }
+    }
+
+    /// (qw, qx, qy, qz), with qw >= 0.
+    pub fn qvec(&self) -> [f64; 4] {
+        let q = self.rotation.quaternion();
+        let s = if q.w < 0.0 { -1.0 } else { 1.0 };
+        [s * q.w, s * q.i, s * q.j, s * q.k]
+    }
+
+    pub fn tvec(&self) -> [f64; 3] {
+        [self.translation.x, self.translation.y, self.translation.z]
+    }
+
+    pub fn transform(&self, p: &Vector3<f64>) -> Vector3<f64> {
+        self.rotation * p + self.translation
+    }
+
+    /// The camera centre in world coordinates: -R^T t.
+    pub fn center(&self) -> Vector3<f64> {
+        -(self.rotation.inverse() * self.translation)
+    }
+
+    pub fn inverse(&self) -> Pose {
+        let r = self.rotation.inverse();
+        Pose { rotation: r, translation: -(r * self.translation) }
+    }
+
+    /// Angle of the relative rotation, in degrees.
+    pub fn rotation_error_deg(&self, other: &Pose) -> f64 {
+        self.rotation.angle_to(&other.rotation).to_degrees()
+    }
+
+    /// Distance between the camera centres.
+    pub fn position_error(&self, other: &Pose) -> f64 {
+        (self.center() - other.center()).norm()
+    }
+}
+
+/// Reads a poses file: `name qw qx qy qz tx ty tz` per line (world-to-camera); `#` comments.
+pub fn read_poses(path: &Path) -> Result<BTreeMap<String, Pose>> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let mut out = BTreeMap::new();
+    for (lineno, line) in text.lines().enumerate() {
+        let line = line.split('#').next().unwrap_or("").trim();
+        if line.is_empty() {
+            continue;
+        }
+        let fields: Vec<&str> = line.split_whitespace().collect();
+        let bad = |why: &str| Error::Invalid(format!("{}:{}: {why} (expected `name qw qx qy qz tx ty tz`)", path.display(), lineno + 1));
+        if fields.len() != 8 {
+            return Err(bad(&format!("{} fields", fields.len())));
+        }
+        let v: Vec<f64> = fields[1..].iter().map(|f| f.parse::<f64>()).collect::<std::result::Result<_, _>>().map_err(|_| bad("a value is not a number"))?;
+        if v.iter().any(|x| !x.is_finite()) || v[..4].iter().map(|x| x * x).sum::<f64>() < 1e-12 {
+            return Err(bad("the quaternion must be non-zero and all values finite"));
+        }
+        out.insert(fields[0].to_string(), Pose::from_qt([v[0], v[1], v[2], v[3]], [v[4], v[5], v[6]]));
+    }
+    Ok(out)
+}
+
+/// One line of a poses file.
+pub fn format_pose_line(name: &str, pose: &Pose) -> String {
+    let q = pose.qvec();
+    let t = pose.tvec();
+    format!("{name} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9}", q[0], q[1], q[2], q[3], t[0], t[1], t[2])
+}
 
 /// Applies a 3x3 homography to a point; `None` when it maps to infinity.
 pub fn apply_homography(h: &Matrix3<f64>, x: f64, y: f64) -> Option<(f64, f64)> {
@@ -21,6 +113,25 @@ pub fn similarity_about(cx: f64, cy: f64, angle_deg: f64, scale: f64) -> Matrix3
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn pose_centre_inverse_and_file_round_trip() {
+        let rot = UnitQuaternion::from_euler_angles(0.1, -0.4, 0.7);
+        let centre = Vector3::new(1.0, 2.0, -3.0);
+        let pose = Pose { rotation: rot, translation: -(rot * centre) };
+        assert!((pose.center() - centre).norm() < 1e-12);
+        let p = Vector3::new(0.3, 0.2, 5.0);
+        assert!((pose.inverse().transform(&pose.transform(&p)) - p).norm() < 1e-12);
+        let dir = std::env::temp_dir().join(format!("semloc-poses-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let f = dir.join("poses.txt");
+        std::fs::write(&f, format!("{}\n", format_pose_line("a b.jpg", &pose).replacen("a b.jpg", "ab.jpg", 1))).unwrap();
+        let back = read_poses(&f).unwrap();
+        assert!(back["ab.jpg"].rotation_error_deg(&pose) < 1e-6 && back["ab.jpg"].position_error(&pose) < 1e-6);
+        std::fs::write(&f, "x.jpg 1 0 0 0 1 2\n").unwrap();
+        assert!(read_poses(&f).unwrap_err().to_string().contains("poses.txt:1"));
+        std::fs::remove_dir_all(&dir).ok();
+    }
 
     #[test]
     fn similarity_keeps_centre_and_rotates() {

@@ -7,6 +7,8 @@
 //! The binaries `mapper` and `localizer` wire these stages together.
 
 pub mod error;
+pub mod camera;
+pub mod colmap;
 pub mod geometry;
 pub mod image;
 pub mod evaluation;
@@ -16,6 +18,7 @@ pub mod matching;
 pub mod semantics;
 pub mod depth;
 pub mod retrieval;
+pub mod bundle;
 pub mod plot;
 
 pub use error::{Error, Result};

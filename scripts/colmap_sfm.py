@@ -1,0 +1,576 @@
+#!/usr/bin/env python3
+"""COLMAP structure-from-motion helper of the `mapper` binary (pycolmap 4.2.1).
+
+    .venv/bin/python scripts/colmap_sfm.py WORK_DIR
+
+The Rust side extracts keypoints and matches itself and writes them to WORK_DIR
+in a small exchange format; this script turns them into a COLMAP model:
+
+1. a fresh COLMAP database, written through pycolmap's own Database API (so the
+   schema is always the one pycolmap expects): cameras with the given ids, one
+   trivial rig per camera (rig_id = camera_id), images with the given ids, one
+   trivial frame per image (frame_id = image_id), keypoints and raw matches;
+2. geometric verification of exactly the listed pairs (the only pairs that get
+   matches in the database);
+3. either incremental SfM (mode "incremental": the largest reconstruction is
+   kept) or triangulation at fixed, known poses and intrinsics (mode
+   "triangulate");
+4. the model in COLMAP binary format (cameras.bin, images.bin, points3D.bin,
+   rigs.bin, frames.bin) under output_path, checked after writing: every image
+   keeps its given image_id and camera_id, and its points2D are its keypoint
+   file in order, so a track element (image_id, point2D_idx) indexes row
+   point2D_idx of that image's keypoint file.
+
+Input, all paths relative to WORK_DIR -- sfm_input.json:
+
+    {"mode": "incremental" | "triangulate",
+     "database_path": "database.db", "output_path": "model", "image_path": "images",
+     "cameras": [{"camera_id": 1, "model": "SIMPLE_RADIAL", "width": 1024, "height": 768,
+                  "params": [f, cx, cy, k], "has_prior_focal_length": false}],
+     "images": [{"image_id": 1, "name": "a.jpg", "camera_id": 1,
+                 "keypoints": "keypoints/1.bin", "num_keypoints": 5000,
+                 "cam_from_world": null | {"qvec": [qw, qx, qy, qz], "tvec": [tx, ty, tz]}}],
+     "pairs": [{"image_id1": 1, "image_id2": 2, "matches": "matches/1_2.bin", "num_matches": 800}],
+     "options": {"min_num_matches": 15, "refine_focal_length": true, "refine_extra_params": true,
+                 "max_reprojection_error": 4.0, "num_threads": 2, "seed": 0,
+                 "min_model_size": 3, "multiple_models": false}}
+
+Keypoint files: raw little-endian float32, num_keypoints x 2 (x, y), COLMAP pixel
+convention (the centre of the first pixel is (0.5, 0.5)). Match files: raw
+little-endian uint32, num_matches x 2 (keypoint index in image_id1, keypoint
+index in image_id2). cam_from_world is the world-to-camera transform, quaternion
+(w, x, y, z). Camera models: SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV.
+
+Output: WORK_DIR/sfm_output.json, {"ok": true, "registered_images": N,
+"num_points3D": P, "verified_pairs": K, "mean_reprojection_error": e,
+"seconds": {"database": .., "verification": .., "mapping": ..},
+"pycolmap_version": ".."}, or {"ok": false, "error": "..."} with exit code 1.
+Progress lines go to stderr, prefixed "colmap_sfm: ". pycolmap's own logging
+is silenced (errors only) unless SEMLOC_VERBOSE=1.
+"""
+
+import json
+import math
+import os
+import shutil
+import sys
+import tempfile
+import time
+import traceback
+
+import numpy as np
+
+PREFIX = "colmap_sfm: "
+SUPPORTED_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
+MODEL_FILES = ("cameras", "images", "points3D", "rigs", "frames")
+DEFAULT_OPTIONS = {
+    "min_num_matches": 15,
+    "refine_focal_length": True,
+    "refine_extra_params": True,
+    "max_reprojection_error": 4.0,
+    "num_threads": -1,
+    "seed": 0,
+    "min_model_size": 3,
+    "multiple_models": False,
+}
+
+
+class SfmError(Exception):
+    """A failure with a message meant for the user."""
+
+
+def log(msg):
+    print(PREFIX + msg, file=sys.stderr, flush=True)
+
+
+def write_json_atomic(path, obj):
+    tmp = path + ".tmp"
+    with open(tmp, "w") as f:
+        json.dump(obj, f, indent=2)
+        f.write("\n")
+    os.replace(tmp, path)
+
+
+# ----------------------------------------------------------------------------
+# input
+# ----------------------------------------------------------------------------
+
+def _req(d, key, what):
+    if not isinstance(d, dict) or key not in d:
+        raise SfmError("sfm_input.json: %s is missing '%s'" % (what, key))
+    return d[key]
+
+
+def _as_int(v, what):
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or int(v) != v:
+        raise SfmError("sfm_input.json: %s must be an integer, got %r" % (what, v))
+    return int(v)
+
+
+def _inside(work_dir, rel, what):
+    if not isinstance(rel, str) or not rel:
+        raise SfmError("sfm_input.json: %s must be a non-empty relative path" % what)
+    return os.path.normpath(os.path.join(work_dir, rel))
+
+
+def load_input(work_dir):
+    path = os.path.join(work_dir, "sfm_input.json")
+    if not os.path.isfile(path):
+        raise SfmError("no sfm_input.json in %s" % work_dir)
+    try:
+        with open(path) as f:
+            cfg = json.load(f)
+    except ValueError as e:
+        raise SfmError("sfm_input.json is not valid JSON: %s" % e)
+    if not isinstance(cfg, dict):
+        raise SfmError("sfm_input.json must hold a JSON object")
+
+    mode = _req(cfg, "mode", "the input")
+    if mode not in ("incremental", "triangulate"):
+        raise SfmError("sfm_input.json: mode must be 'incremental' or 'triangulate', got %r" % mode)
+
+    opts = dict(DEFAULT_OPTIONS)
+    user_opts = cfg.get("options") or {}
+    if not isinstance(user_opts, dict):
+        raise SfmError("sfm_input.json: options must be an object")
+    opts.update({k: v for k, v in user_opts.items() if v is not None})
+    for k in ("min_num_matches", "num_threads", "seed", "min_model_size"):
+        opts[k] = _as_int(opts[k], "options.%s" % k)
+    opts["max_reprojection_error"] = float(opts["max_reprojection_error"])
+    for k in ("refine_focal_length", "refine_extra_params", "multiple_models"):
+        opts[k] = bool(opts[k])
+    if opts["min_num_matches"] < 1:
+        raise SfmError("sfm_input.json: options.min_num_matches must be >= 1")
+    if not opts["max_reprojection_error"] > 0:
+        raise SfmError("sfm_input.json: options.max_reprojection_error must be > 0")
+    if opts["num_threads"] == 0:
+        opts["num_threads"] = -1
+
+    cameras = {}
+    for i, c in enumerate(_req(cfg, "cameras", "the input") or []):
+        what = "cameras[%d]" % i
+        cid = _as_int(_req(c, "camera_id", what), what + ".camera_id")
+        if cid in cameras:
+            raise SfmError("sfm_input.json: camera_id %d is listed twice" % cid)
+        if not 0 < cid < 2 ** 31 - 1:
+            raise SfmError("sfm_input.json: camera_id %d out of range (1 .. 2^31-2)" % cid)
+        model = _req(c, "model", what)
+        if model not in SUPPORTED_MODELS:
+            raise SfmError("sfm_input.json: camera %d has model %r; supported: %s"
+                           % (cid, model, ", ".join(SUPPORTED_MODELS)))
+        w = _as_int(_req(c, "width", what), what + ".width")
+        h = _as_int(_req(c, "height", what), what + ".height")
+        if w <= 0 or h <= 0:
+            raise SfmError("sfm_input.json: camera %d has size %dx%d" % (cid, w, h))
+        params = [float(p) for p in _req(c, "params", what)]
+        if not all(math.isfinite(p) for p in params):
+            raise SfmError("sfm_input.json: camera %d has non-finite params" % cid)
+        cameras[cid] = dict(camera_id=cid, model=model, width=w, height=h, params=params,
+                            has_prior_focal_length=bool(c.get("has_prior_focal_length", False)))
+    if not cameras:
+        raise SfmError("sfm_input.json: no cameras")
+
+    images, names = {}, set()
+    for i, im in enumerate(_req(cfg, "images", "the input") or []):
+        what = "images[%d]" % i
+        iid = _as_int(_req(im, "image_id", what), what + ".image_id")
+        if iid in images:
+            raise SfmError("sfm_input.json: image_id %d is listed twice" % iid)
+        if not 0 < iid < 2 ** 31 - 1:
+            raise SfmError("sfm_input.json: image_id %d out of range (1 .. 2^31-2)" % iid)
+        name = _req(im, "name", what)
+        if not isinstance(name, str) or not name or any(ch in name for ch in "\n\r\0"):
+            raise SfmError("sfm_input.json: image %d has an invalid name %r" % (iid, name))
+        if name in names:
+            raise SfmError("sfm_input.json: image name %r is used twice" % name)
+        names.add(name)
+        cid = _as_int(_req(im, "camera_id", what), what + ".camera_id")
+        if cid not in cameras:
+            raise SfmError("sfm_input.json: image %d (%s) refers to unknown camera_id %d" % (iid, name, cid))
+        pose = im.get("cam_from_world")
+        if pose is not None:
+            q = [float(v) for v in _req(pose, "qvec", what + ".cam_from_world")]
+            t = [float(v) for v in _req(pose, "tvec", what + ".cam_from_world")]
+            if len(q) != 4 or len(t) != 3 or not all(math.isfinite(v) for v in q + t):
+                raise SfmError("sfm_input.json: image %d (%s): cam_from_world needs qvec[4] and tvec[3]"
+                               % (iid, name))
+            n = math.sqrt(sum(v * v for v in q))
+            if not n > 1e-9:
+                raise SfmError("sfm_input.json: image %d (%s): zero quaternion" % (iid, name))
+            pose = dict(qvec=[v / n for v in q], tvec=t)
+        images[iid] = dict(image_id=iid, name=name, camera_id=cid,
+                           keypoints=_inside(work_dir, _req(im, "keypoints", what), what + ".keypoints"),
+                           num_keypoints=_as_int(_req(im, "num_keypoints", what), what + ".num_keypoints"),
+                           cam_from_world=pose)
+    if len(images) < 2:
+        raise SfmError("sfm_input.json: need at least 2 images, got %d" % len(images))
+    if mode == "triangulate":
+        missing = [im["name"] for im in images.values() if im["cam_from_world"] is None]
+        if missing:
+            raise SfmError("mode 'triangulate' needs cam_from_world for every image; missing for %d image(s), e.g. %s"
+                           % (len(missing), missing[0]))
+
+    pairs = []
+    for i, p in enumerate(cfg.get("pairs") or []):
+        what = "pairs[%d]" % i
+        i1 = _as_int(_req(p, "image_id1", what), what + ".image_id1")
+        i2 = _as_int(_req(p, "image_id2", what), what + ".image_id2")
+        for x in (i1, i2):
+            if x not in images:
+                raise SfmError("sfm_input.json: %s refers to unknown image_id %d" % (what, x))
+        if i1 == i2:
+            raise SfmError("sfm_input.json: %s matches image %d with itself" % (what, i1))
+        pairs.append(dict(image_id1=i1, image_id2=i2,
+                          matches=_inside(work_dir, _req(p, "matches", what), what + ".matches"),
+                          num_matches=_as_int(_req(p, "num_matches", what), what + ".num_matches")))
+
+    return dict(mode=mode, cameras=cameras, images=images, pairs=pairs, options=opts,
+                database_path=_inside(work_dir, cfg.get("database_path", "database.db"), "database_path"),
+                output_path=_inside(work_dir, cfg.get("output_path", "model"), "output_path"),
+                image_path=_inside(work_dir, cfg.get("image_path", "images"), "image_path"))
+
+
+def read_raw(path, dtype, count, what):
+    if not os.path.isfile(path):
+        raise SfmError("%s: file not found: %s" % (what, path))
+    expected = count * 2 * np.dtype(dtype).itemsize
+    size = os.path.getsize(path)
+    if size != expected:
+        raise SfmError("%s: %s has %d bytes, expected %d (= %d x 2 x %d)"
+                       % (what, path, size, expected, count, np.dtype(dtype).itemsize))
+    return np.fromfile(path, dtype=dtype).reshape(count, 2)
+
+
+# ----------------------------------------------------------------------------
+# pycolmap objects
+# ----------------------------------------------------------------------------
+
+def make_camera(pycolmap, c):
+    cam = pycolmap.Camera(camera_id=c["camera_id"], model=c["model"], width=c["width"],
+                          height=c["height"], params=c["params"],
+                          has_prior_focal_length=c["has_prior_focal_length"])
+    if not cam.verify_params():
+        raise SfmError("camera %d: model %s takes %s, got %d params %s"
+                       % (c["camera_id"], c["model"], cam.params_info(), len(c["params"]), c["params"]))
+    return cam
+
+
+def make_pose(pycolmap, pose):
+    qw, qx, qy, qz = pose["qvec"]
+    # pycolmap's Rotation3d takes the quaternion in (x, y, z, w) order
+    return pycolmap.Rigid3d(pycolmap.Rotation3d(np.array([qx, qy, qz, qw], dtype=np.float64)),
+                            np.array(pose["tvec"], dtype=np.float64))
+
+
+def camera_sensor(pycolmap, camera_id):
+    return pycolmap.sensor_t(pycolmap.SensorType.CAMERA, camera_id)
+
+
+def remove_database(path):
+    for suffix in ("", "-wal", "-shm", "-journal"):
+        if os.path.exists(path + suffix):
+            os.remove(path + suffix)
+
+
+def build_database(pycolmap, inp):
+    """Fresh database with cameras, trivial rigs, images, trivial frames,
+    keypoints and matches. Returns the list of (name1, name2) pairs written."""
+    db_path = inp["database_path"]
+    os.makedirs(os.path.dirname(db_path) or ".", exist_ok=True)
+    remove_database(db_path)
+    images = inp["images"]
+    keypoints = {}
+    for iid, im in images.items():
+        kp = read_raw(im["keypoints"], "<f4", im["num_keypoints"], "image %d (%s) keypoints" % (iid, im["name"]))
+        if not np.isfinite(kp).all():
+            raise SfmError("image %d (%s): keypoints contain NaN or infinity" % (iid, im["name"]))
+        keypoints[iid] = np.ascontiguousarray(kp, dtype=np.float32)
+
+    # Merge pairs listed twice (also as (b, a)) into one per unordered pair,
+    # in the orientation of the first listing.
+    merged = {}
+    for p in inp["pairs"]:
+        i1, i2 = p["image_id1"], p["image_id2"]
+        m = read_raw(p["matches"], "<u4", p["num_matches"], "pair %d-%d matches" % (i1, i2)).astype(np.int64)
+        for col, iid in ((0, i1), (1, i2)):
+            if len(m) and m[:, col].max() >= len(keypoints[iid]):
+                raise SfmError("pair %d-%d: match index %d out of range for image %d (%s), which has %d keypoints"
+                               % (i1, i2, int(m[:, col].max()), iid, images[iid]["name"], len(keypoints[iid])))
+        key = (min(i1, i2), max(i1, i2))
+        if key in merged:
+            a, b, prev = merged[key]
+            if (a, b) != (i1, i2):
+                m = m[:, ::-1]
+            merged[key] = (a, b, np.concatenate([prev, m]))
+        else:
+            merged[key] = (i1, i2, m)
+
+    written = []
+    db = pycolmap.Database.open(db_path)
+    try:
+        with pycolmap.DatabaseTransaction(db):
+            for cid, c in sorted(inp["cameras"].items()):
+                got = db.write_camera(make_camera(pycolmap, c), use_camera_id=True)
+                if got != cid:
+                    raise SfmError("database assigned camera_id %d instead of %d" % (got, cid))
+                rig = pycolmap.Rig(rig_id=cid)
+                rig.add_ref_sensor(camera_sensor(pycolmap, cid))
+                db.write_rig(rig, use_rig_id=True)
+            for iid, im in sorted(images.items()):
+                image = pycolmap.Image(name=im["name"], camera_id=im["camera_id"], image_id=iid)
+                got = db.write_image(image, use_image_id=True)
+                if got != iid:
+                    raise SfmError("database assigned image_id %d instead of %d" % (got, iid))
+                frame = pycolmap.Frame(frame_id=iid, rig_id=im["camera_id"])
+                frame.add_data_id(image.data_id)
+                db.write_frame(frame, use_frame_id=True)
+                db.write_keypoints(iid, keypoints[iid])
+            for key in sorted(merged):
+                i1, i2, m = merged[key]
+                # unique (idx1, idx2) rows; COLMAP stores the pair once and
+                # swaps the columns itself when image_id1 > image_id2
+                m = np.unique(m, axis=0) if len(m) else m
+                if len(m) == 0:
+                    continue
+                db.write_matches(i1, i2, np.ascontiguousarray(m, dtype=np.uint32))
+                written.append((images[i1]["name"], images[i2]["name"]))
+        # read back what pycolmap stored
+        stored = {im.image_id: im for im in db.read_all_images()}
+        for iid, im in images.items():
+            s = stored.get(iid)
+            if s is None or s.name != im["name"] or s.camera_id != im["camera_id"]:
+                raise SfmError("database check failed for image %d (%s)" % (iid, im["name"]))
+            if db.num_keypoints_for_image(iid) != im["num_keypoints"]:
+                raise SfmError("database check failed: image %d has %d keypoints stored, expected %d"
+                               % (iid, db.num_keypoints_for_image(iid), im["num_keypoints"]))
+        log("database: %d cameras, %d images, %d keypoints, %d matched pairs, %d raw matches"
+            % (db.num_cameras(), db.num_images(), db.num_keypoints(), db.num_matched_image_pairs(),
+               db.num_matches()))
+    finally:
+        db.close()
+    return written
+
+
+def verify(pycolmap, inp, pairs_written):
+    """Geometric verification of the pairs that have matches in the database
+    (exactly the listed pairs). Returns the number of verified pairs."""
+    opts = inp["options"]
+    db_path = inp["database_path"]
+    if not pairs_written:
+        return 0
+    tvg = pycolmap.TwoViewGeometryOptions()
+    tvg.min_num_inliers = opts["min_num_matches"]
+    tvg.ransac.random_seed = opts["seed"]
+    # One geometric verification of all pairs with matches. The database only
+    # holds matches of the listed pairs, so this is the same set of pairs as
+    # verify_matches(db, pairs_file) would verify, but it takes num_threads
+    # (verify_matches has no thread option) and needs no pairs text file
+    # (whose space-separated lines break on image names with spaces).
+    pycolmap.geometric_verification(
+        db_path,
+        verifier_options=pycolmap.GeometricVerifierOptions(num_threads=opts["num_threads"]),
+        pairing_options=pycolmap.ExistingMatchedPairingOptions(),
+        two_view_geometry_options=tvg)
+    db = pycolmap.Database.open(db_path)
+    try:
+        _, inliers = db.read_two_view_geometry_num_inliers()
+        n_verified = sum(1 for n in inliers if n >= opts["min_num_matches"])
+        n_inl = sum(n for n in inliers if n >= opts["min_num_matches"])
+    finally:
+        db.close()
+    log("verification: %d of %d pairs verified, %d inlier matches"
+        % (n_verified, len(pairs_written), n_inl))
+    return n_verified
+
+
+def pipeline_options(pycolmap, inp):
+    opts = inp["options"]
+    o = pycolmap.IncrementalPipelineOptions()
+    o.min_num_matches = opts["min_num_matches"]
+    o.ba_refine_focal_length = opts["refine_focal_length"]
+    o.ba_refine_extra_params = opts["refine_extra_params"]
+    o.ba_refine_principal_point = False
+    o.num_threads = opts["num_threads"]
+    o.random_seed = opts["seed"]
+    o.min_model_size = opts["min_model_size"]
+    o.multiple_models = opts["multiple_models"]
+    o.extract_colors = False  # colours are computed on the Rust side
+    o.image_path = inp["image_path"]
+    err = opts["max_reprojection_error"]
+    o.mapper.filter_max_reproj_error = err
+    o.triangulation.merge_max_reproj_error = err
+    o.triangulation.complete_max_reproj_error = err
+    return o
+
+
+def run_incremental(pycolmap, inp, scratch):
+    o = pipeline_options(pycolmap, inp)
+    recs = pycolmap.incremental_mapping(inp["database_path"], inp["image_path"], scratch, o)
+    n_total = len(inp["images"])
+    if not recs:
+        raise SfmError("no reconstruction: only 0 of %d images could be registered; check that the images overlap"
+                       % n_total)
+    best = max(recs.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
+    sizes = sorted((r.num_reg_images() for r in recs.values()), reverse=True)
+    log("mapping: %d model(s) with %s registered images; keeping the largest" % (len(recs), sizes))
+    if best.num_reg_images() < 2 or best.num_points3D() == 0:
+        raise SfmError("no reconstruction: only %d of %d images could be registered; check that the images overlap"
+                       % (best.num_reg_images(), n_total))
+    return best
+
+
+def run_triangulate(pycolmap, inp, out_dir):
+    rec = pycolmap.Reconstruction()
+    for cid, c in sorted(inp["cameras"].items()):
+        # rig_id = camera_id, the same trivial rig as in the database
+        rec.add_camera_with_trivial_rig(make_camera(pycolmap, c))
+    for iid, im in sorted(inp["images"].items()):
+        image = pycolmap.Image(name=im["name"], camera_id=im["camera_id"], image_id=iid)
+        # frame_id = image_id, registered with the given pose; keypoints come
+        # from the database
+        rec.add_image_with_trivial_frame(image, make_pose(pycolmap, im["cam_from_world"]))
+    o = pipeline_options(pycolmap, inp)
+    o.load_all_images = True  # keep images without verified pairs in the model
+    o.fix_existing_frames = True
+    rec = pycolmap.triangulate_points(rec, inp["database_path"], inp["image_path"], out_dir,
+                                      clear_points=True, options=o, refine_intrinsics=False)
+    if rec.num_points3D() == 0:
+        raise SfmError("triangulation gave no 3D points (%d images, %d pairs); check the matches and poses"
+                       % (rec.num_reg_images(), len(inp["pairs"])))
+    return rec
+
+
+def clear_model_files(out_dir):
+    for base in MODEL_FILES:
+        for ext in (".bin", ".txt"):
+            p = os.path.join(out_dir, base + ext)
+            if os.path.isfile(p):
+                os.remove(p)
+    p = os.path.join(out_dir, "project.ini")
+    if os.path.isfile(p):
+        os.remove(p)
+
+
+def check_written_model(pycolmap, inp, out_dir):
+    """Re-read the written model and check ids, cameras and points2D."""
+    for base in ("cameras", "images", "points3D"):
+        if not os.path.isfile(os.path.join(out_dir, base + ".bin")):
+            raise SfmError("model check failed: %s.bin was not written to %s" % (base, out_dir))
+    rec = pycolmap.Reconstruction()
+    rec.read_binary(out_dir)
+    by_name = {im["name"]: im for im in inp["images"].values()}
+    for iid, image in rec.images.items():
+        want = by_name.get(image.name)
+        if want is None:
+            raise SfmError("model check failed: unknown image %r in the output" % image.name)
+        if iid != want["image_id"] or image.camera_id != want["camera_id"]:
+            raise SfmError("model check failed: image %r has image_id %d / camera_id %d, expected %d / %d"
+                           % (image.name, iid, image.camera_id, want["image_id"], want["camera_id"]))
+        if image.num_points2D() != want["num_keypoints"]:
+            raise SfmError("model check failed: image %r has %d points2D, expected its %d keypoints"
+                           % (image.name, image.num_points2D(), want["num_keypoints"]))
+    for cid in rec.cameras:
+        if cid not in inp["cameras"]:
+            raise SfmError("model check failed: unknown camera_id %d in the output" % cid)
+    return rec
+
+
+# ----------------------------------------------------------------------------
+# main
+# ----------------------------------------------------------------------------
+
+def run(work_dir):
+    t_start = time.time()
+    inp = load_input(work_dir)
+    import pycolmap  # after the input check: a broken input fails fast
+
+    verbose = os.environ.get("SEMLOC_VERBOSE", "") == "1"
+    pycolmap.logging.minloglevel = 0 if verbose else 2  # 2 = errors only
+    pycolmap.logging.logtostderr = True  # never log files
+    pycolmap.set_random_seed(inp["options"]["seed"])
+
+    log("pycolmap %s, mode %s: %d images, %d cameras, %d pairs"
+        % (pycolmap.__version__, inp["mode"], len(inp["images"]), len(inp["cameras"]), len(inp["pairs"])))
+    secs = {}
+
+    t = time.time()
+    pairs_written = build_database(pycolmap, inp)
+    secs["database"] = time.time() - t
+
+    t = time.time()
+    n_verified = verify(pycolmap, inp, pairs_written)
+    secs["verification"] = time.time() - t
+    if n_verified == 0 and inp["mode"] == "incremental":
+        raise SfmError("no reconstruction: none of the %d image pairs passed geometric verification "
+                       "(min_num_matches %d); check that the images overlap"
+                       % (len(inp["pairs"]), inp["options"]["min_num_matches"]))
+    if n_verified == 0:
+        raise SfmError("triangulation impossible: none of the %d image pairs passed geometric verification "
+                       "(min_num_matches %d)" % (len(inp["pairs"]), inp["options"]["min_num_matches"]))
+
+    os.makedirs(inp["image_path"], exist_ok=True)
+    out_dir = inp["output_path"]
+    os.makedirs(out_dir, exist_ok=True)
+    clear_model_files(out_dir)
+    scratch = tempfile.mkdtemp(prefix=".colmap_sfm_", dir=work_dir)
+    try:
+        t = time.time()
+        if inp["mode"] == "incremental":
+            rec = run_incremental(pycolmap, inp, scratch)
+        else:
+            rec = run_triangulate(pycolmap, inp, scratch)
+        secs["mapping"] = time.time() - t
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+
+    rec.write_binary(out_dir)
+    rec = check_written_model(pycolmap, inp, out_dir)
+    result = {
+        "ok": True,
+        "registered_images": int(rec.num_reg_images()),
+        "num_points3D": int(rec.num_points3D()),
+        "verified_pairs": int(n_verified),
+        "mean_reprojection_error": float(rec.compute_mean_reprojection_error()),
+        "seconds": {k: round(v, 3) for k, v in secs.items()},
+        "pycolmap_version": pycolmap.__version__,
+    }
+    log("done in %.2f s: %d of %d images registered, %d points, mean reprojection error %.3f px -> %s"
+        % (time.time() - t_start, result["registered_images"], len(inp["images"]), result["num_points3D"],
+           result["mean_reprojection_error"], out_dir))
+    return result
+
+
+def main(argv):
+    if len(argv) != 2 or argv[1] in ("-h", "--help"):
+        print(__doc__, file=sys.stderr)
+        print("usage: colmap_sfm.py WORK_DIR", file=sys.stderr)
+        return 2
+    work_dir = os.path.abspath(argv[1])
+    if not os.path.isdir(work_dir):
+        log("error: %s is not a directory" % work_dir)
+        return 1
+    out_json = os.path.join(work_dir, "sfm_output.json")
+    # Written first so that a hard crash inside COLMAP (abort) leaves a clear
+    # record instead of a stale or missing result.
+    write_json_atomic(out_json, {"ok": False,
+                                 "error": "colmap_sfm.py did not finish (crashed or was killed); "
+                                          "rerun with SEMLOC_VERBOSE=1 for COLMAP's log"})
+    try:
+        result = run(work_dir)
+    except SfmError as e:
+        log("error: %s" % e)
+        write_json_atomic(out_json, {"ok": False, "error": str(e)})
+        return 1
+    except Exception as e:  # pycolmap raises RuntimeError/ValueError on failed checks
+        if os.environ.get("SEMLOC_VERBOSE", "") == "1":
+            traceback.print_exc()
+        msg = "%s: %s" % (type(e).__name__, str(e).strip() or "(no message)")
+        log("error: %s" % msg)
+        write_json_atomic(out_json, {"ok": False, "error": msg})
+        return 1
+    write_json_atomic(out_json, result)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv))

@@ -1,0 +1,310 @@
+//! Camera models with COLMAP's names, parameter orders and ids, the intrinsics file
+//! format, and focal-length priors from EXIF.
+//!
+//! Parameters follow COLMAP (principal point in COLMAP's pixel convention, where the
+//! top-left corner of the image is (0, 0)). The methods take and return toolkit pixel
+//! coordinates (centre of the top-left pixel at (0, 0)); the half-pixel shift between
+//! the two lives only here, in [`COLMAP_PIXEL_OFFSET`].
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use nalgebra::{Vector2, Vector3};
+use serde::{Deserialize, Serialize};
+
+use crate::{Error, Result};
+
+/// COLMAP pixel coordinate = toolkit pixel coordinate + this.
+pub const COLMAP_PIXEL_OFFSET: f64 = 0.5;
+
+/// Default focal length, as a multiple of the longest image side, for images with
+/// neither an intrinsics line nor an EXIF focal length (as hloc does).
+pub const DEFAULT_FOCAL_FACTOR: f64 = 1.2;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+pub enum CameraModel {
+    #[serde(rename = "SIMPLE_PINHOLE")]
+    SimplePinhole,
+    #[serde(rename = "PINHOLE")]
+    Pinhole,
+    #[serde(rename = "SIMPLE_RADIAL")]
+    SimpleRadial,
+    #[serde(rename = "RADIAL")]
+    Radial,
+    #[serde(rename = "OPENCV")]
+    OpenCv,
+}
+
+impl CameraModel {
+    pub const ALL: [CameraModel; 5] =
+        [CameraModel::SimplePinhole, CameraModel::Pinhole, CameraModel::SimpleRadial, CameraModel::Radial, CameraModel::OpenCv];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            CameraModel::SimplePinhole => "SIMPLE_PINHOLE",
+            CameraModel::Pinhole => "PINHOLE",
+            CameraModel::SimpleRadial => "SIMPLE_RADIAL",
+            CameraModel::Radial => "RADIAL",
+            CameraModel::OpenCv => "OPENCV",
+        }
+    }
+
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|m| m.name() == name)
+    }
+
+    /// COLMAP's model id (as in cameras.bin).
+    pub fn colmap_id(self) -> i32 {
+        match self {
+            CameraModel::SimplePinhole => 0,
+            CameraModel::Pinhole => 1,
+            CameraModel::SimpleRadial => 2,
+            CameraModel::Radial => 3,
+            CameraModel::OpenCv => 4,
+        }
+    }
+
+    pub fn from_colmap_id(id: i32) -> Option<Self> {
+        Self::ALL.into_iter().find(|m| m.colmap_id() == id)
+    }
+
+    pub fn num_params(self) -> usize {
+        match self {
+            CameraModel::SimplePinhole => 3,
+            CameraModel::Pinhole => 4,
+            CameraModel::SimpleRadial => 4,
+            CameraModel::Radial => 5,
+            CameraModel::OpenCv => 8,
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Camera {
+    pub model: CameraModel,
+    pub width: u32,
+    pub height: u32,
+    pub params: Vec<f64>,
+}
+
+impl Camera {
+    pub fn new(model: CameraModel, width: u32, height: u32, params: Vec<f64>) -> Result<Self> {
+        if params.len() != model.num_params() {
+            return Err(Error::Invalid(format!("{} takes {} parameters, got {}", model.name(), model.num_params(), params.len())));
+        }
+        if params.iter().any(|p| !p.is_finite()) {
+            return Err(Error::Invalid("camera parameters must be finite".into()));
+        }
+        Ok(Camera { model, width, height, params })
+    }
+
+    /// A SIMPLE_RADIAL camera with focal `focal` and the principal point at the centre.
+    pub fn simple_radial(width: u32, height: u32, focal: f64) -> Self {
+        Camera { model: CameraModel::SimpleRadial, width, height, params: vec![focal, width as f64 / 2.0, height as f64 / 2.0, 0.0] }
+    }
+
+    /// (fx, fy, cx, cy) in COLMAP pixel convention.
+    pub fn focal_and_centre(&self) -> (f64, f64, f64, f64) {
+        let p = &self.params;
+        match self.model {
+            CameraModel::SimplePinhole | CameraModel::SimpleRadial | CameraModel::Radial => (p[0], p[0], p[1], p[2]),
+            CameraModel::Pinhole | CameraModel::OpenCv => (p[0], p[1], p[2], p[3]),
+        }
+    }
+
+    pub fn mean_focal(&self) -> f64 {
+        let (fx, fy, _, _) = self.focal_and_centre();
+        0.5 * (fx + fy)
+    }
+
+    /// Distortion of normalised coordinates (COLMAP's models).
+    fn distort(&self, u: f64, v: f64) -> (f64, f64) {
+        let p = &self.params;
+        match self.model {
+            CameraModel::SimplePinhole | CameraModel::Pinhole => (u, v),
+            CameraModel::SimpleRadial => {
+                let r2 = u * u + v * v;
+                (u * (1.0 + p[3] * r2), v * (1.0 + p[3] * r2))
+            }
+            CameraModel::Radial => {
+                let r2 = u * u + v * v;
+                let f = 1.0 + p[3] * r2 + p[4] * r2 * r2;
+                (u * f, v * f)
+            }
+            CameraModel::OpenCv => {
+                let (k1, k2, p1, p2) = (p[4], p[5], p[6], p[7]);
+                let (u2, v2, uv) = (u * u, v * v, u * v);
+                let r2 = u2 + v2;
+                let radial = 1.0 + k1 * r2 + k2 * r2 * r2;
+                (u * radial + 2.0 * p1 * uv + p2 * (r2 + 2.0 * u2), v * radial + 2.0 * p2 * uv + p1 * (r2 + 2.0 * v2))
+            }
+        }
+    }
+
+    /// Projects a point in camera coordinates to toolkit pixel coordinates; `None` behind the camera.
+    pub fn project(&self, p: &Vector3<f64>) -> Option<Vector2<f64>> {
+        if p.z <= 1e-12 {
+            return None;
+        }
+        let (fx, fy, cx, cy) = self.focal_and_centre();
+        let (u, v) = self.distort(p.x / p.z, p.y / p.z);
+        Some(Vector2::new(fx * u + cx - COLMAP_PIXEL_OFFSET, fy * v + cy - COLMAP_PIXEL_OFFSET))
+    }
+
+    /// Normalised, undistorted image coordinates (x/z, y/z) of a toolkit pixel.
+    pub fn unproject(&self, x: f64, y: f64) -> Vector2<f64> {
+        let (fx, fy, cx, cy) = self.focal_and_centre();
+        let (du, dv) = ((x + COLMAP_PIXEL_OFFSET - cx) / fx, (y + COLMAP_PIXEL_OFFSET - cy) / fy);
+        if matches!(self.model, CameraModel::SimplePinhole | CameraModel::Pinhole) {
+            return Vector2::new(du, dv);
+        }
+        // Fixed-point iteration on the distortion, as COLMAP does; converges for sane lenses.
+        let (mut u, mut v) = (du, dv);
+        for _ in 0..100 {
+            let (ddu, ddv) = self.distort(u, v);
+            let (nu, nv) = (u + du - ddu, v + dv - ddv);
+            let step = (nu - u).abs() + (nv - v).abs();
+            u = nu;
+            v = nv;
+            if step < 1e-12 {
+                break;
+            }
+        }
+        Vector2::new(u, v)
+    }
+
+    /// True when the camera is for an image of exactly this size.
+    pub fn fits_image(&self, width: u32, height: u32) -> bool {
+        self.width == width && self.height == height
+    }
+}
+
+/// Where an image's camera came from (reported to users).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum IntrinsicsSource {
+    File,
+    Exif,
+    Default,
+}
+
+/// Parses an intrinsics file: one line per image, `name MODEL width height params...`;
+/// `#` starts a comment.
+pub fn read_intrinsics(path: &Path) -> Result<BTreeMap<String, Camera>> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    let mut out = BTreeMap::new();
+    for (lineno, line) in text.lines().enumerate() {
+        let line = line.split('#').next().unwrap_or("").trim();
+        if line.is_empty() {
+            continue;
+        }
+        let bad = |why: String| Error::Invalid(format!("{}:{}: {why} (expected `name MODEL width height params...`)", path.display(), lineno + 1));
+        let fields: Vec<&str> = line.split_whitespace().collect();
+        if fields.len() < 5 {
+            return Err(bad("too few fields".into()));
+        }
+        let model = CameraModel::from_name(fields[1]).ok_or_else(|| {
+            bad(format!("unknown camera model '{}'; use one of SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV", fields[1]))
+        })?;
+        let width: u32 = fields[2].parse().map_err(|_| bad(format!("width '{}' is not a number", fields[2])))?;
+        let height: u32 = fields[3].parse().map_err(|_| bad(format!("height '{}' is not a number", fields[3])))?;
+        let params: Vec<f64> = fields[4..]
+            .iter()
+            .map(|f| f.parse::<f64>().map_err(|_| bad(format!("parameter '{f}' is not a number"))))
+            .collect::<Result<_>>()?;
+        let camera = Camera::new(model, width, height, params).map_err(|e| bad(e.to_string()))?;
+        out.insert(fields[0].to_string(), camera);
+    }
+    Ok(out)
+}
+
+/// Writes cameras in the intrinsics file format.
+pub fn format_intrinsics_line(name: &str, c: &Camera) -> String {
+    let params: Vec<String> = c.params.iter().map(|p| format!("{p}")).collect();
+    format!("{name} {} {} {} {}", c.model.name(), c.width, c.height, params.join(" "))
+}
+
+/// Focal length in pixels from EXIF (35 mm equivalent focal length), for an image whose
+/// oriented size is `width` x `height`.
+pub fn exif_focal_px(path: &Path, width: u32, height: u32) -> Option<f64> {
+    let file = std::fs::File::open(path).ok()?;
+    let mut reader = std::io::BufReader::new(file);
+    let exif = exif::Reader::new().read_from_container(&mut reader).ok()?;
+    let f35 = exif.get_field(exif::Tag::FocalLengthIn35mmFilm, exif::In::PRIMARY)?.value.get_uint(0)? as f64;
+    // A 35 mm frame is 36 mm wide: the longest side spans 36 mm at this focal.
+    (f35 > 0.0).then(|| f35 / 36.0 * width.max(height) as f64)
+}
+
+/// The camera for an image: from the intrinsics file when it has a line (checked against
+/// the image size), else a SIMPLE_RADIAL with the EXIF focal, else the default focal.
+pub fn camera_for_image(
+    name: &str,
+    path: &Path,
+    width: u32,
+    height: u32,
+    intrinsics: &BTreeMap<String, Camera>,
+) -> Result<(Camera, IntrinsicsSource)> {
+    if let Some(c) = intrinsics.get(name) {
+        if !c.fits_image(width, height) {
+            return Err(Error::Invalid(format!(
+                "intrinsics for {name} are for a {}x{} image but {} is {width}x{height}; fix the intrinsics line or the image",
+                c.width,
+                c.height,
+                path.display()
+            )));
+        }
+        return Ok((c.clone(), IntrinsicsSource::File));
+    }
+    if let Some(f) = exif_focal_px(path, width, height) {
+        return Ok((Camera::simple_radial(width, height, f), IntrinsicsSource::Exif));
+    }
+    Ok((Camera::simple_radial(width, height, DEFAULT_FOCAL_FACTOR * width.max(height) as f64), IntrinsicsSource::Default))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn project_and_unproject_round_trip_for_every_model() {
+        let cams = [
+            Camera::new(CameraModel::SimplePinhole, 640, 480, vec![500.0, 320.0, 240.0]).unwrap(),
+            Camera::new(CameraModel::Pinhole, 640, 480, vec![500.0, 520.0, 310.0, 250.0]).unwrap(),
+            Camera::new(CameraModel::SimpleRadial, 640, 480, vec![500.0, 320.0, 240.0, -0.08]).unwrap(),
+            Camera::new(CameraModel::Radial, 640, 480, vec![500.0, 320.0, 240.0, -0.05, 0.01]).unwrap(),
+            Camera::new(CameraModel::OpenCv, 640, 480, vec![500.0, 505.0, 320.0, 240.0, -0.1, 0.02, 0.001, -0.002]).unwrap(),
+        ];
+        for c in &cams {
+            for p in [Vector3::new(0.3, -0.2, 2.0), Vector3::new(-0.5, 0.4, 1.5), Vector3::new(0.0, 0.0, 3.0)] {
+                let px = c.project(&p).unwrap();
+                let n = c.unproject(px.x, px.y);
+                assert!((n.x - p.x / p.z).abs() < 1e-9 && (n.y - p.y / p.z).abs() < 1e-9, "{:?}", c.model);
+            }
+            assert!(c.project(&Vector3::new(0.0, 0.0, -1.0)).is_none());
+        }
+        // The principal point projects to the toolkit pixel half a pixel up-left of cx, cy.
+        let px = cams[0].project(&Vector3::new(0.0, 0.0, 1.0)).unwrap();
+        assert_eq!((px.x, px.y), (319.5, 239.5));
+    }
+
+    #[test]
+    fn intrinsics_file_parses_and_reports_bad_lines() {
+        let dir = std::env::temp_dir().join(format!("semloc-intr-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("intrinsics.txt");
+        std::fs::write(&p, "# comment\na.jpg PINHOLE 640 480 500 500 320 240\nb.jpg OPENCV 800 600 1 2 3 4 5 6 7 8\n").unwrap();
+        let m = read_intrinsics(&p).unwrap();
+        assert_eq!(m["a.jpg"].model, CameraModel::Pinhole);
+        assert_eq!(m["b.jpg"].params.len(), 8);
+        assert_eq!(format_intrinsics_line("a.jpg", &m["a.jpg"]), "a.jpg PINHOLE 640 480 500 500 320 240");
+        std::fs::write(&p, "a.jpg FISHEYE 640 480 500 320 240\n").unwrap();
+        let e = read_intrinsics(&p).unwrap_err().to_string();
+        assert!(e.contains("intrinsics.txt:1") && e.contains("FISHEYE"), "{e}");
+        std::fs::write(&p, "a.jpg PINHOLE 640 480 500 320 240\n").unwrap();
+        assert!(read_intrinsics(&p).unwrap_err().to_string().contains("takes 4 parameters"));
+        let m: BTreeMap<String, Camera> = [("x.jpg".to_string(), Camera::simple_radial(100, 50, 80.0))].into();
+        let e = camera_for_image("x.jpg", Path::new("x.jpg"), 200, 100, &m).unwrap_err().to_string();
+        assert!(e.contains("100x50") && e.contains("200x100"), "{e}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}
