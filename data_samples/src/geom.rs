@@ -30,21 +30,21 @@ impl Aabb {
         (0..3).all(|i| p[i] >= self.min[i] - margin && p[i] <= self.max[i] + margin)
     }
     /// Slab test; returns the entry parameter when the ray meets the box within (tmin, tmax).
-    #[inline]
+    #[inline(always)]
     pub fn hit(&self, o: &V3, inv_d: &V3, tmin: f64, tmax: f64) -> Option<f64> {
-        let mut t0 = tmin;
-        let mut t1 = tmax;
-        for i in 0..3 {
-            let a = (self.min[i] - o[i]) * inv_d[i];
-            let b = (self.max[i] - o[i]) * inv_d[i];
-            let (lo, hi) = if a < b { (a, b) } else { (b, a) };
-            t0 = t0.max(lo);
-            t1 = t1.min(hi);
-            if t0 > t1 {
-                return None;
-            }
+        let ax = (self.min.x - o.x) * inv_d.x;
+        let bx = (self.max.x - o.x) * inv_d.x;
+        let ay = (self.min.y - o.y) * inv_d.y;
+        let by = (self.max.y - o.y) * inv_d.y;
+        let az = (self.min.z - o.z) * inv_d.z;
+        let bz = (self.max.z - o.z) * inv_d.z;
+        let t0 = tmin.max(ax.min(bx)).max(ay.min(by)).max(az.min(bz));
+        let t1 = tmax.min(ax.max(bx)).min(ay.max(by)).min(az.max(bz));
+        if t0 <= t1 {
+            Some(t0)
+        } else {
+            None
         }
-        Some(t0)
     }
 }
 
@@ -181,6 +181,8 @@ struct Node {
     first: u32,
     /// Leaf: primitive count (> 0); inner: 0.
     count: u32,
+    /// Inner: split axis (left child holds the smaller coordinates).
+    axis: u32,
 }
 
 /// Bounding-volume hierarchy over a list of shapes (median split).
@@ -200,7 +202,7 @@ impl Bvh {
     pub fn build(shapes: &[Shape]) -> Bvh {
         let bounds: Vec<Aabb> = shapes.iter().map(|s| s.bounds()).collect();
         let mut order: Vec<u32> = (0..shapes.len() as u32).collect();
-        let mut nodes = vec![Node { bb: Aabb::empty(), first: 0, count: 0 }];
+        let mut nodes = vec![Node { bb: Aabb::empty(), first: 0, count: 0, axis: 0 }];
         if !shapes.is_empty() {
             Self::split(&mut nodes, 0, &mut order, 0, shapes.len(), &bounds);
         }
@@ -237,10 +239,11 @@ impl Bvh {
         });
         let mid = (lo + hi) / 2;
         let left = nodes.len();
-        nodes.push(Node { bb: Aabb::empty(), first: 0, count: 0 });
-        nodes.push(Node { bb: Aabb::empty(), first: 0, count: 0 });
+        nodes.push(Node { bb: Aabb::empty(), first: 0, count: 0, axis: 0 });
+        nodes.push(Node { bb: Aabb::empty(), first: 0, count: 0, axis: 0 });
         nodes[ni].first = left as u32;
         nodes[ni].count = 0;
+        nodes[ni].axis = axis as u32;
         Self::split(nodes, left, order, lo, mid, bounds);
         Self::split(nodes, left + 1, order, mid, hi, bounds);
     }
@@ -251,6 +254,7 @@ impl Bvh {
             return None;
         }
         let inv_d = safe_inv(d);
+        RAYS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         let mut best: Option<TraceHit> = None;
         let mut tbest = tmax;
         let mut stack = [0u32; 64];
@@ -258,11 +262,13 @@ impl Bvh {
         while sp > 0 {
             sp -= 1;
             let node = &self.nodes[stack[sp] as usize];
+            NODES.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
             if node.bb.hit(o, &inv_d, tmin, tbest).is_none() {
                 continue;
             }
             if node.count > 0 {
                 for k in node.first..node.first + node.count {
+                    PRIMS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                     let pi = self.order[k as usize];
                     if let Some((s, n, part)) = shapes[pi as usize].intersect(o, d, &inv_d, tmin, tbest) {
                         tbest = s;
@@ -270,8 +276,10 @@ impl Bvh {
                     }
                 }
             } else {
-                stack[sp] = node.first;
-                stack[sp + 1] = node.first + 1;
+                // Near child last so it is popped first.
+                let (near, far) = if d[node.axis as usize] >= 0.0 { (node.first, node.first + 1) } else { (node.first + 1, node.first) };
+                stack[sp] = far;
+                stack[sp + 1] = near;
                 sp += 2;
             }
         }
@@ -310,7 +318,7 @@ impl Bvh {
 }
 
 #[inline]
-fn safe_inv(d: &V3) -> V3 {
+pub fn safe_inv(d: &V3) -> V3 {
     V3::new(inv1(d.x), inv1(d.y), inv1(d.z))
 }
 
@@ -322,3 +330,7 @@ fn inv1(x: f64) -> f64 {
         1.0 / x
     }
 }
+
+pub static NODES: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+pub static PRIMS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+pub static RAYS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);

@@ -16,16 +16,38 @@ pub fn mix64(mut x: u64) -> u64 {
 /// Hash of a seed and three lattice coordinates.
 #[inline]
 pub fn hash3(seed: u64, a: i64, b: i64, c: i64) -> u64 {
-    let h = mix64(seed ^ 0x9e37_79b9_7f4a_7c15);
-    let h = mix64(h ^ (a as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15));
-    let h = mix64(h ^ (b as u64).wrapping_mul(0xc2b2_ae3d_27d4_eb4f));
-    mix64(h ^ (c as u64).wrapping_mul(0x1656_67b1_9e37_79f9))
+    let x = mix64(seed)
+        ^ (a as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15)
+        ^ (b as u64).wrapping_mul(0xc2b2_ae3d_27d4_eb4f).rotate_left(21)
+        ^ (c as u64).wrapping_mul(0x1656_67b1_9e37_79f9).rotate_left(42);
+    mix64(x)
+}
+
+/// Floor without a libm call (the baseline x86-64 target has no `roundsd`).
+#[inline]
+pub fn ffloor(x: f64) -> f64 {
+    let i = x as i64 as f64;
+    if i > x {
+        i - 1.0
+    } else {
+        i
+    }
 }
 
 /// Uniform value in [0, 1) from a hash.
 #[inline]
 pub fn h01(seed: u64, a: i64, b: i64, c: i64) -> f64 {
     (hash3(seed, a, b, c) >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
+}
+
+/// Lattice value in [0, 1) for a pre-mixed seed.
+#[inline]
+fn lattice(ms: u64, a: i64, b: i64, c: i64) -> f64 {
+    let x = ms
+        ^ (a as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15)
+        ^ (b as u64).wrapping_mul(0xc2b2_ae3d_27d4_eb4f).rotate_left(21)
+        ^ (c as u64).wrapping_mul(0x1656_67b1_9e37_79f9).rotate_left(42);
+    (mix64(x) >> 11) as f64 * (1.0 / (1u64 << 53) as f64)
 }
 
 #[inline]
@@ -40,23 +62,23 @@ fn lerp(a: f64, b: f64, t: f64) -> f64 {
 
 /// Signed 2D value noise in [-1, 1], wavelength 1.
 pub fn vnoise2(seed: u64, x: f64, y: f64) -> f64 {
-    let xf = x.floor();
-    let yf = y.floor();
+    let xf = ffloor(x);
+    let yf = ffloor(y);
     let (ix, iy) = (xf as i64, yf as i64);
     let (tx, ty) = (fade(x - xf), fade(y - yf));
-    let v00 = h01(seed, ix, iy, 0);
-    let v10 = h01(seed, ix + 1, iy, 0);
-    let v01 = h01(seed, ix, iy + 1, 0);
-    let v11 = h01(seed, ix + 1, iy + 1, 0);
+    let ms = mix64(seed);
+    let c = |dx: i64, dy: i64| lattice(ms, ix + dx, iy + dy, 0);
+    let (v00, v10, v01, v11) = (c(0, 0), c(1, 0), c(0, 1), c(1, 1));
     2.0 * lerp(lerp(v00, v10, tx), lerp(v01, v11, tx), ty) - 1.0
 }
 
 /// Signed 3D value noise in [-1, 1], wavelength 1.
 pub fn vnoise3(seed: u64, x: f64, y: f64, z: f64) -> f64 {
-    let (xf, yf, zf) = (x.floor(), y.floor(), z.floor());
+    let (xf, yf, zf) = (ffloor(x), ffloor(y), ffloor(z));
     let (ix, iy, iz) = (xf as i64, yf as i64, zf as i64);
     let (tx, ty, tz) = (fade(x - xf), fade(y - yf), fade(z - zf));
-    let c = |dx: i64, dy: i64, dz: i64| h01(seed, ix + dx, iy + dy, iz + dz);
+    let ms = mix64(seed);
+    let c = |dx: i64, dy: i64, dz: i64| lattice(ms, ix + dx, iy + dy, iz + dz);
     let x00 = lerp(c(0, 0, 0), c(1, 0, 0), tx);
     let x10 = lerp(c(0, 1, 0), c(1, 1, 0), tx);
     let x01 = lerp(c(0, 0, 1), c(1, 0, 1), tx);
@@ -124,7 +146,7 @@ pub fn smoothstep(e0: f64, e1: f64, x: f64) -> f64 {
 
 #[inline]
 fn pulse_integral(x: f64, period: f64, width: f64) -> f64 {
-    let k = (x / period).floor();
+    let k = ffloor(x / period);
     k * width + (x - k * period).min(width)
 }
 

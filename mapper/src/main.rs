@@ -1,12 +1,62 @@
-//! `mapper`: database images to one semantic map bundle.
-use clap::Parser;
+//! `mapper`: database images to one semantic map bundle (paper module i), and tools to
+//! inspect and export bundles. The stages live in the `shared` crate; this binary
+//! parses arguments, wires the stages together and reports progress.
+
+mod build;
+mod inspect;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
-#[command(version, about = "Build semantic map bundles from database images (see README.md)")]
-struct Cli {}
+#[command(version, about = "Build semantic map bundles from database images, inspect and export them")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
 
-fn main() {
-    let _ = Cli::parse();
-    eprintln!("mapper: the map builder is not implemented yet (issue \"Mapper\")");
-    std::process::exit(2);
+#[derive(Subcommand)]
+enum Command {
+    /// Extract features, run COLMAP, label the 3D points, write one SQLite bundle.
+    Build(build::BuildArgs),
+    /// Print a bundle's contents and statistics.
+    Inspect {
+        bundle: PathBuf,
+        /// Machine-readable output.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Write the registered images' poses (`name qw qx qy qz tx ty tz`, world-to-camera).
+    ExportPoses {
+        bundle: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Write the bundle's reconstruction as a COLMAP text model (cameras, images, points3D).
+    ExportColmap {
+        bundle: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Build(args) => build::run(args),
+        Command::Inspect { bundle, json } => inspect::inspect(&bundle, json),
+        Command::ExportPoses { bundle, out } => inspect::export_poses(&bundle, &out),
+        Command::ExportColmap { bundle, out } => inspect::export_colmap(&bundle, &out),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        // A closed pipe (`mapper inspect ... | head`) is not an error of the mapper's.
+        Err(e) if e.downcast_ref::<std::io::Error>().is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("mapper: error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
 }

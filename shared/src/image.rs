@@ -176,6 +176,13 @@ pub fn apply_photometric(image: &RgbImage, change: &Photometric, seed: u64) -> R
     out
 }
 
+/// The colour of the pixel nearest to (x, y), clamped to the image.
+pub fn pixel_colour(image: &RgbImage, x: f32, y: f32) -> [u8; 3] {
+    let xi = (x.round().max(0.0) as u32).min(image.width() - 1);
+    let yi = (y.round().max(0.0) as u32).min(image.height() - 1);
+    image.get_pixel(xi, yi).0
+}
+
 /// Bilinear sample of a single-channel row-major map at (x, y), clamped at the border.
 pub fn sample_bilinear(map: &[f32], width: usize, height: usize, x: f32, y: f32) -> f32 {
     let x = x.clamp(0.0, (width - 1) as f32);

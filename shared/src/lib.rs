@@ -20,5 +20,6 @@ pub mod depth;
 pub mod retrieval;
 pub mod bundle;
 pub mod plot;
+pub mod sfm;
 
 pub use error::{Error, Result};

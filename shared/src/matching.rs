@@ -303,6 +303,31 @@ pub fn mutual_nearest_neighbours(a: &[f32], b: &[f32], dim: usize, options: &Mat
     matches
 }
 
+/// For each row of `a`, the index of its nearest row of `b` and the squared distance.
+pub fn nearest_neighbours(a: &[f32], b: &[f32], dim: usize) -> Vec<(u32, f32)> {
+    if dim == 0 || a.len() < dim || b.len() < dim {
+        return Vec::new();
+    }
+    let na = a.len() / dim;
+    let a_norms = squared_norms(a, dim);
+    let b_half: Vec<f32> = squared_norms(b, dim).iter().map(|n| 0.5 * n).collect();
+    let blocks: Vec<BlockResult> = (0..na)
+        .step_by(ROW_BLOCK)
+        .collect::<Vec<_>>()
+        .into_par_iter()
+        .map(|r0| {
+            let r1 = (r0 + ROW_BLOCK).min(na);
+            reduce_row_block(&a[r0 * dim..r1 * dim], &a_norms[r0..r1], r0, b, &b_half, dim, false)
+        })
+        .collect();
+    blocks
+        .iter()
+        .flat_map(|blk| blk.row_index.iter().zip(&blk.row_best).map(|(&j, &s)| (j, s)))
+        .zip(&a_norms)
+        .map(|((j, s), n)| (j, (n - 2.0 * s).max(0.0)))
+        .collect()
+}
+
 /// Mutual nearest neighbours between two feature sets of the same extractor.
 pub fn match_feature_sets(a: &FeatureSet, b: &FeatureSet, options: &MatchOptions) -> Vec<Match> {
     if a.dim != b.dim {
@@ -389,6 +414,20 @@ mod tests {
         assert_eq!(m.len(), n);
         assert!(m.iter().all(|x| perm[x.query as usize] == x.train as usize));
         assert!(m.iter().all(|x| x.similarity > 0.98 && x.similarity <= 1.0 + 1e-4));
+    }
+
+    #[test]
+    fn nearest_neighbours_equal_brute_force() {
+        let dim = 16;
+        let a = random_unit(900, dim, 5);
+        let b = random_unit(70, dim, 6);
+        let got = nearest_neighbours(&a, &b, dim);
+        for (i, (j, d2)) in got.iter().enumerate() {
+            let dist = |k: usize| (0..dim).map(|t| (a[i * dim + t] - b[k * dim + t]).powi(2)).sum::<f32>();
+            let best = (0..70).min_by(|&x, &y| dist(x).total_cmp(&dist(y))).unwrap();
+            assert_eq!(*j as usize, best);
+            assert!((d2 - dist(best)).abs() < 1e-4);
+        }
     }
 
     #[test]

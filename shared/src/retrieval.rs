@@ -65,6 +65,95 @@ impl GlobalDescriptorModel {
     }
 }
 
+/// Kind names stored in bundles.
+pub const VLAD_KIND: &str = "vlad";
+
+/// A VLAD codebook: k-means centroids of local descriptors (unit rows of `dim`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct VladCodebook {
+    pub dim: usize,
+    pub centroids: Vec<f32>,
+}
+
+impl VladCodebook {
+    pub fn clusters(&self) -> usize {
+        self.centroids.len() / self.dim.max(1)
+    }
+
+    /// Descriptor length: clusters x dim.
+    pub fn vlad_dim(&self) -> usize {
+        self.centroids.len()
+    }
+
+    /// Learns `k` centroids by k-means (Lloyd, assignments through the GEMM nearest-neighbour
+    /// kernel) on at most `max_samples` descriptors sampled deterministically from `seed`.
+    /// Descriptors are L2-normalised first (enhanced descriptors carry their score in the norm).
+    pub fn train(descriptors: &[f32], dim: usize, k: usize, iterations: usize, max_samples: usize, seed: u64) -> Result<Self> {
+        use rand::seq::SliceRandom;
+        use rand::SeedableRng;
+        let n = descriptors.len() / dim.max(1);
+        if n < k || k == 0 {
+            return Err(Error::Invalid(format!("cannot learn a {k}-word VLAD codebook from {n} descriptors")));
+        }
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let mut order: Vec<usize> = (0..n).collect();
+        order.shuffle(&mut rng);
+        order.truncate(max_samples.max(k));
+        let mut data: Vec<f32> = order.iter().flat_map(|&i| descriptors[i * dim..(i + 1) * dim].iter().copied()).collect();
+        crate::features::l2_normalize_rows(&mut data, dim);
+        let m = data.len() / dim;
+        let mut centroids: Vec<f32> = data[..k * dim].to_vec();
+        for _ in 0..iterations {
+            let assign = crate::matching::nearest_neighbours(&data, &centroids, dim);
+            let mut sums = vec![0f32; k * dim];
+            let mut counts = vec![0usize; k];
+            for (i, &(c, _)) in assign.iter().enumerate() {
+                counts[c as usize] += 1;
+                for t in 0..dim {
+                    sums[c as usize * dim + t] += data[i * dim + t];
+                }
+            }
+            for c in 0..k {
+                if counts[c] == 0 {
+                    // Re-seed an empty cluster with a sample chosen by the (seeded) generator.
+                    let i = rand::Rng::random_range(&mut rng, 0..m);
+                    sums[c * dim..(c + 1) * dim].copy_from_slice(&data[i * dim..(i + 1) * dim]);
+                } else {
+                    sums[c * dim..(c + 1) * dim].iter_mut().for_each(|v| *v /= counts[c] as f32);
+                }
+            }
+            centroids = sums;
+        }
+        Ok(VladCodebook { dim, centroids })
+    }
+
+    /// VLAD of one image's local descriptors: residuals to the nearest centroid summed per
+    /// cluster, intra-normalised per cluster, signed square root (power normalisation), then
+    /// L2-normalised.
+    pub fn describe(&self, descriptors: &[f32]) -> Vec<f32> {
+        let dim = self.dim;
+        let mut v = vec![0f32; self.vlad_dim()];
+        if descriptors.len() < dim {
+            return v;
+        }
+        let mut data = descriptors.to_vec();
+        crate::features::l2_normalize_rows(&mut data, dim);
+        for (i, (c, _)) in crate::matching::nearest_neighbours(&data, &self.centroids, dim).into_iter().enumerate() {
+            let c = c as usize;
+            for t in 0..dim {
+                v[c * dim + t] += data[i * dim + t] - self.centroids[c * dim + t];
+            }
+        }
+        crate::features::l2_normalize_rows(&mut v, dim);
+        v.iter_mut().for_each(|x| *x = x.signum() * x.abs().sqrt());
+        let n = v.iter().map(|x| x * x).sum::<f32>().sqrt();
+        if n > 0.0 {
+            v.iter_mut().for_each(|x| *x /= n);
+        }
+        v
+    }
+}
+
 /// Indices and cosine similarities of the `k` database descriptors most similar to `query`
 /// (all descriptors L2-normalised, `database` row-major with rows of `query.len()`).
 pub fn top_k_cosine(query: &[f32], database: &[f32], k: usize) -> Vec<(usize, f32)> {
@@ -82,9 +171,66 @@ pub fn top_k_cosine(query: &[f32], database: &[f32], k: usize) -> Vec<(usize, f3
     scored
 }
 
+/// Every unordered pair of `n` images.
+pub fn exhaustive_pairs(n: usize) -> Vec<(usize, usize)> {
+    (0..n).flat_map(|i| (i + 1..n).map(move |j| (i, j))).collect()
+}
+
+/// Each image paired with its `k` most similar others by global descriptor (rows of
+/// `dim`), as unordered pairs without duplicates.
+pub fn retrieval_pairs(descriptors: &[Vec<f32>], k: usize) -> Vec<(usize, usize)> {
+    let dim = descriptors.iter().map(Vec::len).max().unwrap_or(0);
+    let flat: Vec<f32> = descriptors.iter().flat_map(|d| if d.len() == dim { d.clone() } else { vec![0.0; dim] }).collect();
+    let mut pairs = std::collections::BTreeSet::new();
+    for (i, d) in descriptors.iter().enumerate() {
+        if d.len() != dim {
+            continue;
+        }
+        for (j, _) in top_k_cosine(d, &flat, k + 1) {
+            if j != i {
+                pairs.insert((i.min(j), i.max(j)));
+            }
+        }
+    }
+    pairs.into_iter().collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn vlad_finds_the_image_with_the_same_descriptors() {
+        use rand::{Rng, SeedableRng};
+        let dim = 8;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        // Three "images", each with descriptors around its own set of modes.
+        let modes: Vec<Vec<f32>> = (0..12).map(|_| (0..dim).map(|_| rng.random_range(-1.0..1.0)).collect()).collect();
+        let image = |rng: &mut rand_chacha::ChaCha8Rng, which: usize, n: usize| -> Vec<f32> {
+            (0..n).flat_map(|k| {
+                let m = &modes[which * 4 + k % 4];
+                m.iter().map(|v| v + rng.random_range(-0.1..0.1)).collect::<Vec<_>>()
+            }).collect()
+        };
+        let db: Vec<Vec<f32>> = (0..3).map(|w| image(&mut rng, w, 200)).collect();
+        let all: Vec<f32> = db.concat();
+        // Fewer words than modes, as with real descriptors: images differ by their residuals.
+        let cb = VladCodebook::train(&all, dim, 4, 10, 10_000, 3).unwrap();
+        assert_eq!(cb.vlad_dim(), 32);
+        let descs: Vec<f32> = db.iter().flat_map(|d| cb.describe(d)).collect();
+        for w in 0..3 {
+            let q = cb.describe(&image(&mut rng, w, 150));
+            assert!((q.iter().map(|x| x * x).sum::<f32>() - 1.0).abs() < 1e-4);
+            assert_eq!(top_k_cosine(&q, &descs, 1)[0].0, w);
+        }
+    }
+
+    #[test]
+    fn pairs_exhaustive_and_by_retrieval() {
+        assert_eq!(exhaustive_pairs(3), vec![(0, 1), (0, 2), (1, 2)]);
+        let d = vec![vec![1.0, 0.0], vec![0.9, 0.436], vec![0.0, 1.0], vec![0.1, 0.995]];
+        assert_eq!(retrieval_pairs(&d, 1), vec![(0, 1), (2, 3)]);
+    }
 
     #[test]
     fn top_k_orders_by_cosine() {

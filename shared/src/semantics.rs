@@ -37,6 +37,27 @@ impl LabelSet {
     }
 }
 
+/// The majority label of a 3D point's track and its vote share (fraction of the track's
+/// observations with that label). Unlabeled observations vote for nothing but count in
+/// the share; ties go to the smaller label id. `UNLABELED` with share 0 for no votes.
+pub fn majority_label(labels: impl IntoIterator<Item = u8>) -> (u8, f32) {
+    let mut counts = [0u32; 256];
+    let mut total = 0u32;
+    for l in labels {
+        counts[l as usize] += 1;
+        total += 1;
+    }
+    let (best, votes) = counts[..UNLABELED as usize]
+        .iter()
+        .enumerate()
+        .fold((UNLABELED as usize, 0u32), |acc, (l, &c)| if c > acc.1 { (l, c) } else { acc });
+    if votes == 0 {
+        (UNLABELED, 0.0)
+    } else {
+        (best as u8, votes as f32 / total as f32)
+    }
+}
+
 /// Labels at the network's resolution, sampled in original-image coordinates.
 #[derive(Clone, Debug)]
 pub struct LabelMap {
@@ -181,5 +202,18 @@ impl Segmenter {
             Ok(labels)
         })?;
         Ok(LabelMap { width: w, height: h, labels, scale_x: resized.scale_x, scale_y: resized.scale_y })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn majority_vote_counts_shares_and_ties() {
+        assert_eq!(majority_label([2, 2, 5, UNLABELED]), (2, 0.5));
+        assert_eq!(majority_label([7, 3]), (3, 0.5));
+        assert_eq!(majority_label([UNLABELED, UNLABELED]), (UNLABELED, 0.0));
+        assert_eq!(majority_label(std::iter::empty()), (UNLABELED, 0.0));
     }
 }

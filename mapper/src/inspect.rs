@@ -1,0 +1,139 @@
+//! `mapper inspect`, `export-poses`, `export-colmap`: reading a bundle back out.
+
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::Path;
+
+use anyhow::{Context, Result};
+use shared::bundle::MapBundle;
+use shared::camera::COLMAP_PIXEL_OFFSET;
+use shared::colmap::{ColmapImage, ColmapModel, ColmapPoint, INVALID_POINT3D_ID};
+use shared::geometry::format_pose_line;
+use shared::semantics::UNLABELED;
+
+/// The statistics `inspect --json` prints (other tools read these keys).
+pub fn statistics(bundle: &MapBundle, bundle_bytes: u64) -> serde_json::Value {
+    let points = bundle.points.len();
+    let observations = bundle.observations.len();
+    let mut histogram: BTreeMap<String, usize> = BTreeMap::new();
+    for p in &bundle.points {
+        let name = if p.label == UNLABELED { "unlabeled".to_string() } else { bundle.labels.name(p.label).to_string() };
+        *histogram.entry(name).or_default() += 1;
+    }
+    let labeled = bundle.points.iter().filter(|p| p.label != UNLABELED).count();
+    let mut extractors: BTreeMap<String, usize> = BTreeMap::new();
+    for (x, rec) in bundle.extractors.iter().enumerate() {
+        let n: usize = bundle.images.iter().map(|im| im.features.get(x).map(|f| f.features.len()).unwrap_or(0)).sum();
+        extractors.insert(rec.name.clone(), n);
+    }
+    let mean = |v: f64, n: usize| if n == 0 { 0.0 } else { v / n as f64 };
+    serde_json::json!({
+        "schema_version": shared::bundle::SCHEMA_VERSION,
+        "tool_version": bundle.tool_version,
+        "created_at": bundle.created_at,
+        "images": bundle.images.len(),
+        "registered_images": bundle.images.iter().filter(|i| i.pose.is_some()).count(),
+        "cameras": bundle.cameras.len(),
+        "points3d": points,
+        "observations": observations,
+        "mean_track_length": mean(observations as f64, points),
+        "mean_reprojection_error_px": mean(bundle.points.iter().map(|p| p.reprojection_error).sum(), points),
+        "labeled_points_fraction": mean(labeled as f64, points),
+        "label_histogram": histogram,
+        "extractors": extractors,
+        "global_descriptor": { "kind": bundle.global_descriptor_kind, "dim": bundle.global_descriptor_dim },
+        "models": bundle.models,
+        "bundle_bytes": bundle_bytes,
+    })
+}
+
+pub fn inspect(path: &Path, json: bool) -> Result<()> {
+    let bundle = MapBundle::open(path)?;
+    let bytes = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
+    let stats = statistics(&bundle, bytes);
+    let mut out = std::io::stdout().lock();
+    if json {
+        writeln!(out, "{}", serde_json::to_string_pretty(&stats)?)?;
+        return Ok(());
+    }
+    let s = &stats;
+    writeln!(out, "map bundle {} (schema {}, built {} by version {})", path.display(), s["schema_version"], bundle.created_at, bundle.tool_version)?;
+    writeln!(out, "  images: {} ({} registered), cameras: {}", s["images"], s["registered_images"], s["cameras"])?;
+    writeln!(out, 
+        "  3D points: {}, observations: {}, mean track length {:.2}, mean reprojection error {:.3} px",
+        s["points3d"],
+        s["observations"],
+        s["mean_track_length"].as_f64().unwrap_or(0.0),
+        s["mean_reprojection_error_px"].as_f64().unwrap_or(0.0)
+    )?;
+    writeln!(out, "  labeled points: {:.1}%", 100.0 * s["labeled_points_fraction"].as_f64().unwrap_or(0.0))?;
+    let mut hist: Vec<(String, u64)> = s["label_histogram"].as_object().map(|o| o.iter().map(|(k, v)| (k.clone(), v.as_u64().unwrap_or(0))).collect()).unwrap_or_default();
+    hist.sort_by(|a, b| b.1.cmp(&a.1));
+    let hist: Vec<String> = hist.iter().map(|(k, v)| format!("{k} {v}")).collect();
+    writeln!(out, "  labels: {}", hist.join(", "))?;
+    for (name, n) in s["extractors"].as_object().into_iter().flatten() {
+        writeln!(out, "  extractor {name}: {n} keypoints")?;
+    }
+    writeln!(out, "  global descriptor: {} ({}-d)", bundle.global_descriptor_kind, bundle.global_descriptor_dim)?;
+    for m in &bundle.models {
+        writeln!(out, "  model {} ({}): sha256 {}", m.name, m.task, m.sha256)?;
+    }
+    writeln!(out, "  size: {:.1} MB", bytes as f64 / 1e6)?;
+    Ok(())
+}
+
+/// Writes `text` to `path` through a temporary file renamed into place.
+fn write_atomically(path: &Path, text: &str) -> Result<()> {
+    let tmp = shared::bundle::temporary_path_for(path);
+    let mut f = std::fs::File::create(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
+    f.write_all(text.as_bytes()).with_context(|| format!("cannot write {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))
+}
+
+pub fn export_poses(path: &Path, out: &Path) -> Result<()> {
+    let bundle = MapBundle::open(path)?;
+    let mut text = String::new();
+    for im in &bundle.images {
+        if let Some(p) = &im.pose {
+            text += &format_pose_line(&im.name, p);
+            text.push('\n');
+        }
+    }
+    write_atomically(out, &text)
+}
+
+/// The bundle as a COLMAP model: every extractor's keypoints concatenated per image.
+pub fn to_colmap(bundle: &MapBundle) -> ColmapModel {
+    let mut model = ColmapModel { cameras: bundle.cameras.clone(), ..Default::default() };
+    let mut offsets: Vec<Vec<u32>> = Vec::new();
+    for (i, im) in bundle.images.iter().enumerate() {
+        let mut offs = Vec::new();
+        let mut points2d = Vec::new();
+        for f in &im.features {
+            offs.push(points2d.len() as u32);
+            for (k, p) in f.features.keypoints.iter().zip(&f.point_ids) {
+                let pid = if *p >= 0 { *p as u64 } else { INVALID_POINT3D_ID };
+                points2d.push((k.x as f64 + COLMAP_PIXEL_OFFSET, k.y as f64 + COLMAP_PIXEL_OFFSET, pid));
+            }
+        }
+        offsets.push(offs);
+        if let Some(pose) = im.pose {
+            model.images.insert(i as u32 + 1, ColmapImage { name: im.name.clone(), camera_id: im.camera_id, pose, points2d });
+        }
+    }
+    for (id, p) in bundle.points.iter().enumerate() {
+        model.points.insert(id as u64, ColmapPoint { xyz: p.xyz, rgb: p.rgb, error: p.reprojection_error, track: Vec::new() });
+    }
+    for o in &bundle.observations {
+        if let Some(p) = model.points.get_mut(&(o.point_id as u64)) {
+            p.track.push((o.image + 1, offsets[o.image as usize][o.extractor as usize] + o.keypoint));
+        }
+    }
+    model
+}
+
+pub fn export_colmap(path: &Path, out: &Path) -> Result<()> {
+    let bundle = MapBundle::open(path)?;
+    to_colmap(&bundle).write_text(out)?;
+    Ok(())
+}
