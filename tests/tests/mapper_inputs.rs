@@ -1,0 +1,84 @@
+//! `mapper build` on bad input: clear messages, non-zero exits, nothing written or lost.
+
+mod common;
+use common::*;
+use std::path::Path;
+
+fn noise_png(path: &Path, seed: u32) {
+    let mut state = seed.wrapping_mul(2654435761).wrapping_add(1);
+    let img = image::RgbImage::from_fn(320, 240, |_, _| {
+        state ^= state << 13;
+        state ^= state >> 17;
+        state ^= state << 5;
+        image::Rgb([state as u8, (state >> 8) as u8, (state >> 16) as u8])
+    });
+    img.save(path).unwrap();
+}
+
+#[test]
+fn missing_image_folder_is_one_clear_error_and_writes_nothing() {
+    let dir = TempDir::new("nofolder");
+    let out = dir.join("map.db");
+    let o = run("mapper", &["build", "--images", s(&dir.join("does-not-exist")), "--out", s(&out), "--quiet"]);
+    assert!(!o.status.success());
+    let e = stderr(&o);
+    assert!(e.contains("does-not-exist") && e.contains("does not exist"), "{e}");
+    assert!(!out.exists());
+}
+
+#[test]
+fn missing_models_folder_is_one_clear_error() {
+    let dir = TempDir::new("nomodels");
+    let imgs = dir.join("images");
+    std::fs::create_dir_all(&imgs).unwrap();
+    for k in 0..3 {
+        noise_png(&imgs.join(format!("{k}.png")), k);
+    }
+    let out = dir.join("map.db");
+    let o = run("mapper", &["build", "--images", s(&imgs), "--out", s(&out), "--models", s(&dir.join("nomodels")), "--quiet"]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("models directory does not exist"), "{}", stderr(&o));
+    assert!(!out.exists());
+}
+
+#[test]
+fn unknown_extractor_names_the_choices() {
+    let dir = TempDir::new("badfeat");
+    let o = run("mapper", &["build", "--images", s(&sacre_coeur()), "--out", s(&dir.join("m.db")), "--features", "sift", "--quiet"]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("unknown extractor 'sift'") && stderr(&o).contains("classic"), "{}", stderr(&o));
+}
+
+#[test]
+fn images_that_do_not_overlap_end_with_a_clear_message_and_no_bundle() {
+    let dir = TempDir::new("noverlap");
+    let imgs = dir.join("images");
+    std::fs::create_dir_all(&imgs).unwrap();
+    for k in 0..3 {
+        noise_png(&imgs.join(format!("noise{k}.png")), 10 + k);
+    }
+    let out = dir.join("map.db");
+    let o = run("mapper", &["build", "--images", s(&imgs), "--out", s(&out), "--features", "classic", "--quiet"]);
+    assert!(!o.status.success(), "a map of pure noise must fail");
+    let e = stderr(&o);
+    assert!(e.contains("no bundle was written"), "{e}");
+    assert!(!out.exists());
+    let leftovers: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).filter(|n| n.to_string_lossy().contains("partial")).collect();
+    assert!(leftovers.is_empty(), "temporary files left: {leftovers:?}");
+}
+
+#[test]
+fn a_single_readable_image_is_not_a_map() {
+    let dir = TempDir::new("oneimage");
+    let imgs = dir.join("images");
+    std::fs::create_dir_all(&imgs).unwrap();
+    noise_png(&imgs.join("a.png"), 1);
+    std::fs::write(imgs.join("b.jpg"), b"not a jpeg at all").unwrap();
+    std::fs::write(imgs.join("notes.txt"), b"hello").unwrap();
+    let o = run("mapper", &["build", "--images", s(&imgs), "--out", s(&dir.join("m.db")), "--features", "classic"]);
+    assert!(!o.status.success());
+    let e = stderr(&o);
+    assert!(e.contains("notes.txt"), "non-image files are listed: {e}");
+    assert!(e.contains("b.jpg"), "the corrupt image is named: {e}");
+    assert!(e.contains("only 1 readable images remain"), "{e}");
+}
