@@ -191,19 +191,13 @@ pub enum IntrinsicsSource {
 /// Parses an intrinsics file: one line per image, `name MODEL width height params...`;
 /// `#` starts a comment.
 pub fn read_intrinsics(path: &Path) -> Result<BTreeMap<String, Camera>> {
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
     let mut out = BTreeMap::new();
-    for (lineno, line) in text.lines().enumerate() {
-        let line = line.split('#').next().unwrap_or("").trim();
-        if line.is_empty() {
-            continue;
-        }
-        let bad = |why: String| Error::Invalid(format!("{}:{}: {why} (expected `name MODEL width height params...`)", path.display(), lineno + 1));
-        let fields: Vec<&str> = line.split_whitespace().collect();
+    for (lineno, fields) in crate::files::read_records(path)? {
+        let bad = |why: String| Error::Invalid(format!("{}:{lineno}: {why} (expected `name MODEL width height params...`)", path.display()));
         if fields.len() < 5 {
             return Err(bad("too few fields".into()));
         }
-        let model = CameraModel::from_name(fields[1]).ok_or_else(|| {
+        let model = CameraModel::from_name(&fields[1]).ok_or_else(|| {
             bad(format!("unknown camera model '{}'; use one of SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV", fields[1]))
         })?;
         let width: u32 = fields[2].parse().map_err(|_| bad(format!("width '{}' is not a number", fields[2])))?;
@@ -213,7 +207,7 @@ pub fn read_intrinsics(path: &Path) -> Result<BTreeMap<String, Camera>> {
             .map(|f| f.parse::<f64>().map_err(|_| bad(format!("parameter '{f}' is not a number"))))
             .collect::<Result<_>>()?;
         let camera = Camera::new(model, width, height, params).map_err(|e| bad(e.to_string()))?;
-        out.insert(fields[0].to_string(), camera);
+        out.insert(fields[0].clone(), camera);
     }
     Ok(out)
 }

@@ -67,15 +67,9 @@ impl Pose {
 
 /// Reads a poses file: `name qw qx qy qz tx ty tz` per line (world-to-camera); `#` comments.
 pub fn read_poses(path: &Path) -> Result<BTreeMap<String, Pose>> {
-    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
     let mut out = BTreeMap::new();
-    for (lineno, line) in text.lines().enumerate() {
-        let line = line.split('#').next().unwrap_or("").trim();
-        if line.is_empty() {
-            continue;
-        }
-        let fields: Vec<&str> = line.split_whitespace().collect();
-        let bad = |why: &str| Error::Invalid(format!("{}:{}: {why} (expected `name qw qx qy qz tx ty tz`)", path.display(), lineno + 1));
+    for (lineno, fields) in crate::files::read_records(path)? {
+        let bad = |why: &str| Error::Invalid(format!("{}:{lineno}: {why} (expected `name qw qx qy qz tx ty tz`)", path.display()));
         if fields.len() != 8 {
             return Err(bad(&format!("{} fields", fields.len())));
         }
@@ -83,7 +77,7 @@ pub fn read_poses(path: &Path) -> Result<BTreeMap<String, Pose>> {
         if v.iter().any(|x| !x.is_finite()) || v[..4].iter().map(|x| x * x).sum::<f64>() < 1e-12 {
             return Err(bad("the quaternion must be non-zero and all values finite"));
         }
-        out.insert(fields[0].to_string(), Pose::from_qt([v[0], v[1], v[2], v[3]], [v[4], v[5], v[6]]));
+        out.insert(fields[0].clone(), Pose::from_qt([v[0], v[1], v[2], v[3]], [v[4], v[5], v[6]]));
     }
     Ok(out)
 }

@@ -7,6 +7,7 @@
 //! The binaries `mapper` and `localizer` wire these stages together.
 
 pub mod error;
+pub mod files;
 pub mod camera;
 pub mod colmap;
 pub mod geometry;

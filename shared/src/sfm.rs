@@ -85,15 +85,7 @@ pub struct SfmSummary {
 /// The Python interpreter of the project's virtual environment and the SfM script,
 /// found beside the executable or the working directory (SEMLOC_PYTHON overrides).
 pub fn locate_python_helper() -> Result<(PathBuf, PathBuf)> {
-    let mut roots: Vec<PathBuf> = Vec::new();
-    if let Ok(exe) = std::env::current_exe() {
-        roots.extend(exe.ancestors().skip(1).map(Path::to_path_buf));
-    }
-    if let Ok(cwd) = std::env::current_dir() {
-        roots.extend(cwd.ancestors().map(Path::to_path_buf));
-    }
-    roots.extend(Path::new(env!("CARGO_MANIFEST_DIR")).ancestors().map(Path::to_path_buf));
-    let script = roots
+    let script = crate::files::search_roots()
         .iter()
         .map(|r| r.join("scripts/colmap_sfm.py"))
         .find(|p| p.is_file())

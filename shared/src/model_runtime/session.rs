@@ -31,15 +31,7 @@ pub fn find_onnxruntime_library() -> Result<PathBuf> {
             Err(Error::RuntimeMissing { reason: format!("{ORT_LIB_ENV}={} is not a file", p.display()) })
         };
     }
-    let mut roots: Vec<PathBuf> = Vec::new();
-    if let Ok(exe) = std::env::current_exe() {
-        roots.extend(exe.ancestors().skip(1).map(Path::to_path_buf));
-    }
-    if let Ok(cwd) = std::env::current_dir() {
-        roots.extend(cwd.ancestors().map(Path::to_path_buf));
-    }
-    roots.extend(Path::new(env!("CARGO_MANIFEST_DIR")).ancestors().map(Path::to_path_buf));
-    for root in roots {
+    for root in crate::files::search_roots() {
         if let Some(lib) = library_in_venv(&root.join(".venv")) {
             return Ok(lib);
         }
