@@ -82,3 +82,31 @@ fn a_single_readable_image_is_not_a_map() {
     assert!(e.contains("b.jpg"), "the corrupt image is named: {e}");
     assert!(e.contains("only 1 readable images remain"), "{e}");
 }
+
+#[test]
+fn missing_onnx_runtime_library_says_which_command_to_run() {
+    let dir = TempDir::new("noort");
+    let o = std::process::Command::new(binary("mapper"))
+        .args(["build", "--images", s(&sacre_coeur()), "--out", s(&dir.join("m.db")), "--models", s(&models()), "--features", "disk", "--quiet"])
+        .env("SEMLOC_ORT_LIB", dir.join("libonnxruntime.so.missing"))
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let e = stderr(&o);
+    assert!(e.contains("ONNX Runtime library not found") && e.contains("scripts/setup.sh"), "{e}");
+    assert!(!dir.join("m.db").exists());
+}
+
+#[test]
+fn model_file_that_does_not_match_its_hash_is_named() {
+    let dir = TempDir::new("badhash");
+    let models = dir.join("models");
+    std::fs::create_dir_all(&models).unwrap();
+    std::fs::write(models.join("disk_depth.onnx"), b"truncated").unwrap();
+    let manifest = std::fs::read_to_string(common::models().join("models.toml")).unwrap();
+    std::fs::write(models.join("models.toml"), manifest).unwrap();
+    let o = run("mapper", &["build", "--images", s(&sacre_coeur()), "--out", s(&dir.join("m.db")), "--models", s(&models), "--features", "disk", "--quiet"]);
+    assert!(!o.status.success());
+    let e = stderr(&o);
+    assert!(e.contains("disk_depth.onnx") && e.contains("sha256"), "{e}");
+}
