@@ -211,11 +211,8 @@ impl Bvh {
 
     fn split(nodes: &mut Vec<Node>, ni: usize, order: &mut [u32], lo: usize, hi: usize, bounds: &[Aabb]) {
         let mut bb = Aabb::empty();
-        let mut cb = Aabb::empty();
         for &k in &order[lo..hi] {
             bb = bb.union(&bounds[k as usize]);
-            let c = bounds[k as usize].centre();
-            cb = cb.union(&Aabb::new(c, c));
         }
         nodes[ni].bb = bb;
         if hi - lo <= 2 {
@@ -223,21 +220,44 @@ impl Bvh {
             nodes[ni].count = (hi - lo) as u32;
             return;
         }
-        let ext = cb.max - cb.min;
-        let axis = if ext.x >= ext.y && ext.x >= ext.z {
-            0
-        } else if ext.y >= ext.z {
-            1
-        } else {
-            2
+        // Surface-area heuristic over centroid-sorted splits on each axis.
+        let area = |b: &Aabb| {
+            let e = (b.max - b.min).map(|x| x.max(0.0));
+            e.x * e.y + e.y * e.z + e.z * e.x
         };
+        let n = hi - lo;
+        let mut best = (f64::INFINITY, 0usize, 0usize);
+        for axis in 0..3 {
+            let mut idx: Vec<u32> = order[lo..hi].to_vec();
+            idx.sort_by(|a, b| {
+                bounds[*a as usize].centre()[axis]
+                    .partial_cmp(&bounds[*b as usize].centre()[axis])
+                    .unwrap()
+                    .then(a.cmp(b))
+            });
+            let mut right = vec![0.0; n];
+            let mut acc = Aabb::empty();
+            for k in (1..n).rev() {
+                acc = acc.union(&bounds[idx[k] as usize]);
+                right[k] = area(&acc);
+            }
+            let mut acc = Aabb::empty();
+            for k in 1..n {
+                acc = acc.union(&bounds[idx[k - 1] as usize]);
+                let cost = area(&acc) * k as f64 + right[k] * (n - k) as f64;
+                if cost < best.0 {
+                    best = (cost, axis, k);
+                }
+            }
+        }
+        let axis = best.1;
         order[lo..hi].sort_by(|a, b| {
             bounds[*a as usize].centre()[axis]
                 .partial_cmp(&bounds[*b as usize].centre()[axis])
                 .unwrap()
                 .then(a.cmp(b))
         });
-        let mid = (lo + hi) / 2;
+        let mid = lo + best.2;
         let left = nodes.len();
         nodes.push(Node { bb: Aabb::empty(), first: 0, count: 0, axis: 0 });
         nodes.push(Node { bb: Aabb::empty(), first: 0, count: 0, axis: 0 });
@@ -254,7 +274,6 @@ impl Bvh {
             return None;
         }
         let inv_d = safe_inv(d);
-        RAYS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         let mut best: Option<TraceHit> = None;
         let mut tbest = tmax;
         let mut stack = [0u32; 64];
@@ -262,13 +281,11 @@ impl Bvh {
         while sp > 0 {
             sp -= 1;
             let node = &self.nodes[stack[sp] as usize];
-            NODES.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
             if node.bb.hit(o, &inv_d, tmin, tbest).is_none() {
                 continue;
             }
             if node.count > 0 {
                 for k in node.first..node.first + node.count {
-                    PRIMS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                     let pi = self.order[k as usize];
                     if let Some((s, n, part)) = shapes[pi as usize].intersect(o, d, &inv_d, tmin, tbest) {
                         tbest = s;
@@ -330,7 +347,3 @@ fn inv1(x: f64) -> f64 {
         1.0 / x
     }
 }
-
-pub static NODES: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
-pub static PRIMS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
-pub static RAYS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);

@@ -11,6 +11,8 @@
 //! println!("{} mapping, {} query images", summary.mapping, summary.queries);
 //! ```
 
+#![allow(clippy::too_many_arguments, clippy::type_complexity, clippy::manual_is_multiple_of)]
+
 pub mod camera;
 pub mod geom;
 pub mod noise;

@@ -57,8 +57,5 @@ fn main() -> anyhow::Result<()> {
         s.total_seconds,
         s.render_seconds
     );
-    use std::sync::atomic::Ordering::Relaxed;
-    let r = data_samples::geom::RAYS.load(Relaxed) as f64;
-    eprintln!("nodes/ray {:.1} prims/ray {:.1}", data_samples::geom::NODES.load(Relaxed) as f64 / r, data_samples::geom::PRIMS.load(Relaxed) as f64 / r);
     Ok(())
 }

@@ -223,7 +223,7 @@ const FONT: [[u8; 7]; 36] = [
 /// `glyph_of(i)` gives the font index of character i (None past the end / for a space).
 /// `fw` is the footprint in glyph pixels.
 pub fn text_coverage(x: f64, y: f64, n_chars: usize, glyph_of: impl Fn(usize) -> Option<usize>, fw: f64) -> f64 {
-    if x < 0.0 || y < 0.0 || y >= 7.0 || x >= 6.0 * n_chars as f64 {
+    if x < 0.0 || !(0.0..7.0).contains(&y) || x >= 6.0 * n_chars as f64 {
         return 0.0;
     }
     let ci = (x / 6.0) as usize;

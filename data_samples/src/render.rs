@@ -227,7 +227,9 @@ impl<'a> World<'a> {
             let env = if r.z > 0.05 {
                 texture::sky(light, self.scene.seed, &r, 0.01) * 0.8
             } else {
-                V3::from(light.ambient) * 0.12
+                // Blurry reflection of the street and the facades opposite.
+                let k = crate::noise::fbm2(self.scene.seed ^ 0xe, r.x * 5.0 + r.z * 3.0, r.y * 5.0 + r.z * 3.0, 3, 0.05);
+                V3::from(light.ambient) * (0.12 * (1.0 + 0.9 * k))
             };
             let fresnel = 0.6 + 0.4 * (1.0 - view_d.dot(&ns).abs()).powi(3);
             c += env * (mat.refl * fresnel);

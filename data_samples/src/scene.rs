@@ -317,8 +317,8 @@ fn make_car(rng: &mut ChaCha8Rng, id: usize, x: f64, side: f64, colour_idx: usiz
         width,
         body_top,
         cabin_top: body_top + rng.random_range(0.45..0.58),
-        facing: if rng.random_bool(0.8) { side.signum() * -1.0 } else { side.signum() },
-        colour: c,
+        facing: if rng.random_bool(0.8) { -side.signum() } else { side.signum() },
+        colour: [0.55 * c[0].powf(1.6), 0.55 * c[1].powf(1.6), 0.55 * c[2].powf(1.6)],
         colour_name: name.to_string(),
         seed: rng.random(),
     }
@@ -419,13 +419,13 @@ pub fn build_scene(seed: u64) -> Scene {
     let mut query_cars: Vec<Car> = Vec::new();
     let remove = rng.random_range(0..mapping_cars.len());
     for (k, c) in mapping_cars.iter().enumerate() {
-        if k == remove || (k != remove && rng.random_bool(0.12)) {
+        if k == remove || rng.random_bool(0.12) {
             continue;
         }
         for _ in 0..200 {
             let mut m = c.clone();
             let shift = rng.random_range(3.5..9.0) * if rng.random_bool(0.5) { 1.0 } else { -1.0 };
-            m.x = (c.x + shift).clamp(3.0, 46.0);
+            m.x = (c.x + shift).clamp(2.0, 52.0);
             if rng.random_bool(0.3) {
                 m.y = -m.y;
                 m.facing = -m.facing;
@@ -436,24 +436,29 @@ pub fn build_scene(seed: u64) -> Scene {
             if forbidden_x(m.x, m.length) || overlaps(&query_cars, m.x, m.y, m.length, None) {
                 continue;
             }
+            // Into a spot that was free in the mapping layout.
+            if overlaps(&mapping_cars, m.x, m.y, m.length - 1.5, None) {
+                continue;
+            }
             query_cars.push(m);
             break;
         }
     }
-    let n_new = rng.random_range(1..=2);
+    let kept = query_cars.len();
+    let n_new = (kept + rng.random_range(1..=2)).clamp(4, 6).max(kept + 1) - kept;
     let mut added = 0;
     let mut tries = 0;
-    while added < n_new && tries < 1000 {
+    while added < n_new && tries < 5000 {
         tries += 1;
         let side = if rng.random_bool(0.5) { 1.0 } else { -1.0 };
-        let x = rng.random_range(5.0..44.0);
+        let x = rng.random_range(2.0..52.0);
         let id = mapping_cars.len() + added;
         let car = make_car(&mut rng, id, x, side, colours[id]);
         if forbidden_x(car.x, car.length) || overlaps(&query_cars, car.x, car.y, car.length, None) {
             continue;
         }
         // Not where a mapping car stood.
-        if overlaps(&mapping_cars, car.x, car.y, car.length - 2.0, None) {
+        if overlaps(&mapping_cars, car.x, car.y, car.length - 1.5, None) {
             continue;
         }
         query_cars.push(car);
@@ -482,12 +487,29 @@ fn clear_of_obstacles(scene: &Scene, p: &V3) -> bool {
         .trees
         .iter()
         .all(|t| ((p.x - t.x).powi(2) + (p.y - t.y).powi(2)).sqrt() > t.trunk_r + 0.9);
-    let cars_ok = scene
-        .mapping_cars
-        .iter()
-        .chain(scene.query_cars.iter())
-        .all(|c| !c.aabb().contains(p, 0.8));
+    // Not inside, on top of, or right in front of / behind a car.
+    let cars_ok = scene.mapping_cars.iter().chain(scene.query_cars.iter()).all(|c| {
+        let b = c.aabb();
+        let dx = (b.min.x - p.x).max(p.x - b.max.x);
+        let dy = (b.min.y - p.y).max(p.y - b.max.y);
+        dy > 0.45 || dx > 1.8
+    });
     trunks_ok && cars_ok && p.y.abs() < FACADE - 0.6
+}
+
+/// Nearest obstacle-free position to `p` (small shifts along and across the street),
+/// or None.
+fn place(scene: &Scene, p: V3) -> Option<V3> {
+    for k in 0..12 {
+        let dx = 0.4 * ((k + 1) / 2) as f64 * if k % 2 == 0 { 1.0 } else { -1.0 };
+        for dy in [0.0, 0.3, -0.3] {
+            let q = V3::new(p.x + dx, p.y + dy * p.y.signum(), p.z);
+            if clear_of_obstacles(scene, &q) {
+                return Some(q);
+            }
+        }
+    }
+    None
 }
 
 /// Lateral camera position for a "lane": -1 right sidewalk, 0 road centre, 1 left sidewalk.
@@ -501,23 +523,20 @@ fn lane_y(lane: i32, jitter: f64) -> f64 {
 /// Mapping cameras: a walk along the street with smoothly varying lateral position,
 /// yaw (within +-40 degrees of the street direction), pitch and roll.
 pub fn mapping_cameras(scene: &Scene, plan: &CameraPlan) -> Vec<(Placement, Camera)> {
-    let mut rng = ChaCha8Rng::seed_from_u64(scene.seed ^ 0x6d61_7070_696e_67);
+    let mut rng = ChaCha8Rng::seed_from_u64(scene.seed ^ 0x006d_6170_7069_6e67);
     let n = plan.mapping;
     let length = (2.5 * (n.max(2) - 1) as f64).min(34.0);
     let step = if n > 1 { length / (n - 1) as f64 } else { 0.0 };
     let x0 = 2.0 + (34.0 - length) / 2.0;
-    let ph_lane: f64 = rng.random_range(0.0..6.28);
-    let ph_yaw: f64 = rng.random_range(0.0..6.28);
+    let ph_lane: f64 = rng.random_range(0.0..std::f64::consts::TAU);
+    let ph_yaw: f64 = rng.random_range(0.0..std::f64::consts::TAU);
     let mut out = Vec::new();
     for i in 0..n {
         let fi = i as f64;
         let lane = (1.45 * (ph_lane + 0.42 * fi).sin()).round() as i32;
-        let mut p = V3::new(x0 + fi * step + rng.random_range(-0.3..0.3), lane_y(lane, rng.random_range(-1.0..1.0)), rng.random_range(1.55..1.72));
-        let mut k = 0;
-        while !clear_of_obstacles(scene, &p) && k < 50 {
-            p.x += 0.35;
-            k += 1;
-        }
+        let p0 = V3::new(x0 + fi * step + rng.random_range(-0.3..0.3), lane_y(lane, rng.random_range(-1.0..1.0)), rng.random_range(1.55..1.72));
+        // Blocked: step aside, else walk in the road centre.
+        let p = place(scene, p0).or_else(|| place(scene, V3::new(p0.x, 0.0, p0.z))).unwrap_or(V3::new(p0.x, 0.0, p0.z));
         let yaw = (-(lane as f64) * 10.0 + 30.0 * (ph_yaw + 0.55 * fi).sin() + rng.random_range(-4.0..4.0)).clamp(-40.0, 40.0);
         let pitch = 3.0 + 3.5 * (0.7 * fi + 1.0).sin() + rng.random_range(-1.0..1.0);
         let roll = rng.random_range(-1.5..1.5);
@@ -531,7 +550,7 @@ pub fn mapping_cameras(scene: &Scene, plan: &CameraPlan) -> Vec<(Placement, Came
 /// Query cameras: random positions/orientations within the span of the mapping walk,
 /// never coinciding with a mapping view.
 pub fn query_cameras(scene: &Scene, plan: &CameraPlan, mapping: &[(Placement, Camera)]) -> Vec<(Placement, Camera)> {
-    let mut rng = ChaCha8Rng::seed_from_u64(scene.seed ^ 0x7175_6572_6965_73);
+    let mut rng = ChaCha8Rng::seed_from_u64(scene.seed ^ 0x0071_7565_7269_6573);
     let (xmin, xmax) = mapping
         .iter()
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), (pl, _)| (a.min(pl.position[0]), b.max(pl.position[0])));

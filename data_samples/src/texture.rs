@@ -833,12 +833,24 @@ pub fn ground(scene: &Scene, cars: &[Car], p: &V3, fw: f64) -> GroundSample {
 // ---------------------------------------------------------------------------------
 
 fn paint(car: &Car, p: &V3, fw: f64) -> Mat {
-    let n = fbm2(car.seed, p.x * 3.0, p.y * 3.0 + p.z * 3.0, 2, fw * 3.0);
-    Mat { albedo: v(car.colour) * (1.0 + 0.05 * n), spec: 0.9, shininess: 60.0, refl: 0.12 }
+    let q = p.y + p.z;
+    let n = fbm2(car.seed, p.x * 3.0, q * 3.0, 2, fw * 3.0);
+    // Dust, splashes and small scratches.
+    let dust = fbm2(car.seed ^ 1, p.x * 9.0, q * 9.0, 4, fw * 9.0);
+    let specks = fbm2(car.seed ^ 2, p.x * 45.0, q * 45.0, 2, fw * 45.0);
+    let scratch = cracks2(car.seed ^ 3, p.x * 2.5, q * 2.5, 0.006, fw * 2.5);
+    let base = v(car.colour) * (1.0 + 0.05 * n);
+    let grime = V3::new(0.18, 0.16, 0.13);
+    let mut c = lerp3(base, grime, (0.35 * smoothstep(-0.2, 0.6, dust) + 0.2 * specks.max(0.0)).min(0.6));
+    c = lerp3(c, grey(0.5), 0.5 * scratch);
+    Mat { albedo: c, spec: 0.9, shininess: 60.0, refl: 0.12 }
 }
 
-fn car_glass() -> Mat {
-    Mat { albedo: V3::new(0.015, 0.018, 0.022), spec: 1.0, shininess: 150.0, refl: 0.5 }
+fn car_glass(car: &Car, p: &V3, fw: f64) -> Mat {
+    // Seats and headrests dimly visible behind tinted glass.
+    let n = fbm2(car.seed ^ 4, p.x * 6.0, (p.y + p.z) * 6.0, 3, fw * 6.0);
+    let g = 0.018 + 0.02 * (0.5 + 0.5 * n);
+    Mat { albedo: V3::new(g, g * 1.1, g * 1.25), spec: 1.0, shininess: 150.0, refl: 0.5 }
 }
 
 fn plate(car: &Car, acc: &mut Acc, ly: f64, z: f64, fw: f64) {
@@ -919,7 +931,7 @@ pub fn car(car: &Car, cabin: bool, face: u8, p: &V3, fw: f64) -> Mat {
                     acc.put(tl, Mat { albedo: lerp3(V3::new(0.45, 0.01, 0.01), V3::new(0.8, 0.5, 0.3), inner * 0.5), spec: 0.9, shininess: 80.0, refl: 0.2 });
                     acc.put_c(fbox(z, 0.88, 0.895, fw) * fbox(ly.abs(), -1.0, 0.5, fw), acc.m.albedo * 0.35);
                 }
-                plate(car, &mut acc, ly * car.facing * if front { -1.0 } else { 1.0 }, z, fw);
+                plate(car, &mut acc, ly * car.facing * if front { 1.0 } else { -1.0 }, z, fw);
             }
             _ => {
                 // Hood / boot seams.
@@ -942,13 +954,13 @@ pub fn car(car: &Car, cabin: bool, face: u8, p: &V3, fw: f64) -> Mat {
                 let win = frect(lx, z, cb + 0.14, cf - 0.1, car.body_top + 0.05, car.cabin_top - 0.05, fw);
                 let mid = 0.5 * (cf + cb);
                 let pillar = fbox(lx, mid - 0.045, mid + 0.045, fw);
-                acc.put(win * (1.0 - pillar), car_glass());
+                acc.put(win * (1.0 - pillar), car_glass(car, p, fw));
                 acc.put_c(fbox(z, car.body_top, car.body_top + 0.03, fw), grey(0.05));
             }
             0 => {
                 let hw = (cab.max.y - cab.min.y) / 2.0;
                 let win = frect(ly, z, -hw + 0.08, hw - 0.08, car.body_top + 0.04, car.cabin_top - 0.06, fw);
-                acc.put(win, car_glass());
+                acc.put(win, car_glass(car, p, fw));
                 let front = lx > 0.0;
                 if front {
                     let wiper = fbox(z, car.body_top + 0.06, car.body_top + 0.08, fw) * fbox(ly, -0.6, 0.5, fw);
