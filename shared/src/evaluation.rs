@@ -1,7 +1,13 @@
-//! Evaluation measures. Matching accuracy against a known homography, as in HPatches
-//! (the paper's Fig. 3); pose errors join with the localizer.
+//! Evaluation measures: matching accuracy against a known homography, as in HPatches
+//! (the paper's Fig. 3), and localization recall at (metres, degrees) thresholds, as on
+//! visuallocalization.net.
+
+use std::collections::BTreeMap;
 
 use nalgebra::Matrix3;
+use serde::Serialize;
+
+use crate::geometry::Pose;
 
 use crate::features::Keypoint;
 use crate::geometry::apply_homography;
@@ -45,9 +51,102 @@ pub fn covisible(keypoints: &[Keypoint], h: &Matrix3<f64>, width: u32, height: u
         .collect()
 }
 
+/// One (metres, degrees) threshold and the fraction of ground-truth queries within it.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Recall {
+    pub meters: f64,
+    pub degrees: f64,
+    pub fraction: f64,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct PoseEvaluation {
+    pub recall: Vec<Recall>,
+    /// Over the localized queries that have ground truth; NaN when none.
+    pub median_position_error_m: f64,
+    pub median_rotation_error_deg: f64,
+    /// Ground-truth queries without an estimate (they count as failures).
+    pub missing: usize,
+    pub total: usize,
+    /// Per query: (position error m, rotation error deg), for those localized.
+    #[serde(skip)]
+    pub errors: BTreeMap<String, (f64, f64)>,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    }
+}
+
+/// Parses thresholds written `"0.25,2;0.5,5;5,10"` (metres,degrees pairs).
+pub fn parse_thresholds(text: &str) -> Option<Vec<(f64, f64)>> {
+    text.split(';')
+        .filter(|s| !s.trim().is_empty())
+        .map(|pair| {
+            let mut it = pair.split(',').map(|v| v.trim().parse::<f64>());
+            match (it.next(), it.next(), it.next()) {
+                (Some(Ok(m)), Some(Ok(d)), None) if m >= 0.0 && d >= 0.0 => Some((m, d)),
+                _ => None,
+            }
+        })
+        .collect()
+}
+
+/// Recall and median errors of estimated poses against ground truth. Estimates for
+/// images without ground truth are ignored; ground truth without an estimate is missing.
+pub fn evaluate_poses(estimates: &BTreeMap<String, Pose>, ground_truth: &BTreeMap<String, Pose>, thresholds: &[(f64, f64)]) -> PoseEvaluation {
+    let errors: BTreeMap<String, (f64, f64)> = ground_truth
+        .iter()
+        .filter_map(|(name, gt)| estimates.get(name).map(|e| (name.clone(), (e.position_error(gt), e.rotation_error_deg(gt)))))
+        .collect();
+    let total = ground_truth.len();
+    let recall = thresholds
+        .iter()
+        .map(|&(meters, degrees)| {
+            let ok = errors.values().filter(|&&(p, r)| p <= meters && r <= degrees).count();
+            Recall { meters, degrees, fraction: if total == 0 { 0.0 } else { ok as f64 / total as f64 } }
+        })
+        .collect();
+    PoseEvaluation {
+        recall,
+        median_position_error_m: median(errors.values().map(|e| e.0).collect()),
+        median_rotation_error_deg: median(errors.values().map(|e| e.1).collect()),
+        missing: total - errors.len(),
+        total,
+        errors,
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn pose_recall_counts_missing_queries_as_failures() {
+        let gt: BTreeMap<String, Pose> = ["a", "b", "c"].iter().map(|n| (n.to_string(), Pose::identity())).collect();
+        let mut est = BTreeMap::new();
+        est.insert("a".to_string(), Pose::identity());
+        let mut off = Pose::identity();
+        off.translation.x = 0.3; // centre moves by 0.3 m
+        est.insert("b".to_string(), off);
+        est.insert("zzz".to_string(), Pose::identity());
+        let ev = evaluate_poses(&est, &gt, &parse_thresholds("0.25,2;0.5,5").unwrap());
+        assert_eq!(ev.total, 3);
+        assert_eq!(ev.missing, 1);
+        assert!((ev.recall[0].fraction - 1.0 / 3.0).abs() < 1e-12);
+        assert!((ev.recall[1].fraction - 2.0 / 3.0).abs() < 1e-12);
+        assert!((ev.median_position_error_m - 0.15).abs() < 1e-12);
+        assert!(parse_thresholds("0.25;2").is_none());
+        assert!(parse_thresholds("a,b").is_none());
+    }
 
     fn kp(x: f32, y: f32) -> Keypoint {
         Keypoint { x, y, scale: 1.0, score: 1.0, reliability: 1.0, repeatability: 1.0 }

@@ -11,6 +11,7 @@ pub mod files;
 pub mod camera;
 pub mod colmap;
 pub mod geometry;
+pub mod estimators;
 pub mod image;
 pub mod evaluation;
 pub mod model_runtime;

@@ -1,0 +1,33 @@
+//! Geometric estimators for localization, in COLMAP's split of minimal solver, estimator
+//! and RANSAC loop:
+//!
+//! - [`p3p`]: the Lambda Twist P3P minimal solver (Persson and Nordberg, ECCV 2018);
+//! - [`homography`]: the normalised DLT and the transfer error, and RANSAC homographies
+//!   between two images (the inlier count `S_c` of the paper's SCW, Eq. 1);
+//! - [`ransac`]: the generic loop with adaptive stopping, a fixed seed (ChaCha8) and
+//!   LO-RANSAC local optimisation, and the two scorings of the paper:
+//!   - Eq. 5, the standard indicator `T(p, M) = 1` if `e_p < e_t`, else 0
+//!     ([`Scoring::Inliers`]: inlier count, ties broken by the sum of squared errors);
+//!   - Eq. 6, the weighted indicator `1 - (e_p / (mu_p e_t))^2` if `e_p < mu_p e_t`,
+//!     else 0, with `mu_p` in (0, 1] the reduction ratio of correspondence `p` (the
+//!     normalised SCW) ([`Scoring::Weighted`]; its inliers are the `e_p < mu_p e_t`);
+//! - [`pnp`]: absolute pose RANSAC from 2D-3D matches (P3P on bearings, reprojection error
+//!   in pixels through the camera model, LM local optimisation and final refinement);
+//! - [`refine`]: Levenberg-Marquardt pose refinement on pixel reprojection error.
+//!
+//! Everything is a pure function of its inputs (no I/O, deterministic for a seed).
+
+pub mod homography;
+pub mod p3p;
+pub mod pnp;
+pub mod ransac;
+pub mod refine;
+
+#[cfg(test)]
+pub(crate) mod synthetic;
+
+pub use homography::{estimate_homography, estimate_homography_scored, homography_dlt, transfer_error_sq, HomographyEstimator};
+pub use p3p::p3p;
+pub use pnp::{estimate_absolute_pose, AbsolutePoseEstimator, PoseHypothesis};
+pub use ransac::{evaluate_model, ransac, required_iterations, Estimator, RansacOptions, RansacReport, Scoring};
+pub use refine::{mean_reprojection_error, refine_pose, refine_pose_with, RefineOptions, RobustLoss};

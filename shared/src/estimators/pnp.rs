@@ -1,0 +1,307 @@
+//! Absolute pose (PnP) RANSAC: P3P minimal samples on bearings, hypotheses scored by
+//! pixel reprojection error (Eq. 5 or the weighted Eq. 6), local optimisation by a few
+//! Levenberg-Marquardt steps on the inliers, and a final Levenberg-Marquardt refinement on
+//! the final inliers.
+
+use nalgebra::{Matrix3, Vector3};
+
+use super::p3p::{p3p_raw, pose_from_rt};
+use super::ransac::{ransac, Estimator, RansacOptions, RansacReport, Scoring};
+use super::refine::{refine_pose_indexed, RefineOptions, RobustLoss};
+use crate::camera::Camera;
+use crate::geometry::Pose;
+
+/// Levenberg-Marquardt iterations of each local-optimisation re-estimate.
+const LO_REFINE_ITERATIONS: usize = 4;
+/// Levenberg-Marquardt iterations of the final refinement (it stops earlier on convergence).
+const FINAL_REFINE_ITERATIONS: usize = 100;
+
+/// RANSAC world-to-camera pose from 2D-3D correspondences: `pixels` in toolkit pixel
+/// coordinates of `camera`, `points` in world coordinates. Minimal samples of three go
+/// through Lambda Twist P3P on the bearings `normalise(unproject(pixel), 1)`; the error
+/// of a correspondence is its reprojection error in pixels through `camera.project`
+/// (points behind the camera are outliers); `opts.max_error_px` is `e_t`. `None` with
+/// fewer than three correspondences, mismatched lengths, invalid options or weights, or
+/// no pose.
+pub fn estimate_absolute_pose(
+    camera: &Camera,
+    pixels: &[(f64, f64)],
+    points: &[Vector3<f64>],
+    opts: &RansacOptions,
+    scoring: &Scoring,
+) -> Option<RansacReport<Pose>> {
+    if pixels.len() != points.len() || pixels.len() < 3 {
+        return None;
+    }
+    let bearings: Vec<Vector3<f64>> = pixels
+        .iter()
+        .map(|&(x, y)| {
+            let n = camera.unproject(x, y);
+            Vector3::new(n.x, n.y, 1.0).normalize()
+        })
+        .collect();
+    let est = AbsolutePoseEstimator { camera, pixels, points, bearings };
+    let r = ransac(&est, opts, scoring)?;
+    Some(RansacReport { model: r.model.pose, inliers: r.inliers, num_inliers: r.num_inliers, score: r.score, iterations: r.iterations })
+}
+
+/// A pose hypothesis with its rotation matrix, for fast scoring.
+#[derive(Clone, Debug)]
+pub struct PoseHypothesis {
+    pub pose: Pose,
+    pub rotation: Matrix3<f64>,
+}
+
+impl PoseHypothesis {
+    pub fn new(pose: Pose) -> Self {
+        PoseHypothesis { rotation: pose.rotation.to_rotation_matrix().into_inner(), pose }
+    }
+}
+
+/// The [`Estimator`] behind [`estimate_absolute_pose`].
+pub struct AbsolutePoseEstimator<'a> {
+    pub camera: &'a Camera,
+    pub pixels: &'a [(f64, f64)],
+    pub points: &'a [Vector3<f64>],
+    /// Unit bearings of the pixels.
+    pub bearings: Vec<Vector3<f64>>,
+}
+
+impl Estimator for AbsolutePoseEstimator<'_> {
+    type Model = PoseHypothesis;
+    const SAMPLE_SIZE: usize = 3;
+
+    fn num_data(&self) -> usize {
+        self.pixels.len()
+    }
+
+    fn estimate_minimal(&self, sample: &[usize], models: &mut Vec<PoseHypothesis>) {
+        let b = [self.bearings[sample[0]], self.bearings[sample[1]], self.bearings[sample[2]]];
+        let x = [self.points[sample[0]], self.points[sample[1]], self.points[sample[2]]];
+        let mut out = [(Matrix3::zeros(), Vector3::zeros()); 4];
+        let n = p3p_raw(&b, &x, &mut out);
+        for (r, t) in &out[..n] {
+            models.push(PoseHypothesis { pose: pose_from_rt(r, t), rotation: *r });
+        }
+    }
+
+    fn estimate_nonminimal(&self, inliers: &[usize], initial: &PoseHypothesis) -> Option<PoseHypothesis> {
+        let opts = RefineOptions { max_iterations: LO_REFINE_ITERATIONS, loss: RobustLoss::Trivial };
+        Some(PoseHypothesis::new(refine_pose_indexed(self.camera, self.pixels, self.points, inliers, &initial.pose, &opts)))
+    }
+
+    fn refine_final(&self, inliers: &[usize], initial: &PoseHypothesis) -> Option<PoseHypothesis> {
+        let opts = RefineOptions { max_iterations: FINAL_REFINE_ITERATIONS, loss: RobustLoss::Trivial };
+        Some(PoseHypothesis::new(refine_pose_indexed(self.camera, self.pixels, self.points, inliers, &initial.pose, &opts)))
+    }
+
+    #[inline]
+    fn error_sq(&self, m: &PoseHypothesis, i: usize) -> f64 {
+        let xc = m.rotation * self.points[i] + m.pose.translation;
+        match self.camera.project(&xc) {
+            Some(p) => {
+                let (u, v) = self.pixels[i];
+                let e = (p.x - u) * (p.x - u) + (p.y - v) * (p.y - v);
+                if e.is_nan() {
+                    f64::INFINITY
+                } else {
+                    e
+                }
+            }
+            None => f64::INFINITY,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::estimators::synthetic::{cameras, scene, success, visible_point, Scene};
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+    use rayon::prelude::*;
+
+    struct Trial {
+        ok: bool,
+        ms: f64,
+        iterations: usize,
+    }
+
+    fn run_trial(seed: u64, cam_index: usize, n: usize, ratio: f64, noise: f64, opts: &RansacOptions) -> Trial {
+        let cam = &cameras()[cam_index];
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let s = scene(&mut rng, cam, n, ratio, noise);
+        let t0 = std::time::Instant::now();
+        let r = estimate_absolute_pose(cam, &s.pixels, &s.points, &RansacOptions { seed, ..*opts }, &Scoring::Inliers);
+        let ms = t0.elapsed().as_secs_f64() * 1e3;
+        match r {
+            Some(r) => Trial { ok: success(&r.model, &s), ms, iterations: r.iterations },
+            None => Trial { ok: false, ms, iterations: 0 },
+        }
+    }
+
+    /// Success rate over every camera model, the given sizes and `reps` scenes each.
+    fn success_rate(ratio: f64, sizes: &[usize], reps: usize, noise: f64, seed0: u64) -> f64 {
+        let jobs: Vec<(u64, usize, usize)> = (0..cameras().len())
+            .flat_map(|c| sizes.iter().flat_map(move |&n| (0..reps).map(move |k| (c, n, k))))
+            .enumerate()
+            .map(|(j, (c, n, _))| (seed0 + j as u64, c, n))
+            .collect();
+        let opts = RansacOptions::default();
+        let ok = jobs.par_iter().filter(|&&(seed, c, n)| run_trial(seed, c, n, ratio, noise, &opts).ok).count();
+        ok as f64 / jobs.len() as f64
+    }
+
+    #[test]
+    fn success_at_low_and_moderate_outlier_ratios() {
+        for (k, ratio) in [0.2, 0.5, 0.7].into_iter().enumerate() {
+            let rate = success_rate(ratio, &[50, 200, 1000, 2000], 3, 1.0, 1000 * (k as u64 + 1));
+            assert!(rate >= 0.98, "outlier ratio {ratio}: success {rate}");
+        }
+    }
+
+    #[test]
+    fn success_at_80_percent_outliers() {
+        let rate = success_rate(0.8, &[50, 200, 1000, 2000], 3, 1.0, 5000);
+        assert!(rate >= 0.95, "success {rate}");
+    }
+
+    #[test]
+    fn majority_succeed_at_90_percent_outliers() {
+        let rate = success_rate(0.9, &[50, 200, 1000], 2, 1.0, 7000);
+        assert!(rate > 0.5, "success {rate}");
+    }
+
+    #[test]
+    fn noise_levels_half_to_two_pixels() {
+        for (k, noise) in [0.5, 2.0].into_iter().enumerate() {
+            let rate = success_rate(0.5, &[100, 1000], 2, noise, 9000 + 100 * k as u64);
+            assert!(rate >= 0.95, "noise {noise}: success {rate}");
+        }
+    }
+
+    #[test]
+    fn inliers_and_behind_camera_points() {
+        let cam = &cameras()[4];
+        let mut rng = ChaCha8Rng::seed_from_u64(31);
+        let mut s = scene(&mut rng, cam, 300, 0.3, 1.0);
+        // Points mirrored behind the camera project (through a naive pinhole) to their
+        // pixel: they must be outliers.
+        let behind_from = s.points.len();
+        for k in 0..30 {
+            let xc = s.pose.transform(&s.points[k]);
+            s.points.push(s.pose.inverse().transform(&(-xc)));
+            s.pixels.push(s.pixels[k]);
+            s.is_inlier.push(false);
+        }
+        let r = estimate_absolute_pose(cam, &s.pixels, &s.points, &RansacOptions::default(), &Scoring::Inliers).unwrap();
+        assert!(success(&r.model, &s));
+        assert!(r.inliers[behind_from..].iter().all(|&b| !b));
+        let true_inliers = s.is_inlier.iter().filter(|&&b| b).count();
+        let recovered = r.inliers.iter().zip(&s.is_inlier).filter(|(a, b)| **a && **b).count();
+        assert!(recovered as f64 >= 0.98 * true_inliers as f64);
+        assert_eq!(r.num_inliers, r.inliers.iter().filter(|&&b| b).count());
+        assert_eq!(r.score, r.num_inliers as f64);
+        // Deterministic.
+        let again = estimate_absolute_pose(cam, &s.pixels, &s.points, &RansacOptions::default(), &Scoring::Inliers).unwrap();
+        assert_eq!(r, again);
+        // Invalid input.
+        assert!(estimate_absolute_pose(cam, &s.pixels[..2], &s.points[..2], &RansacOptions::default(), &Scoring::Inliers).is_none());
+        assert!(estimate_absolute_pose(cam, &s.pixels[..5], &s.points[..4], &RansacOptions::default(), &Scoring::Inliers).is_none());
+        assert!(estimate_absolute_pose(cam, &s.pixels, &s.points, &RansacOptions::default(), &Scoring::Weighted(vec![1.0; 3])).is_none());
+    }
+
+    #[test]
+    fn weighted_with_unit_weights_matches_standard() {
+        for (k, cam) in cameras().iter().enumerate() {
+            let mut rng = ChaCha8Rng::seed_from_u64(40 + k as u64);
+            let s = scene(&mut rng, cam, 500, 0.5, 1.0);
+            let opts = RansacOptions::default();
+            let std_r = estimate_absolute_pose(cam, &s.pixels, &s.points, &opts, &Scoring::Inliers).unwrap();
+            let w_r = estimate_absolute_pose(cam, &s.pixels, &s.points, &opts, &Scoring::Weighted(vec![1.0; s.pixels.len()])).unwrap();
+            assert!(success(&std_r.model, &s) && success(&w_r.model, &s));
+            assert!(std_r.model.rotation_error_deg(&w_r.model) < 0.02, "{}", std_r.model.rotation_error_deg(&w_r.model));
+            assert!(std_r.model.position_error(&w_r.model) < 5e-4 * s.mean_depth);
+            assert!((std_r.num_inliers as i64 - w_r.num_inliers as i64).abs() <= 2);
+            assert!(w_r.score <= w_r.num_inliers as f64 && w_r.score > 0.9 * w_r.num_inliers as f64);
+        }
+    }
+
+    #[test]
+    fn weighted_scoring_prefers_high_weight_correspondences() {
+        // Group A: 40 correspondences of the true pose, mu = 1, 1 px noise. Group B: 100
+        // correspondences consistent with another pose, mu = 0.1 (threshold 0.8 px), 2 px
+        // noise. Plus 60 random outliers with mu = 0.1. Counting inliers (Eq. 5) prefers
+        // B; Eq. 6 prefers A.
+        let cam = &cameras()[2];
+        let mut rng = ChaCha8Rng::seed_from_u64(50);
+        let a = scene(&mut rng, cam, 40, 0.0, 1.0);
+        let b = scene(&mut rng, cam, 100, 0.0, 2.0);
+        let c = scene(&mut rng, cam, 60, 1.0, 1.0);
+        let mut pixels = a.pixels.clone();
+        let mut points = a.points.clone();
+        pixels.extend(&b.pixels);
+        points.extend(&b.points);
+        pixels.extend(&c.pixels);
+        points.extend(&c.points);
+        let mu: Vec<f64> = (0..pixels.len()).map(|i| if i < 40 { 1.0 } else { 0.1 }).collect();
+        let opts = RansacOptions::default();
+        let plain = estimate_absolute_pose(cam, &pixels, &points, &opts, &Scoring::Inliers).unwrap();
+        assert!(success(&plain.model, &b), "Eq. 5 should find the larger group");
+        let weighted = estimate_absolute_pose(cam, &pixels, &points, &opts, &Scoring::Weighted(mu.clone())).unwrap();
+        assert!(success(&weighted.model, &a), "Eq. 6 should find the high-weight group");
+        assert!(weighted.inliers[..40].iter().filter(|&&x| x).count() >= 38);
+        // Weighted inliers are e < mu e_t.
+        let est = AbsolutePoseEstimator {
+            camera: cam,
+            pixels: &pixels,
+            points: &points,
+            bearings: vec![Vector3::z(); pixels.len()],
+        };
+        let h = PoseHypothesis::new(weighted.model);
+        for i in 0..pixels.len() {
+            assert_eq!(weighted.inliers[i], est.error_sq(&h, i).sqrt() < mu[i] * opts.max_error_px);
+        }
+    }
+
+    #[test]
+    fn small_weights_on_outliers_keep_the_pose() {
+        let cam = &cameras()[1];
+        let mut rng = ChaCha8Rng::seed_from_u64(60);
+        let s: Scene = scene(&mut rng, cam, 400, 0.7, 1.0);
+        let mu: Vec<f64> = s.is_inlier.iter().map(|&b| if b { 1.0 } else { 0.2 }).collect();
+        let r = estimate_absolute_pose(cam, &s.pixels, &s.points, &RansacOptions::default(), &Scoring::Weighted(mu)).unwrap();
+        assert!(success(&r.model, &s));
+        let false_inliers = r.inliers.iter().zip(&s.is_inlier).filter(|(a, b)| **a && !**b).count();
+        assert!(false_inliers <= 2, "{false_inliers}");
+        let _ = visible_point;
+    }
+
+    /// Timing and success rates per outlier ratio, 1000 correspondences, single-threaded:
+    /// `cargo test --release -p shared --lib estimators::pnp::tests::benchmark -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn benchmark() {
+        let opts = RansacOptions::default();
+        for ratio in [0.2, 0.5, 0.7, 0.8, 0.9] {
+            let mut times = Vec::new();
+            let mut ok = 0;
+            let mut iters = Vec::new();
+            let trials = 100;
+            for k in 0..trials {
+                let t = run_trial(20_000 + k as u64, k % 5, 1000, ratio, 1.0, &opts);
+                times.push(t.ms);
+                iters.push(t.iterations);
+                ok += t.ok as usize;
+            }
+            times.sort_by(|a, b| a.total_cmp(b));
+            iters.sort();
+            println!(
+                "ratio {ratio}: success {ok}/{trials}, median {:.2} ms (p90 {:.2} ms), median iterations {}",
+                times[trials / 2],
+                times[trials * 9 / 10],
+                iters[trials / 2]
+            );
+        }
+    }
+}
