@@ -1,7 +1,7 @@
 //! `localizer`: query images against a map bundle (paper modules ii and iii), and the
 //! evaluation of localized poses against ground truth.
 //!
-//! The query pipeline is being built (issue "Localizer"); `eval` is in place.
+mod query;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -20,6 +20,8 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Localize query images against a map bundle (retrieval, SCW, SCC, clustering, weighted RANSAC, DCV).
+    Query(query::QueryArgs),
     /// Fraction of ground-truth queries localized within (metres, degrees) thresholds.
     Eval {
         /// Estimated poses, `name qw qx qy qz tx ty tz` (world-to-camera).
@@ -66,8 +68,9 @@ fn eval(poses: &PathBuf, gt: &PathBuf, thresholds: &str, json: bool) -> Result<(
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    let result = match &cli.command {
-        Command::Eval { poses, gt, thresholds, json } => eval(poses, gt, thresholds, *json),
+    let result = match cli.command {
+        Command::Query(args) => query::run(args),
+        Command::Eval { poses, gt, thresholds, json } => eval(&poses, &gt, &thresholds, json),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -21,6 +21,7 @@ pub mod semantics;
 pub mod depth;
 pub mod retrieval;
 pub mod bundle;
+pub mod localization;
 pub mod plot;
 pub mod sfm;
 

@@ -277,31 +277,35 @@ mod tests {
         let _ = visible_point;
     }
 
-    /// Timing and success rates per outlier ratio, 1000 correspondences, single-threaded:
+    /// Timing and success rates per outlier ratio (1000 correspondences, single-threaded,
+    /// with and without local optimisation), then success rates over sizes 50 to 2000:
     /// `cargo test --release -p shared --lib estimators::pnp::tests::benchmark -- --ignored --nocapture`.
     #[test]
     #[ignore]
     fn benchmark() {
+        for lo in [true, false] {
+            let opts = RansacOptions { local_optimization: lo, ..Default::default() };
+            for ratio in [0.2, 0.5, 0.7, 0.8, 0.9] {
+                let trials = 100;
+                let mut results: Vec<Trial> = (0..trials).map(|k| run_trial(20_000 + k as u64, k % 5, 1000, ratio, 1.0, &opts)).collect();
+                let ok = results.iter().filter(|t| t.ok).count();
+                results.sort_by(|a, b| a.ms.total_cmp(&b.ms));
+                let ms_median = results[trials / 2].ms;
+                let ms_p90 = results[trials * 9 / 10].ms;
+                results.sort_by_key(|t| t.iterations);
+                println!(
+                    "lo {lo} ratio {ratio}: n 1000 success {ok}/{trials}, median {ms_median:.2} ms (p90 {ms_p90:.2} ms), median iterations {}",
+                    results[trials / 2].iterations
+                );
+            }
+        }
         let opts = RansacOptions::default();
         for ratio in [0.2, 0.5, 0.7, 0.8, 0.9] {
-            let mut times = Vec::new();
-            let mut ok = 0;
-            let mut iters = Vec::new();
-            let trials = 100;
-            for k in 0..trials {
-                let t = run_trial(20_000 + k as u64, k % 5, 1000, ratio, 1.0, &opts);
-                times.push(t.ms);
-                iters.push(t.iterations);
-                ok += t.ok as usize;
+            for n in [50, 200, 1000, 2000] {
+                let trials = 40;
+                let ok = (0..trials).into_par_iter().filter(|&k| run_trial(30_000 + k as u64, k % 5, n, ratio, 1.0, &opts).ok).count();
+                println!("ratio {ratio} n {n}: success {ok}/{trials}");
             }
-            times.sort_by(|a, b| a.total_cmp(b));
-            iters.sort();
-            println!(
-                "ratio {ratio}: success {ok}/{trials}, median {:.2} ms (p90 {:.2} ms), median iterations {}",
-                times[trials / 2],
-                times[trials * 9 / 10],
-                iters[trials / 2]
-            );
         }
     }
 }

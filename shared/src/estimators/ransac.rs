@@ -14,7 +14,7 @@
 //! once the hypothesis cannot reach the best score: each correspondence adds at most 1).
 //! On a new best model, local optimisation (Chum et al. 2003; Lebeda et al. 2012, "LO+")
 //! re-estimates it non-minimally: first on its inliers at `e_t`, repeated while the score
-//! improves, then by iterated re-estimation with the threshold shrinking from
+//! improves and the inlier set changes, then by iterated re-estimation with the threshold shrinking from
 //! `3 e_t` to `e_t` in four steps; a re-estimate is kept only if it scores better at `e_t`.
 //! The number of iterations adapts to the best inlier ratio `w`: it stops after
 //! `log(1 - confidence) / log(1 - w^s)` iterations (`s` the sample size), but never before
@@ -235,12 +235,14 @@ fn draw_sample(rng: &mut ChaCha8Rng, n: usize, out: &mut [usize]) {
 fn local_optimize<E: Estimator>(est: &E, crit: &Criterion, model: E::Model, score: Score, buf: &mut Vec<usize>) -> (E::Model, Score) {
     let s = E::SAMPLE_SIZE;
     let (mut best_m, mut best_s) = (model, score);
-    // Re-estimation on the inliers, while it improves.
+    // Re-estimation on the inliers, while it improves and the inlier set changes.
+    let mut previous: Vec<usize> = Vec::new();
     for _ in 0..LO_REPEATS {
         crit.collect_inliers(est, &best_m, 1.0, buf);
-        if buf.len() <= s {
+        if buf.len() <= s || *buf == previous {
             break;
         }
+        previous.clone_from(buf);
         let Some(m) = est.estimate_nonminimal(buf, &best_m) else { break };
         match crit.score(est, &m, 1.0, None) {
             Some(sc) if better(&sc, &best_s) => (best_m, best_s) = (m, sc),

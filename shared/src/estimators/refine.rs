@@ -6,9 +6,10 @@
 //! `t <- t + dt`, so that `x_cam <- x_cam + omega x (R X) + dt` to first order; its
 //! Jacobian is analytic (`[-[R X]_x | I]`). The Jacobian of the pixel with respect to the
 //! camera-frame point is analytic for the pinhole models and, for distorted models, the
-//! analytic perspective division chained with a central difference of the distortion in
+//! analytic perspective division chained with a forward difference of the distortion in
 //! normalised coordinates (the distortion is smooth and the step small, so it is accurate
-//! to about 1e-9 relative; the residuals themselves are always exact).
+//! to about 1e-7 relative, which only affects the convergence rate: the residuals
+//! themselves are always exact).
 //!
 //! Correspondences whose point is behind the camera at the initial pose take no part; a
 //! step that would put a participating point behind the camera is refused.
@@ -121,13 +122,10 @@ fn project_with_jacobian(camera: &Camera, xc: &Vector3<f64>) -> Option<(Vector2<
             Matrix2::new(fx, 0.0, 0.0, fy)
         }
         _ => {
-            let h = 1e-6 * (1.0 + u.abs().max(v.abs()));
-            let pu1 = camera.project(&Vector3::new(u + h, v, 1.0))?;
-            let pu0 = camera.project(&Vector3::new(u - h, v, 1.0))?;
-            let pv1 = camera.project(&Vector3::new(u, v + h, 1.0))?;
-            let pv0 = camera.project(&Vector3::new(u, v - h, 1.0))?;
-            let cu = (pu1 - pu0) / (2.0 * h);
-            let cv = (pv1 - pv0) / (2.0 * h);
+            // Forward differences at the projection already computed: (p = project(u, v, 1)).
+            let h = 1e-7 * (1.0 + u.abs().max(v.abs()));
+            let cu = (camera.project(&Vector3::new(u + h, v, 1.0))? - p) / h;
+            let cv = (camera.project(&Vector3::new(u, v + h, 1.0))? - p) / h;
             Matrix2::new(cu.x, cv.x, cu.y, cv.y)
         }
     };
@@ -180,23 +178,29 @@ pub(crate) fn refine_pose_indexed(
             break;
         }
         // Normal equations at the current pose.
-        let mut h = Matrix6::<f64>::zeros();
-        let mut g = Vector6::<f64>::zeros();
+        // Upper triangle of J^T W J and J^T W r, accumulated by hand (two rows per point).
+        let mut hu = [[0.0f64; 6]; 6];
+        let mut gv = [0.0f64; 6];
         for &i in &idx {
             let xr = r * points[i];
             let xc = xr + t;
             let Some((p, jp)) = project_with_jacobian(camera, &xc) else { continue };
-            let res = Vector2::new(p.x - pixels[i].0, p.y - pixels[i].1);
-            let w = loss.weight(res.norm_squared());
+            let (r0, r1) = (p.x - pixels[i].0, p.y - pixels[i].1);
+            let w = loss.weight(r0 * r0 + r1 * r1);
             // d x_cam / d(omega, dt) = [-[xr]_x | I].
             let jr = jp * Matrix3::new(0.0, xr.z, -xr.y, -xr.z, 0.0, xr.x, xr.y, -xr.x, 0.0);
-            let mut j = nalgebra::Matrix2x6::<f64>::zeros();
-            j.fixed_view_mut::<2, 3>(0, 0).copy_from(&jr);
-            j.fixed_view_mut::<2, 3>(0, 3).copy_from(&jp);
-            let jt = j.transpose();
-            h += jt * j * w;
-            g += jt * res * w;
+            let j0 = [jr[(0, 0)], jr[(0, 1)], jr[(0, 2)], jp[(0, 0)], jp[(0, 1)], jp[(0, 2)]];
+            let j1 = [jr[(1, 0)], jr[(1, 1)], jr[(1, 2)], jp[(1, 0)], jp[(1, 1)], jp[(1, 2)]];
+            for a in 0..6 {
+                let (wa0, wa1) = (w * j0[a], w * j1[a]);
+                for b in a..6 {
+                    hu[a][b] += wa0 * j0[b] + wa1 * j1[b];
+                }
+                gv[a] += wa0 * r0 + wa1 * r1;
+            }
         }
+        let h = Matrix6::from_fn(|a, b| if a <= b { hu[a][b] } else { hu[b][a] });
+        let g = Vector6::from_column_slice(&gv);
         if !(h.iter().all(|v| v.is_finite()) && g.iter().all(|v| v.is_finite())) {
             break;
         }
@@ -219,7 +223,7 @@ pub(crate) fn refine_pose_indexed(
             let t_new = t + dt;
             let new_cost = total_cost(camera, pixels, points, &idx, &r_new, &t_new, loss);
             if new_cost < cost {
-                converged = cost - new_cost <= 1e-12 * cost || (omega.norm() < 1e-14 && dt.norm() <= 1e-14 * (1.0 + t.norm()));
+                converged = cost - new_cost <= 1e-10 * cost || (omega.norm() < 1e-14 && dt.norm() <= 1e-14 * (1.0 + t.norm()));
                 q = q_new;
                 r = r_new;
                 t = t_new;

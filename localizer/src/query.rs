@@ -1,0 +1,183 @@
+//! `localizer query`: query images through the paper's pipeline against one bundle.
+
+use std::collections::{BTreeMap, BTreeSet};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+
+use shared::bundle::MapBundle;
+use shared::camera::{camera_for_image, read_intrinsics};
+use shared::depth::DepthPredictor;
+use shared::features::{build_extractors, ExtractionConfig};
+use shared::geometry::format_pose_line;
+use shared::localization::{localize, LocalizerConfig, MapIndex, QueryModels, QueryReport, Stage};
+use shared::model_runtime::{ModelCatalog, Task};
+use shared::retrieval::GlobalDescriptorModel;
+use shared::semantics::Segmenter;
+
+#[derive(Args, Debug)]
+pub struct QueryArgs {
+    /// The map bundle built by `mapper build`.
+    #[arg(long)]
+    map: PathBuf,
+    /// A folder of query images, or image files.
+    #[arg(long, num_args = 1.., required = true)]
+    images: Vec<PathBuf>,
+    /// Poses of the localized queries, `name qw qx qy qz tx ty tz` (world-to-camera).
+    #[arg(long)]
+    out: PathBuf,
+    /// `name MODEL width height params...` per query (else EXIF, else a default focal).
+    #[arg(long)]
+    intrinsics: Option<PathBuf>,
+    /// Models directory (else SEMLOC_MODELS); needs the map's extractor models.
+    #[arg(long)]
+    models: Option<PathBuf>,
+    /// Per-query JSON report.
+    #[arg(long)]
+    report: Option<PathBuf>,
+    /// Database images retrieved per query.
+    #[arg(long)]
+    top_k: Option<usize>,
+    /// Stages to switch off: scw, scc, multi, cluster, wransac, dcv (comma-separated).
+    #[arg(long, default_value = "")]
+    disable: String,
+    /// TOML file with pipeline thresholds (see LocalizerConfig).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    #[arg(long)]
+    quiet: bool,
+}
+
+fn query_paths(inputs: &[PathBuf]) -> Result<Vec<(String, PathBuf)>> {
+    let mut out = Vec::new();
+    for p in inputs {
+        if p.is_dir() {
+            let mut files: Vec<PathBuf> = std::fs::read_dir(p)
+                .with_context(|| format!("cannot list {}", p.display()))?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|f| f.is_file() && shared::image::has_image_extension(f))
+                .collect();
+            files.sort();
+            for f in files {
+                let name = f.strip_prefix(p).unwrap_or(&f).to_string_lossy().into_owned();
+                out.push((name, f));
+            }
+        } else if p.is_file() {
+            out.push((p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(), p.clone()));
+        } else {
+            bail!("query input {} does not exist", p.display());
+        }
+    }
+    if out.is_empty() {
+        bail!("no query images in {:?}", inputs);
+    }
+    Ok(out)
+}
+
+fn write_atomically(path: &Path, text: &str) -> Result<()> {
+    let tmp = shared::bundle::temporary_path_for(path);
+    std::fs::File::create(&tmp)
+        .and_then(|mut f| f.write_all(text.as_bytes()))
+        .with_context(|| format!("cannot write {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))
+}
+
+fn load_models(bundle: &MapBundle, catalog: Option<&ModelCatalog>, with_depth: bool) -> Result<QueryModels> {
+    let cfg = &bundle.config;
+    let extraction = ExtractionConfig {
+        max_image_size: cfg["max_image_size"].as_u64().unwrap_or(1024) as u32,
+        max_keypoints: cfg["max_keypoints"].as_u64().unwrap_or(4096) as usize,
+        ..Default::default()
+    };
+    let names: Vec<String> = bundle.extractors.iter().map(|e| e.name.clone()).collect();
+    let extractors = build_extractors(&names, catalog, &extraction)
+        .context("the map's extractors must be available to describe queries the same way (pass --models)")?;
+    for (e, rec) in extractors.iter().zip(&bundle.extractors) {
+        if e.fingerprint() != rec.fingerprint {
+            bail!("extractor {} differs from the one the map was built with (model or settings changed); rebuild the map or use the same models", rec.name);
+        }
+    }
+    let seg_name = bundle.models.iter().find(|m| m.task == Task::SemanticSegmentation.as_str()).map(|m| m.name.clone());
+    let segmenter = match (catalog, seg_name) {
+        (Some(c), Some(n)) => Segmenter::from_catalog(c, Some(&n), extraction.max_image_size)?,
+        _ => None,
+    };
+    let depth = match catalog {
+        Some(c) if with_depth => DepthPredictor::from_catalog(c, None, extraction.max_image_size)?,
+        _ => None,
+    };
+    let global = match (catalog, bundle.global_descriptor_kind.strip_prefix("onnx:")) {
+        (Some(c), Some(n)) => GlobalDescriptorModel::from_catalog(c, Some(n), extraction.max_image_size)?,
+        (None, Some(n)) => bail!("the map's global descriptors come from model '{n}': pass --models"),
+        _ => None,
+    };
+    Ok(QueryModels { extractors, segmenter, depth, global })
+}
+
+pub fn run(args: QueryArgs) -> Result<()> {
+    let disabled: BTreeSet<Stage> = Stage::parse_list(&args.disable)?;
+    let mut config: LocalizerConfig = match &args.config {
+        Some(p) => toml::from_str(&std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?)
+            .with_context(|| format!("bad config file {}", p.display()))?,
+        None => LocalizerConfig::default(),
+    };
+    if let Some(k) = args.top_k {
+        config.top_k = k;
+    }
+    let bundle = MapBundle::open(&args.map)?;
+    let catalog = match ModelCatalog::resolve_dir(args.models.as_deref()) {
+        Some(d) => Some(ModelCatalog::load(&d)?),
+        None => None,
+    };
+    let models = load_models(&bundle, catalog.as_ref(), !disabled.contains(&Stage::Dcv))?;
+    let map = MapIndex::new(bundle);
+    let intrinsics = match &args.intrinsics {
+        Some(p) => read_intrinsics(p)?,
+        None => BTreeMap::new(),
+    };
+    let queries = query_paths(&args.images)?;
+    let bar = if args.quiet { ProgressBar::hidden() } else { ProgressBar::new(queries.len() as u64) };
+    bar.set_style(ProgressStyle::with_template("{prefix:>10} [{bar:30}] {pos}/{len} {msg} (eta {eta})").unwrap_or_else(|_| ProgressStyle::default_bar()).progress_chars("=> "));
+    bar.set_prefix("localizing");
+    let mut lines = String::new();
+    let mut reports: Vec<QueryReport> = Vec::new();
+    for (name, path) in &queries {
+        bar.set_message(name.clone());
+        let failed = |why: String| QueryReport { name: name.clone(), failure: Some(why), ..Default::default() };
+        let report = match shared::image::load_rgb(path) {
+            Err(e) => failed(e.to_string()),
+            Ok(image) => match camera_for_image(name, path, image.width(), image.height(), &intrinsics) {
+                Err(e) => failed(e.to_string()),
+                Ok((camera, source)) => match localize(&map, &models, &config, &disabled, name, &image, &camera) {
+                    Err(e) => failed(format!("{e}")),
+                    Ok((mut report, pose, _details)) => {
+                        report.focal_source = serde_json::to_value(source).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default();
+                        if let Some(p) = pose {
+                            lines += &format_pose_line(name, &p);
+                            lines.push('\n');
+                        }
+                        report
+                    }
+                },
+            },
+        };
+        if let Some(why) = &report.failure {
+            bar.println(format!("{name}: not localized: {why}"));
+        }
+        reports.push(report);
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    write_atomically(&args.out, &lines)?;
+    if let Some(r) = &args.report {
+        write_atomically(r, &serde_json::to_string_pretty(&reports)?)?;
+    }
+    let ok = reports.iter().filter(|r| r.localized).count();
+    if !args.quiet {
+        eprintln!("localized {ok} of {} queries; poses in {}", reports.len(), args.out.display());
+    }
+    Ok(())
+}

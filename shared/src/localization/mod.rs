@@ -1,0 +1,478 @@
+//! The query pipeline of the paper (modules ii and iii): retrieval, SCW re-ranking with a
+//! homography check, SCC, multiple extractors, pose clustering, weighted-RANSAC PnP and
+//! DCV. Every stage can be switched off for ablations ([`Stage`]); the report says what
+//! each stage did.
+
+pub mod stages;
+
+use std::collections::BTreeSet;
+use std::time::Instant;
+
+use ::image::RgbImage;
+use nalgebra::Vector3;
+use serde::{Deserialize, Serialize};
+
+use crate::bundle::MapBundle;
+use crate::camera::Camera;
+use crate::depth::DepthPredictor;
+use crate::estimators::{estimate_absolute_pose, estimate_homography, mean_reprojection_error, refine_pose, RansacOptions, Scoring};
+use crate::features::{FeatureSet, LocalFeatureExtractor};
+use crate::geometry::Pose;
+use crate::matching::{match_feature_sets, MatchOptions};
+use crate::retrieval::{top_k_cosine, GlobalDescriptorModel, VladCodebook};
+use crate::semantics::{Segmenter, UNLABELED};
+use crate::{Error, Result};
+use stages::{adaptive_ordinal_cost, largest_pose_cluster, select_candidates, semantic_consistency_check, semantic_consistency_weight, SccVerdict};
+
+/// Stages that `--disable` can switch off.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Stage {
+    Scw,
+    Scc,
+    Multi,
+    Cluster,
+    Wransac,
+    Dcv,
+}
+
+impl Stage {
+    pub const ALL: [Stage; 6] = [Stage::Scw, Stage::Scc, Stage::Multi, Stage::Cluster, Stage::Wransac, Stage::Dcv];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Stage::Scw => "scw",
+            Stage::Scc => "scc",
+            Stage::Multi => "multi",
+            Stage::Cluster => "cluster",
+            Stage::Wransac => "wransac",
+            Stage::Dcv => "dcv",
+        }
+    }
+
+    pub fn parse_list(text: &str) -> Result<BTreeSet<Stage>> {
+        text.split(',')
+            .map(str::trim)
+            .filter(|s| !s.is_empty())
+            .map(|s| {
+                Stage::ALL.into_iter().find(|st| st.name() == s).ok_or_else(|| {
+                    Error::Invalid(format!("unknown stage '{s}' in --disable; stages: scw, scc, multi, cluster, wransac, dcv"))
+                })
+            })
+            .collect()
+    }
+}
+
+/// Thresholds of the pipeline (defaults tuned on the shared data and the synthetic scene).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LocalizerConfig {
+    /// Database images retrieved by global descriptor.
+    pub top_k: usize,
+    /// Eq. 1 weights of homography inliers (S_c) and same-label matches (S_f).
+    pub scw_alpha1: f64,
+    pub scw_alpha2: f64,
+    /// Candidates kept after SCW: at most this many ...
+    pub scw_keep: usize,
+    /// ... with S_R at least this fraction of the best.
+    pub scw_min_ratio: f64,
+    /// Homography RANSAC threshold, pixels.
+    pub homography_threshold_px: f64,
+    /// PnP RANSAC threshold e_t, pixels (scaled by mu in weighted RANSAC, Eq. 6).
+    pub pnp_threshold_px: f64,
+    /// Pose clustering: centres within this fraction of the scene scale ...
+    pub cluster_distance_fraction: f64,
+    /// ... and orientations within this angle belong together.
+    pub cluster_angle_deg: f64,
+    /// A candidate's own pose needs this many inliers to take part in clustering.
+    pub cluster_min_inliers: usize,
+    /// DCV: matches whose normalised adaptive ordinal cost exceeds this are removed.
+    pub dcv_threshold: f64,
+    /// A pose needs at least this many inliers.
+    pub min_inliers: usize,
+    pub ransac_max_iterations: usize,
+    pub seed: u64,
+}
+
+impl Default for LocalizerConfig {
+    fn default() -> Self {
+        LocalizerConfig {
+            top_k: 10,
+            scw_alpha1: 1.0,
+            scw_alpha2: 1.0,
+            scw_keep: 5,
+            scw_min_ratio: 0.2,
+            homography_threshold_px: 12.0,
+            pnp_threshold_px: 8.0,
+            cluster_distance_fraction: 0.1,
+            cluster_angle_deg: 15.0,
+            cluster_min_inliers: 12,
+            dcv_threshold: 3.0,
+            min_inliers: 12,
+            ransac_max_iterations: 10_000,
+            seed: 0,
+        }
+    }
+}
+
+/// The networks a query needs, loaded once.
+pub struct QueryModels {
+    pub extractors: Vec<Box<dyn LocalFeatureExtractor>>,
+    pub segmenter: Option<Segmenter>,
+    pub depth: Option<DepthPredictor>,
+    pub global: Option<GlobalDescriptorModel>,
+}
+
+/// The map, with what the pipeline derives from it once.
+pub struct MapIndex {
+    pub bundle: MapBundle,
+    codebook: Option<VladCodebook>,
+    global_matrix: Vec<f32>,
+    /// Median camera-to-point distance: the unit of pose clustering distances.
+    pub scene_scale: f64,
+}
+
+impl MapIndex {
+    pub fn new(bundle: MapBundle) -> Self {
+        let codebook = bundle.codebook.as_ref().map(|c| VladCodebook { dim: c.dim, centroids: c.centroids.clone() });
+        let dim = bundle.global_descriptor_dim;
+        let global_matrix: Vec<f32> =
+            bundle.global_descriptors.iter().flat_map(|g| if g.len() == dim { g.clone() } else { vec![0.0; dim] }).collect();
+        let mut distances: Vec<f64> = bundle
+            .observations
+            .iter()
+            .step_by((bundle.observations.len() / 20_000).max(1))
+            .filter_map(|o| {
+                let pose = bundle.images.get(o.image as usize)?.pose?;
+                Some((bundle.points.get(o.point_id as usize)?.xyz - pose.center()).norm())
+            })
+            .collect();
+        distances.sort_by(f64::total_cmp);
+        let scene_scale = distances.get(distances.len() / 2).copied().unwrap_or(1.0).max(1e-9);
+        MapIndex { bundle, codebook, global_matrix, scene_scale }
+    }
+}
+
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct CandidateReport {
+    pub image: String,
+    pub global_score: f32,
+    pub matches: usize,
+    pub s_c: usize,
+    pub s_f: usize,
+    pub s_r: f64,
+    pub kept: bool,
+    /// Why a candidate was not used ("scw", "cluster", "no 3D matches", ...).
+    pub rejected_by: Option<String>,
+    pub matches_2d3d: usize,
+    pub pose_inliers: Option<usize>,
+}
+
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct MatchCounts {
+    /// 2D-3D matches per extractor before SCC.
+    pub per_extractor: std::collections::BTreeMap<String, usize>,
+    pub before_scc: usize,
+    pub scc_dynamic: usize,
+    pub scc_label_mismatch: usize,
+    pub after_scc: usize,
+    pub after_cluster: usize,
+    pub ransac_inliers: usize,
+    pub dcv_removed: usize,
+    pub dcv_kept_removal: bool,
+    pub final_inliers: usize,
+}
+
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct QueryReport {
+    pub name: String,
+    pub localized: bool,
+    pub failure: Option<String>,
+    pub pose: Option<[f64; 7]>,
+    pub focal_px: f64,
+    pub focal_source: String,
+    pub candidates: Vec<CandidateReport>,
+    pub counts: MatchCounts,
+    pub mean_reprojection_error_px: Option<f64>,
+    pub timings_ms: std::collections::BTreeMap<String, f64>,
+}
+
+/// One 2D-3D correspondence and where it came from.
+#[derive(Clone, Copy, Debug)]
+pub struct Correspondence {
+    pub pixel: (f64, f64),
+    pub point: Vector3<f64>,
+    pub point_id: u32,
+    pub extractor: usize,
+    pub query_keypoint: usize,
+    pub candidate: usize,
+}
+
+/// What the visualisations need besides the report.
+pub struct QueryDetails {
+    pub features: Vec<FeatureSet>,
+    /// Best kept candidate's image index, and (query keypoint, db keypoint, extractor, SCC verdict).
+    pub best_candidate: Option<usize>,
+    pub best_matches: Vec<(usize, usize, usize, SccVerdict)>,
+    /// Final inliers with DCV cost (normalised), when DCV ran.
+    pub dcv: Vec<(Correspondence, f64, bool)>,
+    pub depth: Option<crate::depth::DepthMap>,
+}
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+/// Localizes one query image. Never makes a pose up: failures come back with a reason.
+pub fn localize(
+    map: &MapIndex,
+    models: &QueryModels,
+    config: &LocalizerConfig,
+    disabled: &BTreeSet<Stage>,
+    name: &str,
+    image: &RgbImage,
+    camera: &Camera,
+) -> Result<(QueryReport, Option<Pose>, QueryDetails)> {
+    let on = |s: Stage| !disabled.contains(&s);
+    let mut report = QueryReport { name: name.to_string(), focal_px: camera.mean_focal(), ..Default::default() };
+    let bundle = &map.bundle;
+
+    // Networks.
+    let t = Instant::now();
+    let mut features = Vec::new();
+    for ex in &models.extractors {
+        let t1 = Instant::now();
+        features.push(ex.extract(image)?);
+        report.timings_ms.insert(format!("net_{}", ex.name()), ms(t1));
+    }
+    let t1 = Instant::now();
+    let label_map = models.segmenter.as_ref().map(|s| s.segment(image)).transpose()?;
+    if let Some(s) = &models.segmenter {
+        report.timings_ms.insert(format!("net_{}", s.name()), ms(t1));
+    }
+    let query_labels: Vec<Vec<u8>> = features
+        .iter()
+        .map(|f| f.keypoints.iter().map(|k| label_map.as_ref().map(|m| m.label_at(k.x, k.y)).unwrap_or(UNLABELED)).collect())
+        .collect();
+    let t1 = Instant::now();
+    let depth = if on(Stage::Dcv) { models.depth.as_ref().map(|d| d.predict(image)).transpose()? } else { None };
+    if let Some(d) = &models.depth {
+        if on(Stage::Dcv) {
+            report.timings_ms.insert(format!("net_{}", d.name()), ms(t1));
+        }
+    }
+    report.timings_ms.insert("networks".into(), ms(t));
+
+    // Retrieval.
+    let t = Instant::now();
+    let query_global = match (&models.global, &map.codebook) {
+        (Some(g), _) => {
+            let t1 = Instant::now();
+            let v = g.describe(image)?;
+            report.timings_ms.insert(format!("net_{}", g.name()), ms(t1));
+            v
+        }
+        (None, Some(cb)) => cb.describe(&features[0].descriptors),
+        (None, None) => return Err(Error::Invalid("the map has no global descriptors and no global model is configured".into())),
+    };
+    let retrieved = top_k_cosine(&query_global, &map.global_matrix, config.top_k);
+    report.timings_ms.insert("retrieval".into(), ms(t));
+
+    // Per candidate: matches per extractor, homography check, SCW (Eq. 1).
+    let t = Instant::now();
+    let extractor_count = if on(Stage::Multi) { features.len() } else { 1 };
+    let mut cand_matches: Vec<Vec<Vec<crate::matching::Match>>> = Vec::new();
+    for &(img, score) in &retrieved {
+        let db = &bundle.images[img];
+        let mut per_extractor = Vec::new();
+        let (mut src, mut dst) = (Vec::new(), Vec::new());
+        let mut same_label = 0;
+        for x in 0..extractor_count {
+            let m = match_feature_sets(&features[x], &db.features[x].features, &MatchOptions::default());
+            for mm in &m {
+                let q = features[x].keypoints[mm.query as usize];
+                let d = db.features[x].features.keypoints[mm.train as usize];
+                src.push((q.x as f64, q.y as f64));
+                dst.push((d.x as f64, d.y as f64));
+                let (lq, ld) = (query_labels[x][mm.query as usize], db.features[x].labels[mm.train as usize]);
+                same_label += (lq != UNLABELED && lq == ld) as usize;
+            }
+            per_extractor.push(m);
+        }
+        let opts = RansacOptions { max_error_px: config.homography_threshold_px, seed: config.seed, max_iterations: 2000, ..Default::default() };
+        let s_c = estimate_homography(&src, &dst, &opts).map(|r| r.num_inliers).unwrap_or(0);
+        let s_r = semantic_consistency_weight(s_c, same_label, config.scw_alpha1, config.scw_alpha2);
+        report.candidates.push(CandidateReport { image: db.name.clone(), global_score: score, matches: src.len(), s_c, s_f: same_label, s_r, ..Default::default() });
+        cand_matches.push(per_extractor);
+    }
+    let weights: Vec<f64> = report.candidates.iter().map(|c| c.s_r).collect();
+    let kept: Vec<usize> = if on(Stage::Scw) {
+        select_candidates(&weights, config.scw_keep, config.scw_min_ratio)
+    } else {
+        (0..report.candidates.len()).take(config.scw_keep).collect()
+    };
+    for (i, c) in report.candidates.iter_mut().enumerate() {
+        c.kept = kept.contains(&i);
+        if !c.kept {
+            c.rejected_by = Some("scw".into());
+        }
+    }
+    let best_weight = kept.iter().map(|&i| weights[i]).fold(0.0, f64::max).max(1e-9);
+    report.timings_ms.insert("matching_scw".into(), ms(t));
+
+    // 2D-3D matches of the kept candidates, SCC.
+    let t = Instant::now();
+    let mut details = QueryDetails { features: Vec::new(), best_candidate: kept.first().map(|&c| retrieved[c].0), best_matches: Vec::new(), dcv: Vec::new(), depth: None };
+    let mut per_candidate: Vec<Vec<Correspondence>> = vec![Vec::new(); report.candidates.len()];
+    for &c in &kept {
+        let img = retrieved[c].0;
+        let db = &bundle.images[img];
+        for (x, ms_) in cand_matches[c].iter().enumerate() {
+            for m in ms_ {
+                let (qk, dk) = (m.query as usize, m.train as usize);
+                let pid = db.features[x].point_ids[dk];
+                let verdict = if pid >= 0 && on(Stage::Scc) {
+                    semantic_consistency_check(query_labels[x][qk], bundle.points[pid as usize].label, &bundle.labels)
+                } else {
+                    SccVerdict::Keep
+                };
+                if Some(img) == details.best_candidate {
+                    details.best_matches.push((qk, dk, x, verdict));
+                }
+                if pid < 0 {
+                    continue;
+                }
+                *report.counts.per_extractor.entry(features[x].extractor.clone()).or_default() += 1;
+                report.counts.before_scc += 1;
+                match verdict {
+                    SccVerdict::Dynamic => report.counts.scc_dynamic += 1,
+                    SccVerdict::LabelMismatch => report.counts.scc_label_mismatch += 1,
+                    SccVerdict::Keep => {
+                        let k = features[x].keypoints[qk];
+                        per_candidate[c].push(Correspondence {
+                            pixel: (k.x as f64, k.y as f64),
+                            point: bundle.points[pid as usize].xyz,
+                            point_id: pid as u32,
+                            extractor: x,
+                            query_keypoint: qk,
+                            candidate: c,
+                        });
+                    }
+                }
+            }
+        }
+        report.candidates[c].matches_2d3d = per_candidate[c].len();
+    }
+    report.counts.after_scc = per_candidate.iter().map(Vec::len).sum();
+    report.timings_ms.insert("matching_2d3d_scc".into(), ms(t));
+
+    // Pose clustering: one pose per candidate from its own matches.
+    let t = Instant::now();
+    let plain = RansacOptions { max_error_px: config.pnp_threshold_px, seed: config.seed, max_iterations: config.ransac_max_iterations, ..Default::default() };
+    let mut used: Vec<usize> = kept.iter().copied().filter(|&c| !per_candidate[c].is_empty()).collect();
+    for &c in &kept {
+        if per_candidate[c].is_empty() {
+            report.candidates[c].rejected_by = Some("no 3D matches".into());
+        }
+    }
+    if on(Stage::Cluster) && used.len() > 1 {
+        let poses: Vec<Option<Pose>> = used
+            .iter()
+            .map(|&c| {
+                let (px, pts): (Vec<_>, Vec<_>) = per_candidate[c].iter().map(|m| (m.pixel, m.point)).unzip();
+                let r = estimate_absolute_pose(camera, &px, &pts, &plain, &Scoring::Inliers)?;
+                report.candidates[c].pose_inliers = Some(r.num_inliers);
+                (r.num_inliers >= config.cluster_min_inliers).then_some(r.model)
+            })
+            .collect();
+        let members = largest_pose_cluster(&poses, config.cluster_distance_fraction * map.scene_scale, config.cluster_angle_deg);
+        if !members.is_empty() {
+            let keep: Vec<usize> = members.iter().map(|&i| used[i]).collect();
+            for &c in &used {
+                if !keep.contains(&c) {
+                    report.candidates[c].rejected_by = Some("cluster".into());
+                }
+            }
+            used = keep;
+        }
+    }
+    report.timings_ms.insert("cluster".into(), ms(t));
+
+    // Pooled matches (one per query keypoint and 3D point), weighted RANSAC PnP (Eq. 6).
+    let t = Instant::now();
+    let mut seen = BTreeSet::new();
+    let mut pool: Vec<Correspondence> = Vec::new();
+    for &c in &used {
+        for m in &per_candidate[c] {
+            if seen.insert((m.extractor, m.query_keypoint, m.point_id)) {
+                pool.push(*m);
+            }
+        }
+    }
+    report.counts.after_cluster = pool.len();
+    if pool.len() < config.min_inliers.max(4) {
+        report.failure = Some(format!("only {} 2D-3D matches after the filters (need {})", pool.len(), config.min_inliers.max(4)));
+        details.features = features;
+        return Ok((report, None, details));
+    }
+    let scoring = if on(Stage::Wransac) {
+        // mu: the candidate's S_R normalised by the best kept one.
+        Scoring::Weighted(pool.iter().map(|m| (weights[m.candidate] / best_weight).clamp(0.05, 1.0)).collect())
+    } else {
+        Scoring::Inliers
+    };
+    let (pixels, points): (Vec<(f64, f64)>, Vec<Vector3<f64>>) = pool.iter().map(|m| (m.pixel, m.point)).unzip();
+    let Some(result) = estimate_absolute_pose(camera, &pixels, &points, &plain, &scoring) else {
+        report.failure = Some("RANSAC found no pose".into());
+        details.features = features;
+        return Ok((report, None, details));
+    };
+    report.timings_ms.insert("ransac".into(), ms(t));
+    let mut inliers: Vec<usize> = (0..pool.len()).filter(|&i| result.inliers[i]).collect();
+    report.counts.ransac_inliers = inliers.len();
+    let subset = |idx: &[usize]| -> (Vec<(f64, f64)>, Vec<Vector3<f64>>) { idx.iter().map(|&i| (pixels[i], points[i])).unzip() };
+    let mut pose = result.model;
+    let (ip, ipts) = subset(&inliers);
+    let mut error = mean_reprojection_error(camera, &ip, &ipts, &pose);
+
+    // DCV: estimated depth (Eq. 3) against predicted depth, by the adaptive ordinal cost (Eq. 4).
+    let t = Instant::now();
+    if let (Some(d), true) = (&depth, inliers.len() > config.min_inliers) {
+        let edv: Vec<f64> = inliers.iter().map(|&i| pose.transform(&points[i]).z).collect();
+        let pdv: Vec<f64> = inliers.iter().map(|&i| d.depth_at(pixels[i].0 as f32, pixels[i].1 as f32) as f64).collect();
+        let cost = adaptive_ordinal_cost(&edv, &pdv);
+        let keep: Vec<usize> = inliers.iter().zip(&cost).filter(|(_, &c)| c <= config.dcv_threshold).map(|(&i, _)| i).collect();
+        let removed = inliers.len() - keep.len();
+        let mut accepted = false;
+        if removed > 0 && keep.len() >= config.min_inliers {
+            let (kp, kpts) = subset(&keep);
+            let refined = refine_pose(camera, &kp, &kpts, &pose, 50);
+            let new_error = mean_reprojection_error(camera, &kp, &kpts, &refined);
+            // The paper's safeguard: keep the removal only if the remaining inliers fit better.
+            if new_error < error {
+                pose = refined;
+                error = new_error;
+                accepted = true;
+            }
+        }
+        details.dcv = inliers.iter().zip(&cost).map(|(&i, &c)| (pool[i], c, c <= config.dcv_threshold)).collect();
+        report.counts.dcv_removed = removed;
+        report.counts.dcv_kept_removal = accepted;
+        if accepted {
+            inliers = keep;
+        }
+    }
+    report.timings_ms.insert("dcv".into(), ms(t));
+    details.depth = depth;
+    details.features = features;
+    report.counts.final_inliers = inliers.len();
+    report.mean_reprojection_error_px = Some(error);
+    if inliers.len() < config.min_inliers {
+        report.failure = Some(format!("only {} inliers (need {})", inliers.len(), config.min_inliers));
+        return Ok((report, None, details));
+    }
+    let (q, tr) = (pose.qvec(), pose.tvec());
+    report.pose = Some([q[0], q[1], q[2], q[3], tr[0], tr[1], tr[2]]);
+    report.localized = true;
+    Ok((report, Some(pose), details))
+}

@@ -1,0 +1,149 @@
+//! The paper's verification stages as pure functions: the semantic consistency weight
+//! (SCW, Eq. 1), the semantic consistency check (SCC), pose clustering against wrong
+//! retrievals, and the adaptive ordinal cost of depth consistency verification (DCV,
+//! Eqs. 3-4).
+
+use crate::geometry::Pose;
+use crate::semantics::{LabelSet, UNLABELED};
+
+/// Eq. 1: S_R = (a1 S_c + a2 S_f) / (a1 + a2), with S_c the homography inliers and S_f
+/// the matches whose two keypoints carry the same semantic label.
+pub fn semantic_consistency_weight(homography_inliers: usize, same_label_matches: usize, alpha1: f64, alpha2: f64) -> f64 {
+    let denom = alpha1 + alpha2;
+    if denom <= 0.0 {
+        return 0.0;
+    }
+    (alpha1 * homography_inliers as f64 + alpha2 * same_label_matches as f64) / denom
+}
+
+/// Candidates kept after SCW re-ranking: the `top_n` highest S_R that reach
+/// `min_ratio` x the best (and are positive), best first.
+pub fn select_candidates(weights: &[f64], top_n: usize, min_ratio: f64) -> Vec<usize> {
+    let best = weights.iter().copied().fold(0.0, f64::max);
+    let mut order: Vec<usize> = (0..weights.len()).filter(|&i| weights[i] > 0.0 && weights[i] >= min_ratio * best).collect();
+    order.sort_by(|&a, &b| weights[b].total_cmp(&weights[a]).then(a.cmp(&b)));
+    order.truncate(top_n);
+    order
+}
+
+/// Why SCC dropped a 2D-3D match.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SccVerdict {
+    Keep,
+    /// The query keypoint lies on a dynamic class (people, vehicles).
+    Dynamic,
+    /// The query keypoint's label differs from the 3D point's majority label.
+    LabelMismatch,
+}
+
+/// SCC for one match: drops query keypoints on dynamic classes, and matches whose two
+/// labels differ. Unlabelled keypoints or points are kept (nothing to compare).
+pub fn semantic_consistency_check(query_label: u8, point_label: u8, labels: &LabelSet) -> SccVerdict {
+    if query_label != UNLABELED && labels.is_dynamic(query_label) {
+        return SccVerdict::Dynamic;
+    }
+    if query_label != UNLABELED && point_label != UNLABELED && query_label != point_label {
+        return SccVerdict::LabelMismatch;
+    }
+    SccVerdict::Keep
+}
+
+/// The largest set of mutually consistent poses: for each pose, the poses within
+/// `max_distance` of its camera centre and `max_angle_deg` of its orientation; the
+/// largest such neighbourhood wins (ties: the earlier pose). Returns the indices of the
+/// members (into `poses`; `None` entries never belong).
+pub fn largest_pose_cluster(poses: &[Option<Pose>], max_distance: f64, max_angle_deg: f64) -> Vec<usize> {
+    let close = |a: &Pose, b: &Pose| a.position_error(b) <= max_distance && a.rotation_error_deg(b) <= max_angle_deg;
+    let mut best: Vec<usize> = Vec::new();
+    for p in poses.iter().flatten() {
+        let members: Vec<usize> = poses.iter().enumerate().filter_map(|(j, q)| q.as_ref().filter(|q| close(p, q)).map(|_| j)).collect();
+        if members.len() > best.len() {
+            best = members;
+        }
+    }
+    best
+}
+
+/// Ranks (0 = smallest) of the values, ties by index.
+fn ranks(v: &[f64]) -> Vec<usize> {
+    let mut order: Vec<usize> = (0..v.len()).collect();
+    order.sort_by(|&a, &b| v[a].total_cmp(&v[b]).then(a.cmp(&b)));
+    let mut r = vec![0; v.len()];
+    for (rank, &i) in order.iter().enumerate() {
+        r[i] = rank;
+    }
+    r
+}
+
+/// The adaptive ordinal cost of DCV (Eq. 4), divided by its mean: for match k with
+/// estimated depth EDV_k (Eq. 3, from the pose) and predicted depth PDV_k (from the depth
+/// network), C_k = |D[i] - D[j]| where D holds the PDVs sorted ascending, i is the rank of
+/// EDV_k among the EDVs and j the rank of PDV_k among the PDVs. Unlike a plain rank
+/// difference, the cost is measured in the predicted depth's own spacing, so a swap of
+/// two nearly equal depths costs little. All zeros when every cost is zero.
+pub fn adaptive_ordinal_cost(estimated_depths: &[f64], predicted_depths: &[f64]) -> Vec<f64> {
+    let n = estimated_depths.len().min(predicted_depths.len());
+    if n == 0 {
+        return Vec::new();
+    }
+    let (edv, pdv) = (&estimated_depths[..n], &predicted_depths[..n]);
+    let mut sorted = pdv.to_vec();
+    sorted.sort_by(f64::total_cmp);
+    let (ri, rj) = (ranks(edv), ranks(pdv));
+    let cost: Vec<f64> = (0..n).map(|k| (sorted[ri[k]] - sorted[rj[k]]).abs()).collect();
+    let mean = cost.iter().sum::<f64>() / n as f64;
+    if mean <= 0.0 {
+        return vec![0.0; n];
+    }
+    cost.iter().map(|c| c / mean).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{UnitQuaternion, Vector3};
+
+    #[test]
+    fn scw_is_the_weighted_mean_of_eq_1() {
+        assert_eq!(semantic_consistency_weight(100, 50, 1.0, 1.0), 75.0);
+        assert_eq!(semantic_consistency_weight(100, 50, 3.0, 1.0), 87.5);
+        assert_eq!(select_candidates(&[10.0, 80.0, 30.0, 79.0, 0.0], 2, 0.3), vec![1, 3]);
+        assert_eq!(select_candidates(&[10.0, 80.0, 30.0], 5, 0.3), vec![1, 2]);
+        assert!(select_candidates(&[0.0, 0.0], 3, 0.5).is_empty());
+    }
+
+    #[test]
+    fn scc_drops_dynamic_and_inconsistent_matches() {
+        let labels = LabelSet { names: vec!["road".into(), "building".into(), "car".into()], dynamic: vec![false, false, true] };
+        assert_eq!(semantic_consistency_check(1, 1, &labels), SccVerdict::Keep);
+        assert_eq!(semantic_consistency_check(1, 0, &labels), SccVerdict::LabelMismatch);
+        assert_eq!(semantic_consistency_check(2, 2, &labels), SccVerdict::Dynamic);
+        assert_eq!(semantic_consistency_check(UNLABELED, 0, &labels), SccVerdict::Keep);
+        assert_eq!(semantic_consistency_check(0, UNLABELED, &labels), SccVerdict::Keep);
+    }
+
+    #[test]
+    fn clustering_rejects_poses_from_wrong_retrievals() {
+        let at = |x: f64, yaw: f64| {
+            let r = UnitQuaternion::from_euler_angles(0.0, yaw.to_radians(), 0.0);
+            Some(Pose { rotation: r, translation: -(r * Vector3::new(x, 0.0, 0.0)) })
+        };
+        let poses = vec![at(0.0, 0.0), at(10.0, 90.0), at(0.1, 2.0), None, at(0.05, -1.0), at(0.0, 60.0)];
+        assert_eq!(largest_pose_cluster(&poses, 0.5, 10.0), vec![0, 2, 4]);
+        assert!(largest_pose_cluster(&[None, None], 1.0, 1.0).is_empty());
+    }
+
+    #[test]
+    fn ordinal_cost_flags_the_match_whose_depth_order_is_wrong() {
+        // Predicted depth is a monotone (non-linear) function of the true depth, except
+        // for match 3, whose 3D point is far although the network sees it near.
+        let edv = [1.0, 2.0, 3.0, 40.0, 5.0, 6.0, 7.0, 8.0];
+        let pdv = [0.10, 0.18, 0.25, 0.05, 0.36, 0.40, 0.43, 0.45];
+        let c = adaptive_ordinal_cost(&edv, &pdv);
+        let worst = (0..c.len()).max_by(|&a, &b| c[a].total_cmp(&c[b])).unwrap();
+        assert_eq!(worst, 3);
+        assert!(c[3] > 2.0, "{c:?}");
+        // A consistent ordering costs nothing, whatever the scale of the prediction.
+        assert!(adaptive_ordinal_cost(&[1.0, 2.0, 3.0], &[10.0, 200.0, 3000.0]).iter().all(|&x| x == 0.0));
+    }
+}
