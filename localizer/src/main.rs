@@ -35,10 +35,13 @@ enum Command {
         thresholds: String,
         #[arg(long)]
         json: bool,
+        /// Print one Markdown table row labelled NAME (for ablation tables).
+        #[arg(long, value_name = "NAME")]
+        row: Option<String>,
     },
 }
 
-fn eval(poses: &PathBuf, gt: &PathBuf, thresholds: &str, json: bool) -> Result<()> {
+fn eval(poses: &PathBuf, gt: &PathBuf, thresholds: &str, json: bool, row: Option<&str>) -> Result<()> {
     let Some(thresholds) = parse_thresholds(thresholds) else {
         bail!("--thresholds must be `metres,degrees` pairs separated by `;`, e.g. \"0.25,2;0.5,5;5,10\", not '{thresholds}'");
     };
@@ -50,6 +53,15 @@ fn eval(poses: &PathBuf, gt: &PathBuf, thresholds: &str, json: bool) -> Result<(
     let ev = evaluate_poses(&estimates, &truth, &thresholds);
     if json {
         println!("{}", serde_json::to_string_pretty(&ev)?);
+    } else if let Some(name) = row {
+        let cells: Vec<String> = ev.recall.iter().map(|r| format!("{:.1}", 100.0 * r.fraction)).collect();
+        println!(
+            "| {name} | {} | {:.3} | {:.3} | {} |",
+            cells.join(" | "),
+            ev.median_position_error_m,
+            ev.median_rotation_error_deg,
+            ev.missing
+        );
     } else {
         for r in &ev.recall {
             println!("({:.2} m, {:.1} deg): {:.1}%", r.meters, r.degrees, 100.0 * r.fraction);
@@ -70,7 +82,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Query(args) => query::run(args),
-        Command::Eval { poses, gt, thresholds, json } => eval(&poses, &gt, &thresholds, json),
+        Command::Eval { poses, gt, thresholds, json, row } => eval(&poses, &gt, &thresholds, json, row.as_deref()),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

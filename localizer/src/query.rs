@@ -165,7 +165,7 @@ pub fn run(args: QueryArgs) -> Result<()> {
             },
         };
         if let Some(why) = &report.failure {
-            bar.println(format!("{name}: not localized: {why}"));
+            bar.suspend(|| eprintln!("{name}: not localized: {why}"));
         }
         reports.push(report);
         bar.inc(1);

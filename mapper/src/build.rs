@@ -214,7 +214,7 @@ pub fn run(args: BuildArgs) -> Result<()> {
         let image = match shared::image::load_rgb(path) {
             Ok(img) => img,
             Err(e) => {
-                bar.println(format!("skipping corrupt image: {e}"));
+                bar.suspend(|| eprintln!("skipping corrupt image: {e}"));
                 corrupt.push(name);
                 bar.inc(1);
                 continue;

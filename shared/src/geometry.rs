@@ -65,6 +65,61 @@ impl Pose {
     }
 }
 
+/// A 7-DoF similarity x' = s R x + t.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Similarity {
+    pub scale: f64,
+    pub rotation: UnitQuaternion<f64>,
+    pub translation: Vector3<f64>,
+}
+
+impl Similarity {
+    pub fn apply(&self, p: &Vector3<f64>) -> Vector3<f64> {
+        self.scale * (self.rotation * p) + self.translation
+    }
+
+    /// A world-to-camera pose of the source frame expressed in the target frame (the
+    /// camera's own frame is rescaled with the world, so depths are in target units).
+    pub fn transform_pose(&self, pose: &Pose) -> Pose {
+        let rotation = pose.rotation * self.rotation.inverse();
+        Pose { rotation, translation: self.scale * pose.translation - rotation * self.translation }
+    }
+}
+
+/// The least-squares similarity mapping `from[i]` to `to[i]` (Umeyama 1991); needs at
+/// least three non-collinear points.
+pub fn fit_similarity(from: &[Vector3<f64>], to: &[Vector3<f64>]) -> Option<Similarity> {
+    let n = from.len();
+    if n < 3 || to.len() != n {
+        return None;
+    }
+    let mean = |v: &[Vector3<f64>]| v.iter().fold(Vector3::zeros(), |a, b| a + b) / n as f64;
+    let (mf, mt) = (mean(from), mean(to));
+    let mut cov = Matrix3::zeros();
+    let mut var = 0.0;
+    for (a, b) in from.iter().zip(to) {
+        let (da, db) = (a - mf, b - mt);
+        cov += db * da.transpose();
+        var += da.norm_squared();
+    }
+    cov /= n as f64;
+    var /= n as f64;
+    let svd = cov.svd(true, true);
+    let (u, vt) = (svd.u?, svd.v_t?);
+    let mut d = Matrix3::identity();
+    if (u * vt).determinant() < 0.0 {
+        d[(2, 2)] = -1.0;
+    }
+    let r = u * d * vt;
+    let sv = svd.singular_values;
+    if var <= 1e-18 || sv[1] <= 1e-12 * sv[0].max(1e-300) {
+        return None;
+    }
+    let scale = (sv[0] * d[(0, 0)] + sv[1] * d[(1, 1)] + sv[2] * d[(2, 2)]) / var;
+    let rotation = UnitQuaternion::from_matrix(&r);
+    Some(Similarity { scale, rotation, translation: mt - scale * (rotation * mf) })
+}
+
 /// Reads a poses file: `name qw qx qy qz tx ty tz` per line (world-to-camera); `#` comments.
 pub fn read_poses(path: &Path) -> Result<BTreeMap<String, Pose>> {
     let mut out = BTreeMap::new();
@@ -125,6 +180,24 @@ mod tests {
         std::fs::write(&f, "x.jpg 1 0 0 0 1 2\n").unwrap();
         assert!(read_poses(&f).unwrap_err().to_string().contains("poses.txt:1"));
         std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn similarity_fit_recovers_a_known_transform_and_moves_poses_with_it() {
+        let truth = Similarity { scale: 2.5, rotation: UnitQuaternion::from_euler_angles(0.3, -0.2, 1.1), translation: Vector3::new(1.0, -4.0, 0.5) };
+        let from: Vec<Vector3<f64>> = (0..9).map(|i| Vector3::new(i as f64, (i * i) as f64 * 0.1, (i % 3) as f64)).collect();
+        let to: Vec<Vector3<f64>> = from.iter().map(|p| truth.apply(p)).collect();
+        let fit = fit_similarity(&from, &to).unwrap();
+        assert!((fit.scale - 2.5).abs() < 1e-9 && fit.rotation.angle_to(&truth.rotation) < 1e-9 && (fit.translation - truth.translation).norm() < 1e-9);
+        let rot = UnitQuaternion::from_euler_angles(0.1, 0.2, 0.3);
+        let pose = Pose { rotation: rot, translation: -(rot * Vector3::new(3.0, 1.0, -2.0)) };
+        let moved = fit.transform_pose(&pose);
+        assert!((moved.center() - truth.apply(&pose.center())).norm() < 1e-9);
+        // A world point keeps its image: same direction in the camera, depth scaled.
+        let p = Vector3::new(0.5, 0.7, 4.0);
+        let (a, b) = (pose.transform(&p), moved.transform(&truth.apply(&p)));
+        assert!((b - 2.5 * a).norm() < 1e-9);
+        assert!(fit_similarity(&from[..2], &to[..2]).is_none());
     }
 
     #[test]

@@ -1,10 +1,10 @@
 //! Geometric estimators for localization, in COLMAP's split of minimal solver, estimator
 //! and RANSAC loop:
 //!
-//! - [`p3p`]: the Lambda Twist P3P minimal solver (Persson and Nordberg, ECCV 2018);
+//! - [`mod@p3p`]: the Lambda Twist P3P minimal solver (Persson and Nordberg, ECCV 2018);
 //! - [`homography`]: the normalised DLT and the transfer error, and RANSAC homographies
 //!   between two images (the inlier count `S_c` of the paper's SCW, Eq. 1);
-//! - [`ransac`]: the generic loop with adaptive stopping, a fixed seed (ChaCha8) and
+//! - [`mod@ransac`]: the generic loop with adaptive stopping, a fixed seed (ChaCha8) and
 //!   LO-RANSAC local optimisation, and the two scorings of the paper:
 //!   - Eq. 5, the standard indicator `T(p, M) = 1` if `e_p < e_t`, else 0
 //!     ([`Scoring::Inliers`]: inlier count, ties broken by the sum of squared errors);
@@ -16,6 +16,9 @@
 //! - [`refine`]: Levenberg-Marquardt pose refinement on pixel reprojection error.
 //!
 //! Everything is a pure function of its inputs (no I/O, deterministic for a seed).
+
+// Negated comparisons such as `!(x > 0.0)` are deliberate here: they also reject NaN.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
 
 pub mod homography;
 pub mod p3p;

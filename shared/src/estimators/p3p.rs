@@ -379,9 +379,12 @@ mod tests {
         let trials = 10_000;
         let mut ok = 0;
         let mut max_solutions = 0;
+        let mut elapsed = std::time::Duration::ZERO;
         for _ in 0..trials {
             let (pose, bearings, points) = random_instance(&mut rng);
+            let t0 = std::time::Instant::now();
             let sols = p3p(&bearings, &points);
+            elapsed += t0.elapsed();
             max_solutions = max_solutions.max(sols.len());
             for s in &sols {
                 // Every solution explains the three points exactly and puts them in front.
@@ -399,6 +402,7 @@ mod tests {
         }
         assert!(max_solutions <= 4);
         let rate = ok as f64 / trials as f64;
+        println!("P3P: true pose found in {ok}/{trials} trials; {:.3} us per call", elapsed.as_secs_f64() * 1e6 / trials as f64);
         assert!(rate > 0.99, "success rate {rate}");
     }
 

@@ -33,14 +33,7 @@ pub fn estimate_absolute_pose(
     if pixels.len() != points.len() || pixels.len() < 3 {
         return None;
     }
-    let bearings: Vec<Vector3<f64>> = pixels
-        .iter()
-        .map(|&(x, y)| {
-            let n = camera.unproject(x, y);
-            Vector3::new(n.x, n.y, 1.0).normalize()
-        })
-        .collect();
-    let est = AbsolutePoseEstimator { camera, pixels, points, bearings };
+    let est = AbsolutePoseEstimator::new(camera, pixels, points);
     let r = ransac(&est, opts, scoring)?;
     Some(RansacReport { model: r.model.pose, inliers: r.inliers, num_inliers: r.num_inliers, score: r.score, iterations: r.iterations })
 }
@@ -65,6 +58,21 @@ pub struct AbsolutePoseEstimator<'a> {
     pub points: &'a [Vector3<f64>],
     /// Unit bearings of the pixels.
     pub bearings: Vec<Vector3<f64>>,
+}
+
+impl<'a> AbsolutePoseEstimator<'a> {
+    /// The estimator for these correspondences (bearings from `camera.unproject`); use it
+    /// with [`super::ransac::evaluate_model`] to score a given pose as RANSAC does.
+    pub fn new(camera: &'a Camera, pixels: &'a [(f64, f64)], points: &'a [Vector3<f64>]) -> Self {
+        let bearings = pixels
+            .iter()
+            .map(|&(x, y)| {
+                let n = camera.unproject(x, y);
+                Vector3::new(n.x, n.y, 1.0).normalize()
+            })
+            .collect();
+        AbsolutePoseEstimator { camera, pixels, points, bearings }
+    }
 }
 
 impl Estimator for AbsolutePoseEstimator<'_> {
@@ -116,7 +124,8 @@ impl Estimator for AbsolutePoseEstimator<'_> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::estimators::synthetic::{cameras, scene, success, visible_point, Scene};
+    use crate::estimators::ransac::evaluate_model;
+    use crate::estimators::synthetic::{cameras, scene, success, Scene};
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
     use rayon::prelude::*;
@@ -252,16 +261,14 @@ mod tests {
         assert!(success(&weighted.model, &a), "Eq. 6 should find the high-weight group");
         assert!(weighted.inliers[..40].iter().filter(|&&x| x).count() >= 38);
         // Weighted inliers are e < mu e_t.
-        let est = AbsolutePoseEstimator {
-            camera: cam,
-            pixels: &pixels,
-            points: &points,
-            bearings: vec![Vector3::z(); pixels.len()],
-        };
+        let est = AbsolutePoseEstimator::new(cam, &pixels, &points);
         let h = PoseHypothesis::new(weighted.model);
-        for i in 0..pixels.len() {
-            assert_eq!(weighted.inliers[i], est.error_sq(&h, i).sqrt() < mu[i] * opts.max_error_px);
+        for (i, m) in mu.iter().enumerate() {
+            assert_eq!(weighted.inliers[i], est.error_sq(&h, i).sqrt() < m * opts.max_error_px);
         }
+        let (mask, count, score) = evaluate_model(&est, &h, &opts, &Scoring::Weighted(mu)).unwrap();
+        assert_eq!((&mask, count), (&weighted.inliers, weighted.num_inliers));
+        assert!((score - weighted.score).abs() < 1e-9);
     }
 
     #[test]
@@ -274,7 +281,6 @@ mod tests {
         assert!(success(&r.model, &s));
         let false_inliers = r.inliers.iter().zip(&s.is_inlier).filter(|(a, b)| **a && !**b).count();
         assert!(false_inliers <= 2, "{false_inliers}");
-        let _ = visible_point;
     }
 
     /// Timing and success rates per outlier ratio (1000 correspondences, single-threaded,

@@ -95,7 +95,7 @@ pub trait Estimator {
 /// Thresholds from [`LO_THRESHOLD_MULTIPLIER`] `* e_t` down to `e_t` in this many steps.
 const LO_STEPS: usize = 4;
 const LO_THRESHOLD_MULTIPLIER: f64 = 3.0;
-/// Repeated re-estimations at `e_t` while the score improves.
+/// Repeated re-estimations at `e_t` while the score improves and the inlier set changes.
 const LO_REPEATS: usize = 4;
 
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -159,8 +159,8 @@ impl Criterion {
             Some(thr) => {
                 let need = bound.map_or(f64::NEG_INFINITY, |b| b.value);
                 let mut value = 0.0;
-                for i in 0..n {
-                    let t = thr[i] * scale_sq;
+                for (i, &t) in thr.iter().enumerate() {
+                    let t = t * scale_sq;
                     let e = est.error_sq(model, i);
                     if e < t {
                         count += 1;
@@ -467,9 +467,9 @@ mod tests {
         assert!((weighted.model.0 - 0.5).abs() < 0.02, "{:?}", weighted.model);
         // The score is the sum of Eq. 6 and the inliers are e < mu e_t.
         let mut expect = 0.0;
-        for i in 0..pts.len() {
+        for (i, m) in mu.iter().enumerate() {
             let e = est.error_sq(&weighted.model, i).sqrt();
-            let t = mu[i] * opts.max_error_px;
+            let t = m * opts.max_error_px;
             assert_eq!(weighted.inliers[i], e < t);
             if e < t {
                 expect += 1.0 - (e / t).powi(2);

@@ -176,7 +176,8 @@ pub struct MatchCounts {
     pub scc_dynamic: usize,
     pub scc_label_mismatch: usize,
     pub after_scc: usize,
-    pub after_cluster: usize,
+    /// Unique (extractor, query keypoint, 3D point) matches of the candidates left after clustering.
+    pub pooled: usize,
     pub ransac_inliers: usize,
     pub dcv_removed: usize,
     pub dcv_kept_removal: bool,
@@ -409,7 +410,7 @@ pub fn localize(
             }
         }
     }
-    report.counts.after_cluster = pool.len();
+    report.counts.pooled = pool.len();
     if pool.len() < config.min_inliers.max(4) {
         report.failure = Some(format!("only {} 2D-3D matches after the filters (need {})", pool.len(), config.min_inliers.max(4)));
         details.features = features;

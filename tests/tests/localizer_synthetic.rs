@@ -1,0 +1,82 @@
+//! `localizer query` end to end on the synthetic scene (cars moved, lighting changed),
+//! with the real models, and on bad input.
+
+mod common;
+use common::*;
+use std::path::Path;
+
+fn build_map(scene: &Path, out: &Path) {
+    let o = run(
+        "mapper",
+        &[
+            "build", "--images", s(&scene.join("mapping")), "--out", s(out), "--models", s(&models()), "--features", "r2d2,disk",
+            "--max-image-size", "640", "--intrinsics", s(&scene.join("intrinsics.txt")), "--poses", s(&scene.join("mapping_poses.txt")), "--quiet",
+        ],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+}
+
+#[test]
+fn synthetic_queries_are_localized_within_a_quarter_metre_and_two_degrees() {
+    let dir = TempDir::new("loc");
+    let scene = dir.join("scene");
+    synthetic_scene(&scene, &["--seed", "11", "--mapping", "10", "--queries", "4", "--no-depth-preview"]);
+    let map = dir.join("map.db");
+    build_map(&scene, &map);
+
+    // Queries: the four renders, a corrupt file, and one with intrinsics of another size.
+    let queries = dir.join("queries");
+    std::fs::create_dir_all(&queries).unwrap();
+    for e in std::fs::read_dir(scene.join("queries")).unwrap() {
+        let p = e.unwrap().path();
+        std::fs::copy(&p, queries.join(p.file_name().unwrap())).unwrap();
+    }
+    std::fs::write(queries.join("zz_broken.png"), b"not a png").unwrap();
+    let mut intr = std::fs::read_to_string(scene.join("queries_intrinsics.txt")).unwrap();
+    std::fs::copy(scene.join("queries/query_000.png"), queries.join("zz_resized.png")).unwrap();
+    intr += "zz_resized.png PINHOLE 1280 960 1152 1152 640 480\n";
+    let intr_path = dir.join("intrinsics.txt");
+    std::fs::write(&intr_path, intr).unwrap();
+
+    let poses = dir.join("poses.txt");
+    let report = dir.join("report.json");
+    let o = run(
+        "localizer",
+        &["query", "--map", s(&map), "--images", s(&queries), "--out", s(&poses), "--intrinsics", s(&intr_path), "--models", s(&models()), "--report", s(&report)],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    let e = stderr(&o);
+    assert!(e.contains("zz_broken.png") && e.contains("zz_resized.png") && e.contains("1280x960"), "{e}");
+
+    let ev = run("localizer", &["eval", "--poses", s(&poses), "--gt", s(&scene.join("queries_poses.txt")), "--json"]);
+    let v: serde_json::Value = serde_json::from_slice(&ev.stdout).unwrap();
+    println!("{v}");
+    assert_eq!(v["total"], 4);
+    assert_eq!(v["recall"][0]["fraction"].as_f64().unwrap(), 1.0, "{v}");
+
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    let entries = r.as_array().unwrap();
+    assert_eq!(entries.len(), 6);
+    let first = &entries[0];
+    assert_eq!(first["localized"], true);
+    assert!(first["counts"]["scc_dynamic"].as_u64().unwrap() > 0 || first["counts"]["scc_label_mismatch"].as_u64().unwrap() > 0, "{first}");
+    for key in ["net_r2d2", "net_disk", "net_espnet", "net_pydnet", "retrieval", "matching_scw", "ransac", "dcv"] {
+        assert!(first["timings_ms"][key].is_number(), "timing {key} missing: {first}");
+    }
+    assert_eq!(first["focal_source"], "file");
+    assert!(entries.iter().any(|q| q["name"] == "zz_broken.png" && q["localized"] == false && q["failure"].as_str().unwrap().contains("zz_broken.png")));
+
+    // A bundle of another schema version, and a truncated bundle, are refused by name.
+    let other = dir.join("other.db");
+    std::fs::copy(&map, &other).unwrap();
+    let db = rusqlite::Connection::open(&other).unwrap();
+    db.execute("UPDATE metadata SET value = '99' WHERE key = 'schema_version'", []).unwrap();
+    drop(db);
+    let o = run("localizer", &["query", "--map", s(&other), "--images", s(&queries), "--out", s(&dir.join("p2.txt")), "--models", s(&models())]);
+    assert!(!o.status.success() && stderr(&o).contains("schema version 99") && stderr(&o).contains("other.db"), "{}", stderr(&o));
+    let truncated = dir.join("truncated.db");
+    let bytes = std::fs::read(&map).unwrap();
+    std::fs::write(&truncated, &bytes[..bytes.len() / 3]).unwrap();
+    let o = run("localizer", &["query", "--map", s(&truncated), "--images", s(&queries), "--out", s(&dir.join("p3.txt")), "--models", s(&models())]);
+    assert!(!o.status.success() && stderr(&o).contains("truncated.db"), "{}", stderr(&o));
+}
