@@ -35,20 +35,66 @@ enum Command {
         thresholds: String,
         #[arg(long)]
         json: bool,
+        /// Evaluate in the frame of this map bundle: the ground truth (e.g. poses from a
+        /// reconstruction of all images) is brought into the map's frame by the 7-DoF
+        /// similarity that best maps its camera centres of the map's registered images onto
+        /// the map's; only images that are not in the map are evaluated.
+        #[arg(long, value_name = "BUNDLE")]
+        align_to_map: Option<PathBuf>,
+        /// With --align-to-map: position errors and metre thresholds become fractions of
+        /// the map's scene scale (median camera-to-point distance).
+        #[arg(long, requires = "align_to_map")]
+        relative: bool,
         /// Print one Markdown table row labelled NAME (for ablation tables).
         #[arg(long, value_name = "NAME")]
         row: Option<String>,
     },
 }
 
-fn eval(poses: &PathBuf, gt: &PathBuf, thresholds: &str, json: bool, row: Option<&str>) -> Result<()> {
+struct EvalArgs<'a> {
+    poses: &'a PathBuf,
+    gt: &'a PathBuf,
+    thresholds: &'a str,
+    json: bool,
+    row: Option<&'a str>,
+    align_to_map: Option<&'a PathBuf>,
+    relative: bool,
+}
+
+fn eval(a: EvalArgs<'_>) -> Result<()> {
+    let EvalArgs { poses, gt, thresholds, json, row, align_to_map, relative } = a;
     let Some(thresholds) = parse_thresholds(thresholds) else {
         bail!("--thresholds must be `metres,degrees` pairs separated by `;`, e.g. \"0.25,2;0.5,5;5,10\", not '{thresholds}'");
     };
-    let estimates = read_poses(poses)?;
-    let truth = read_poses(gt)?;
+    let mut estimates = read_poses(poses)?;
+    if row.is_some() && json {
+        bail!("--row and --json are alternatives");
+    }
+    let mut truth = read_poses(gt)?;
     if truth.is_empty() {
         bail!("the ground-truth file {} holds no poses", gt.display());
+    }
+    if let Some(bundle_path) = align_to_map {
+        let bundle = shared::bundle::MapBundle::open(bundle_path)?;
+        let registered: Vec<(&str, shared::geometry::Pose)> = bundle.images.iter().filter_map(|i| Some((i.name.as_str(), i.pose?))).collect();
+        let common: Vec<&(&str, shared::geometry::Pose)> = registered.iter().filter(|(n, _)| truth.contains_key(*n)).collect();
+        let from: Vec<_> = common.iter().map(|(n, _)| truth[*n].center()).collect();
+        let to: Vec<_> = common.iter().map(|(_, p)| p.center()).collect();
+        let Some(sim) = shared::geometry::fit_similarity(&from, &to) else {
+            bail!("cannot align {} to {}: they share only {} registered images (need 3 not on a line)", gt.display(), bundle_path.display(), common.len());
+        };
+        let in_map: std::collections::BTreeSet<&str> = bundle.images.iter().map(|i| i.name.as_str()).collect();
+        truth = truth.into_iter().filter(|(n, _)| !in_map.contains(n.as_str())).map(|(n, p)| (n, sim.transform_pose(&p))).collect();
+        if relative {
+            let scale = bundle.scene_scale();
+            // Dividing every world coordinate by the scale turns metres into fractions of the scene.
+            let shrink = |p: &shared::geometry::Pose| shared::geometry::Pose { rotation: p.rotation, translation: p.translation / scale };
+            estimates = estimates.iter().map(|(n, p)| (n.clone(), shrink(p))).collect();
+            truth = truth.iter().map(|(n, p)| (n.clone(), shrink(p))).collect();
+        }
+        if truth.is_empty() {
+            bail!("after alignment no ground-truth image is left to evaluate: every image of {} is in the map", gt.display());
+        }
     }
     let ev = evaluate_poses(&estimates, &truth, &thresholds);
     if json {
@@ -82,7 +128,15 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Query(args) => query::run(args),
-        Command::Eval { poses, gt, thresholds, json, row } => eval(&poses, &gt, &thresholds, json, row.as_deref()),
+        Command::Eval { poses, gt, thresholds, json, row, align_to_map, relative } => eval(EvalArgs {
+            poses: &poses,
+            gt: &gt,
+            thresholds: &thresholds,
+            json,
+            row: row.as_deref(),
+            align_to_map: align_to_map.as_ref(),
+            relative,
+        }),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -163,6 +163,22 @@ pub fn temporary_path_for(target: &Path) -> PathBuf {
 }
 
 impl MapBundle {
+    /// The scene scale: median distance from a registered camera to the 3D points it
+    /// observes (sampled over at most ~20,000 observations). 1 for an empty map.
+    pub fn scene_scale(&self) -> f64 {
+        let mut distances: Vec<f64> = self
+            .observations
+            .iter()
+            .step_by((self.observations.len() / 20_000).max(1))
+            .filter_map(|o| {
+                let pose = self.images.get(o.image as usize)?.pose?;
+                Some((self.points.get(o.point_id as usize)?.xyz - pose.center()).norm())
+            })
+            .collect();
+        distances.sort_by(f64::total_cmp);
+        distances.get(distances.len() / 2).copied().unwrap_or(1.0).max(1e-9)
+    }
+
     /// Writes the bundle to a temporary file and renames it to `path` when complete.
     pub fn write(&self, path: &Path) -> Result<()> {
         let tmp = temporary_path_for(path);

@@ -138,17 +138,7 @@ impl MapIndex {
         let dim = bundle.global_descriptor_dim;
         let global_matrix: Vec<f32> =
             bundle.global_descriptors.iter().flat_map(|g| if g.len() == dim { g.clone() } else { vec![0.0; dim] }).collect();
-        let mut distances: Vec<f64> = bundle
-            .observations
-            .iter()
-            .step_by((bundle.observations.len() / 20_000).max(1))
-            .filter_map(|o| {
-                let pose = bundle.images.get(o.image as usize)?.pose?;
-                Some((bundle.points.get(o.point_id as usize)?.xyz - pose.center()).norm())
-            })
-            .collect();
-        distances.sort_by(f64::total_cmp);
-        let scene_scale = distances.get(distances.len() / 2).copied().unwrap_or(1.0).max(1e-9);
+        let scene_scale = bundle.scene_scale();
         MapIndex { bundle, codebook, global_matrix, scene_scale }
     }
 }

@@ -1,0 +1,50 @@
+#!/usr/bin/env bash
+# Leave-one-out localization on ../shared/data/sacre_coeur: for each image, a map from
+# the other 9 (SfM) and a query of the held-out one. Pseudo ground truth comes from the
+# reconstruction of all 10, brought into each map's frame by a 7-DoF similarity fitted
+# on the 9 shared cameras (`localizer eval --align-to-map`). Success: rotation error
+# <= 2 deg and position error <= 2% of the map's scene scale (median camera-to-point
+# distance). Features are cached, so only the first map pays for the networks.
+#
+#   scripts/leave_one_out.sh [WORK_DIR] [--max-image-size N]   (default: ./leave_one_out, 1024)
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+work="${1:-$root/leave_one_out}"
+shift || true
+size=1024
+if [ "${1:-}" = "--max-image-size" ]; then size="$2"; fi
+images="$root/../shared/data/sacre_coeur"
+models="${SEMLOC_MODELS:-$root/../shared/models}"
+bin="$root/target/release"
+mkdir -p "$work"
+[ -x "$bin/localizer" ] || (cd "$root" && cargo build --release --workspace --quiet)
+common=(--models "$models" --features r2d2,disk --max-image-size "$size" --cache "$work/features.sqlite" --quiet)
+
+"$bin/mapper" build --images "$images" --out "$work/full.db" "${common[@]}"
+"$bin/mapper" export-poses "$work/full.db" --out "$work/full_poses.txt"
+
+echo "| held-out image | within (2% of scene, 2 deg) | position error / scene scale | rotation error deg | missing |"
+echo "|---|---|---|---|---|"
+ok=0; total=0
+for img in "$images"/*.jpg; do
+  name="$(basename "$img")"
+  fold="$work/fold_${name%.jpg}"
+  rm -rf "$fold" && mkdir -p "$fold/db" "$fold/query"
+  for other in "$images"/*.jpg; do
+    [ "$other" = "$img" ] || ln -s "$other" "$fold/db/"
+  done
+  ln -s "$img" "$fold/query/"
+  "$bin/mapper" build --images "$fold/db" --out "$fold/map.db" "${common[@]}"
+  "$bin/localizer" query --map "$fold/map.db" --images "$fold/query" --out "$fold/poses.txt" \
+    --models "$models" --report "$fold/report.json" --quiet
+  row="$("$bin/localizer" eval --poses "$fold/poses.txt" --gt "$work/full_poses.txt" \
+    --align-to-map "$fold/map.db" --relative --thresholds "0.02,2" --row "$name")"
+  # row: | name | recall% | median pos | median rot | missing |
+  pct="$(echo "$row" | awk -F'|' '{gsub(/ /,"",$3); print $3}')"
+  pos="$(echo "$row" | awk -F'|' '{print $4}')"; rot="$(echo "$row" | awk -F'|' '{print $5}')"; miss="$(echo "$row" | awk -F'|' '{print $6}')"
+  verdict=no; if [ "$pct" = "100.0" ]; then verdict=yes; ok=$((ok + 1)); fi
+  total=$((total + 1))
+  echo "| $name | $verdict |$pos|$rot|$miss|"
+done
+echo
+echo "localized within (2% of scene scale, 2 deg): $ok of $total"
