@@ -9,11 +9,12 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use shared::bundle::MapBundle;
-use shared::camera::{camera_for_image, read_intrinsics};
+use shared::camera::{camera_for_image, read_intrinsics, IntrinsicsSource};
 use shared::depth::DepthPredictor;
 use shared::features::{build_extractors, ExtractionConfig};
 use shared::geometry::format_pose_line;
-use shared::localization::{localize, LocalizerConfig, MapIndex, QueryModels, QueryReport, Stage};
+use shared::localization::stages::SccVerdict;
+use shared::localization::{localize, LocalizerConfig, MapIndex, QueryDetails, QueryModels, QueryReport, Stage};
 use shared::model_runtime::{ModelCatalog, Task};
 use shared::retrieval::GlobalDescriptorModel;
 use shared::semantics::Segmenter;
@@ -44,6 +45,10 @@ pub struct QueryArgs {
     /// Stages to switch off: scw, scc, multi, cluster, wransac, dcv (comma-separated).
     #[arg(long, default_value = "")]
     disable: String,
+    /// Write pictures here: matches kept (cyan) and rejected by SCC (red) against the best
+    /// candidate, and the depth map beside the inliers coloured by DCV.
+    #[arg(long)]
+    viz: Option<PathBuf>,
     /// TOML file with pipeline thresholds (see LocalizerConfig).
     #[arg(long)]
     config: Option<PathBuf>,
@@ -117,6 +122,38 @@ fn load_models(bundle: &MapBundle, catalog: Option<&ModelCatalog>, with_depth: b
     Ok(QueryModels { extractors, segmenter, depth, global })
 }
 
+/// At most this many match lines per picture, evenly sampled, so that a person can read it.
+const VIZ_MAX_LINES: usize = 150;
+
+fn write_viz(dir: &Path, name: &str, query: &image::RgbImage, map: &MapIndex, details: &QueryDetails) -> Result<()> {
+    use shared::viz::{depth_figure, matches_figure, CYAN, RED};
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let stem = Path::new(name).file_stem().map(|s| s.to_string_lossy().replace('/', "_")).unwrap_or_default();
+    if let Some(best) = details.best_candidate {
+        let db = &map.bundle.images[best];
+        let folder = map.bundle.config["images_folder"].as_str().unwrap_or(".");
+        let db_path = Path::new(folder).join(&db.name);
+        let db_image = shared::image::load_rgb(&db_path).with_context(|| format!("the map's image {} is not readable", db_path.display()))?;
+        let step = (details.best_matches.len() / VIZ_MAX_LINES).max(1);
+        let lines: Vec<_> = details
+            .best_matches
+            .iter()
+            .step_by(step)
+            .map(|&(qk, dk, x, verdict)| {
+                let q = details.features[x].keypoints[qk];
+                let d = db.features[x].features.keypoints[dk];
+                ((q.x, q.y), (d.x, d.y), if verdict == SccVerdict::Keep { CYAN } else { RED })
+            })
+            .collect();
+        matches_figure(query, &db_image, &lines, 480).save(dir.join(format!("{stem}_scc.png")))?;
+    }
+    if let Some(depth) = &details.depth {
+        let points: Vec<_> = details.dcv.iter().map(|(c, _, ok)| ((c.pixel.0 as f32, c.pixel.1 as f32), if *ok { CYAN } else { RED })).collect();
+        depth_figure(query, depth, &points, 480).save(dir.join(format!("{stem}_dcv.png")))?;
+    }
+    Ok(())
+}
+
 pub fn run(args: QueryArgs) -> Result<()> {
     let disabled: BTreeSet<Stage> = Stage::parse_list(&args.disable)?;
     let mut config: LocalizerConfig = match &args.config {
@@ -151,10 +188,17 @@ pub fn run(args: QueryArgs) -> Result<()> {
             Err(e) => failed(e.to_string()),
             Ok(image) => match camera_for_image(name, path, image.width(), image.height(), &intrinsics) {
                 Err(e) => failed(e.to_string()),
-                Ok((camera, source)) => match localize(&map, &models, &config, &disabled, name, &image, &camera) {
+                Ok((camera, source)) => match localize(&map, &models, &config, &disabled, name, &image, &camera, source == IntrinsicsSource::File) {
                     Err(e) => failed(format!("{e}")),
-                    Ok((mut report, pose, _details)) => {
-                        report.focal_source = serde_json::to_value(source).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default();
+                    Ok((mut report, pose, details)) => {
+                        if let Some(dir) = &args.viz {
+                            if let Err(e) = write_viz(dir, name, &image, &map, &details) {
+                                bar.suspend(|| eprintln!("{name}: no pictures: {e:#}"));
+                            }
+                        }
+                        if report.focal_source.is_empty() {
+                            report.focal_source = serde_json::to_value(source).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default();
+                        }
                         if let Some(p) = pose {
                             lines += &format_pose_line(name, &p);
                             lines.push('\n');

@@ -467,7 +467,7 @@ pub fn run(args: BuildArgs) -> Result<()> {
         config: serde_json::json!({
             "extractors": names, "max_image_size": args.max_image_size, "max_keypoints": args.max_keypoints,
             "pairs": args.pairs, "num_pairs": pairs.len(), "sfm_mode": mode, "vlad_words": args.vlad_words,
-            "images_folder": args.images.display().to_string(),
+            "images_folder": args.images.canonicalize().unwrap_or_else(|_| args.images.clone()).display().to_string(),
         }),
         models,
         labels: segmenter.as_ref().map(|s| s.labels.clone()).unwrap_or_else(LabelSet::default),

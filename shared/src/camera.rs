@@ -173,6 +173,19 @@ impl Camera {
         Vector2::new(u, v)
     }
 
+    /// The same camera with its focal length(s) multiplied by `factor`.
+    pub fn with_focal_scale(&self, factor: f64) -> Camera {
+        let mut c = self.clone();
+        match self.model {
+            CameraModel::SimplePinhole | CameraModel::SimpleRadial | CameraModel::Radial => c.params[0] *= factor,
+            CameraModel::Pinhole | CameraModel::OpenCv => {
+                c.params[0] *= factor;
+                c.params[1] *= factor;
+            }
+        }
+        c
+    }
+
     /// True when the camera is for an image of exactly this size.
     pub fn fits_image(&self, width: u32, height: u32) -> bool {
         self.width == width && self.height == height

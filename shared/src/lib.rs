@@ -24,5 +24,6 @@ pub mod bundle;
 pub mod localization;
 pub mod plot;
 pub mod sfm;
+pub mod viz;
 
 pub use error::{Error, Result};

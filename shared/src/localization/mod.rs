@@ -92,6 +92,9 @@ pub struct LocalizerConfig {
     pub min_inliers: usize,
     pub ransac_max_iterations: usize,
     pub seed: u64,
+    /// For queries without known intrinsics (no file line, no EXIF): search the focal
+    /// length that minimises the inliers' reprojection error, from half to twice the guess.
+    pub estimate_unknown_focal: bool,
 }
 
 impl Default for LocalizerConfig {
@@ -111,6 +114,7 @@ impl Default for LocalizerConfig {
             min_inliers: 12,
             ransac_max_iterations: 10_000,
             seed: 0,
+            estimate_unknown_focal: true,
         }
     }
 }
@@ -223,6 +227,7 @@ pub fn localize(
     name: &str,
     image: &RgbImage,
     camera: &Camera,
+    focal_known: bool,
 ) -> Result<(QueryReport, Option<Pose>, QueryDetails)> {
     let on = |s: Stage| !disabled.contains(&s);
     let mut report = QueryReport { name: name.to_string(), focal_px: camera.mean_focal(), ..Default::default() };
@@ -413,11 +418,41 @@ pub fn localize(
         Scoring::Inliers
     };
     let (pixels, points): (Vec<(f64, f64)>, Vec<Vector3<f64>>) = pool.iter().map(|m| (m.pixel, m.point)).unzip();
-    let Some(result) = estimate_absolute_pose(camera, &pixels, &points, &plain, &scoring) else {
+    let Some(mut result) = estimate_absolute_pose(camera, &pixels, &points, &plain, &scoring) else {
         report.failure = Some("RANSAC found no pose".into());
         details.features = features;
         return Ok((report, None, details));
     };
+    // Unknown intrinsics: a coarse-to-fine search of the focal length on the inliers, then
+    // RANSAC again with the camera found.
+    let mut estimated_camera = None;
+    if !focal_known && config.estimate_unknown_focal && result.num_inliers >= config.min_inliers {
+        let idx: Vec<usize> = (0..pool.len()).filter(|&i| result.inliers[i]).collect();
+        let (ip, ipts): (Vec<(f64, f64)>, Vec<Vector3<f64>>) = idx.iter().map(|&i| (pixels[i], points[i])).unzip();
+        let fit = |factor: f64| {
+            let cam = camera.with_focal_scale(factor);
+            let p = refine_pose(&cam, &ip, &ipts, &result.model, 30);
+            (mean_reprojection_error(&cam, &ip, &ipts, &p), factor)
+        };
+        let coarse = (-12..=12).map(|k| fit(2f64.powf(k as f64 / 12.0))).min_by(|a, b| a.0.total_cmp(&b.0));
+        if let Some((_, f0)) = coarse {
+            let fine = (-6..=6).map(|k| fit(f0 * 2f64.powf(k as f64 / 72.0))).min_by(|a, b| a.0.total_cmp(&b.0));
+            if let Some((_, f1)) = fine {
+                let cam = camera.with_focal_scale(f1);
+                if let Some(r) = estimate_absolute_pose(&cam, &pixels, &points, &plain, &scoring) {
+                    if r.num_inliers >= result.num_inliers {
+                        result = r;
+                        estimated_camera = Some(cam);
+                    }
+                }
+            }
+        }
+    }
+    let camera = estimated_camera.as_ref().unwrap_or(camera);
+    report.focal_px = camera.mean_focal();
+    if estimated_camera.is_some() {
+        report.focal_source = "estimated".into();
+    }
     report.timings_ms.insert("ransac".into(), ms(t));
     let mut inliers: Vec<usize> = (0..pool.len()).filter(|&i| result.inliers[i]).collect();
     report.counts.ransac_inliers = inliers.len();
