@@ -42,12 +42,20 @@ fn synthetic_queries_are_localized_within_a_quarter_metre_and_two_degrees() {
     let report = dir.join("report.json");
     let o = run(
         "localizer",
-        &["query", "--map", s(&map), "--images", s(&queries), "--out", s(&poses), "--intrinsics", s(&intr_path), "--models", s(&models()), "--report", s(&report)],
+        &[
+            "query", "--map", s(&map), "--images", s(&queries), "--out", s(&poses), "--intrinsics", s(&intr_path), "--models", s(&models()),
+            "--report", s(&report), "--viz", s(&dir.join("viz")),
+        ],
     );
     assert!(o.status.success(), "{}", stderr(&o));
     let e = stderr(&o);
     assert!(e.contains("zz_broken.png") && e.contains("zz_resized.png") && e.contains("1280x960"), "{e}");
 
+    for picture in ["query_000_scc.png", "query_000_dcv.png"] {
+        let img = image::open(dir.join("viz").join(picture)).unwrap_or_else(|e| panic!("{picture}: {e}")).to_rgb8();
+        assert_eq!(img.height(), 480);
+        assert!(img.pixels().any(|p| p.0 == [0, 255, 255]), "{picture} shows no cyan match");
+    }
     let ev = run("localizer", &["eval", "--poses", s(&poses), "--gt", s(&scene.join("queries_poses.txt")), "--json"]);
     let v: serde_json::Value = serde_json::from_slice(&ev.stdout).unwrap();
     println!("{v}");
