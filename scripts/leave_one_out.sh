@@ -6,13 +6,25 @@
 # <= 2 deg and position error <= 2% of the map's scene scale (median camera-to-point
 # distance). Features are cached, so only the first map pays for the networks.
 #
-#   scripts/leave_one_out.sh [WORK_DIR] [--max-image-size N]   (default: ./leave_one_out, 1024)
+# With --known-intrinsics, each query gets its camera as calibrated by the reconstruction
+# of all 10 (`mapper export-intrinsics`); without it the query's focal length is unknown
+# and searched on the inliers (no EXIF in these photos), with no lens distortion.
+#
+#   scripts/leave_one_out.sh [WORK_DIR] [--max-image-size N] [--known-intrinsics]
+#   (defaults: ./leave_one_out, 1024)
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 work="${1:-$root/leave_one_out}"
 shift || true
 size=1024
-if [ "${1:-}" = "--max-image-size" ]; then size="$2"; fi
+known=0
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --max-image-size) size="$2"; shift 2 ;;
+    --known-intrinsics) known=1; shift ;;
+    *) echo "unknown option $1" >&2; exit 2 ;;
+  esac
+done
 images="$root/../shared/data/sacre_coeur"
 models="${SEMLOC_MODELS:-$root/../shared/models}"
 bin="$root/target/release"
@@ -22,6 +34,11 @@ common=(--models "$models" --features r2d2,disk --max-image-size "$size" --cache
 
 "$bin/mapper" build --images "$images" --out "$work/full.db" "${common[@]}"
 "$bin/mapper" export-poses "$work/full.db" --out "$work/full_poses.txt"
+query_intrinsics=()
+if [ "$known" = 1 ]; then
+  "$bin/mapper" export-intrinsics "$work/full.db" --out "$work/full_intrinsics.txt"
+  query_intrinsics=(--intrinsics "$work/full_intrinsics.txt")
+fi
 
 echo "| held-out image | within (2% of scene, 2 deg) | position error / scene scale | rotation error deg | missing |"
 echo "|---|---|---|---|---|"
@@ -36,7 +53,7 @@ for img in "$images"/*.jpg; do
   ln -s "$img" "$fold/query/"
   "$bin/mapper" build --images "$fold/db" --out "$fold/map.db" "${common[@]}"
   "$bin/localizer" query --map "$fold/map.db" --images "$fold/query" --out "$fold/poses.txt" \
-    --models "$models" --report "$fold/report.json" --quiet
+    --models "$models" --report "$fold/report.json" "${query_intrinsics[@]}" --quiet
   row="$("$bin/localizer" eval --poses "$fold/poses.txt" --gt "$work/full_poses.txt" \
     --align-to-map "$fold/map.db" --relative --thresholds "0.02,2" --row "$name")"
   # row: | name | recall% | median pos | median rot | missing |

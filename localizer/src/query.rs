@@ -52,6 +52,10 @@ pub struct QueryArgs {
     /// TOML file with pipeline thresholds (see LocalizerConfig).
     #[arg(long)]
     config: Option<PathBuf>,
+    /// Override one threshold, `name=value` (the LocalizerConfig field names, e.g.
+    /// `--set dcv_threshold=2.5 --set scw_alpha2=2`); applied after --config.
+    #[arg(long = "set", value_name = "NAME=VALUE")]
+    overrides: Vec<String>,
     #[arg(long)]
     quiet: bool,
 }
@@ -161,6 +165,20 @@ pub fn run(args: QueryArgs) -> Result<()> {
             .with_context(|| format!("bad config file {}", p.display()))?,
         None => LocalizerConfig::default(),
     };
+    if !args.overrides.is_empty() {
+        let mut table = toml::Table::try_from(&config).context("cannot represent the configuration")?;
+        for o in &args.overrides {
+            let Some((key, value)) = o.split_once('=') else {
+                bail!("--set takes NAME=VALUE, not '{o}'");
+            };
+            let value: toml::Value = toml::from_str::<toml::Table>(&format!("v = {value}"))
+                .ok()
+                .and_then(|mut t| t.remove("v"))
+                .unwrap_or_else(|| toml::Value::String(value.to_string()));
+            table.insert(key.trim().to_string(), value);
+        }
+        config = table.try_into().context("bad --set (unknown name or wrong type; names are those of LocalizerConfig)")?;
+    }
     if let Some(k) = args.top_k {
         config.top_k = k;
     }

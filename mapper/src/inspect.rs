@@ -102,6 +102,18 @@ pub fn export_poses(path: &Path, out: &Path) -> Result<()> {
     write_atomically(out, &text)
 }
 
+pub fn export_intrinsics(path: &Path, out: &Path) -> Result<()> {
+    let bundle = MapBundle::open(path)?;
+    let mut text = String::new();
+    for im in &bundle.images {
+        if let Some(c) = bundle.cameras.get(&im.camera_id) {
+            text += &shared::camera::format_intrinsics_line(&im.name, c);
+            text.push('\n');
+        }
+    }
+    write_atomically(out, &text)
+}
+
 /// The bundle as a COLMAP model: every extractor's keypoints concatenated per image.
 pub fn to_colmap(bundle: &MapBundle) -> ColmapModel {
     let mut model = ColmapModel { cameras: bundle.cameras.clone(), ..Default::default() };

@@ -34,6 +34,12 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Write the images' cameras (as refined by SfM) in the intrinsics file format.
+    ExportIntrinsics {
+        bundle: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Write the bundle's reconstruction as a COLMAP text model (cameras, images, points3D).
     ExportColmap {
         bundle: PathBuf,
@@ -49,6 +55,7 @@ fn main() -> ExitCode {
         Command::Inspect { bundle, json } => inspect::inspect(&bundle, json),
         Command::ExportPoses { bundle, out } => inspect::export_poses(&bundle, &out),
         Command::ExportColmap { bundle, out } => inspect::export_colmap(&bundle, &out),
+        Command::ExportIntrinsics { bundle, out } => inspect::export_intrinsics(&bundle, &out),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,
