@@ -202,13 +202,17 @@ pub fn run(args: QueryArgs) -> Result<()> {
     for (name, path) in &queries {
         bar.set_message(name.clone());
         let failed = |why: String| QueryReport { name: name.clone(), failure: Some(why), ..Default::default() };
-        let report = match shared::image::load_rgb(path) {
+        let decode_started = std::time::Instant::now();
+        let loaded = shared::image::load_rgb(path);
+        let decode_ms = decode_started.elapsed().as_secs_f64() * 1e3;
+        let report = match loaded {
             Err(e) => failed(e.to_string()),
             Ok(image) => match camera_for_image(name, path, image.width(), image.height(), &intrinsics) {
                 Err(e) => failed(e.to_string()),
                 Ok((camera, source)) => match localize(&map, &models, &config, &disabled, name, &image, &camera, source == IntrinsicsSource::File) {
                     Err(e) => failed(format!("{e}")),
                     Ok((mut report, pose, details)) => {
+                        report.timings_ms.insert("decode".into(), decode_ms);
                         if let Some(dir) = &args.viz {
                             if let Err(e) = write_viz(dir, name, &image, &map, &details) {
                                 bar.suspend(|| eprintln!("{name}: no pictures: {e:#}"));
