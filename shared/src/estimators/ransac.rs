@@ -218,6 +218,42 @@ pub fn required_iterations(w: f64, s: usize, confidence: f64) -> usize {
     }
 }
 
+/// Sampling weights for weighted RANSAC: the paper draws samples biased by the
+/// consistency weights ("all matching relations are weighted with consistency scores for
+/// bias sampling"), so a correspondence is drawn with probability proportional to its mu
+/// (clamped to [0, 1]). `None` (uniform sampling) when all weights are equal or fewer than
+/// `k` are positive, so that mu = 1 everywhere is exactly standard RANSAC sampling.
+fn sampling_cdf(scoring: &Scoring, k: usize) -> Option<Vec<f64>> {
+    let Scoring::Weighted(mu) = scoring else { return None };
+    let w: Vec<f64> = mu.iter().map(|&m| if m > 0.0 && m.is_finite() { m.min(1.0) } else { 0.0 }).collect();
+    let first = *w.first()?;
+    if w.iter().all(|&x| x == first) || w.iter().filter(|&&x| x > 0.0).count() < k {
+        return None;
+    }
+    let mut acc = 0.0;
+    Some(w.iter().map(|x| {
+        acc += x;
+        acc
+    }).collect())
+}
+
+/// `k` distinct indices drawn with probability proportional to the weights whose running
+/// sums are `cdf` (at least `k` positive weights).
+#[inline]
+fn draw_weighted_sample(rng: &mut ChaCha8Rng, cdf: &[f64], out: &mut [usize]) {
+    let total = cdf[cdf.len() - 1];
+    for k in 0..out.len() {
+        loop {
+            let u = rng.random_range(0.0..total);
+            let i = cdf.partition_point(|&c| c <= u).min(cdf.len() - 1);
+            if !out[..k].contains(&i) {
+                out[k] = i;
+                break;
+            }
+        }
+    }
+}
+
 /// `k` distinct indices in `0..n` (uniform; `n >= k`).
 #[inline]
 fn draw_sample(rng: &mut ChaCha8Rng, n: usize, out: &mut [usize]) {
@@ -278,6 +314,7 @@ pub fn ransac<E: Estimator>(est: &E, opts: &RansacOptions, scoring: &Scoring) ->
         return None;
     }
     let crit = Criterion::new(opts, scoring, n)?;
+    let cdf = sampling_cdf(scoring, s);
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
     let max_iterations = opts.max_iterations.max(1);
     let min_iterations = opts.min_iterations.min(max_iterations);
@@ -296,7 +333,10 @@ pub fn ransac<E: Estimator>(est: &E, opts: &RansacOptions, scoring: &Scoring) ->
             break;
         }
         iterations += 1;
-        draw_sample(&mut rng, n, &mut sample);
+        match &cdf {
+            Some(c) => draw_weighted_sample(&mut rng, c, &mut sample),
+            None => draw_sample(&mut rng, n, &mut sample),
+        }
         models.clear();
         est.estimate_minimal(&sample, &mut models);
         for m in &models {
@@ -481,6 +521,31 @@ mod tests {
         // All weights 1: Eq. 6 prefers the same line as the count.
         let ones = ransac(&est, &opts, &Scoring::Weighted(vec![1.0; pts.len()])).unwrap();
         assert!((ones.model.0 - plain.model.0).abs() < 0.02);
+    }
+
+    #[test]
+    fn weighted_mode_samples_by_weight() {
+        // 20 inliers among 980 outliers: a uniform 2-point sample is clean once in ~2,500
+        // draws. With mu = 1 on the inliers and 0.01 on the outliers, two thirds of the
+        // draws are inliers, and 100 iterations suffice.
+        let pts = line_data(9, 20, 980);
+        let est = Line { pts: &pts };
+        let opts = RansacOptions { max_error_px: 2.0, min_iterations: 100, max_iterations: 100, local_optimization: false, ..Default::default() };
+        let mu: Vec<f64> = (0..pts.len()).map(|i| if i < 20 { 1.0 } else { 0.01 }).collect();
+        let weighted = ransac(&est, &opts, &Scoring::Weighted(mu)).unwrap();
+        assert!((weighted.model.0 - 0.5).abs() < 0.05, "{:?}", weighted.model);
+        assert!(weighted.inliers[..20].iter().filter(|&&b| b).count() >= 18);
+        // Equal weights sample uniformly: the same draws as plain RANSAC.
+        assert!(sampling_cdf(&Scoring::Weighted(vec![0.7; 10]), 3).is_none());
+        assert!(sampling_cdf(&Scoring::Weighted(vec![1.0, 0.0, 0.0, 0.0]), 2).is_none());
+        let cdf = sampling_cdf(&Scoring::Weighted(vec![1.0, 0.0, 0.5]), 2).unwrap();
+        assert_eq!(cdf, vec![1.0, 1.0, 1.5]);
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let mut sample = [0usize; 2];
+        for _ in 0..50 {
+            draw_weighted_sample(&mut rng, &cdf, &mut sample);
+            assert!(!sample.contains(&1), "a zero weight is never drawn");
+        }
     }
 
     #[test]
