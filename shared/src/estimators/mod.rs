@@ -11,8 +11,8 @@
 //!   - Eq. 6, the weighted indicator `1 - (e_p / (mu_p e_t))^2` if `e_p < mu_p e_t`,
 //!     else 0, with `mu_p` in (0, 1] the reduction ratio of correspondence `p` (the
 //!     normalised SCW) ([`Scoring::Weighted`]; its inliers are the `e_p < mu_p e_t`);
-//!     weighted mode also draws its minimal samples with probability proportional to
-//!     `mu_p` (the paper's "bias sampling"; uniform when all weights are equal);
+//!     with `RansacOptions::weighted_sampling`, weighted mode also draws its minimal
+//!     samples with probability proportional to `mu_p` (the paper's "bias sampling");
 //! - [`pnp`]: absolute pose RANSAC from 2D-3D matches (P3P on bearings, reprojection error
 //!   in pixels through the camera model, LM local optimisation and final refinement);
 //! - [`refine`]: Levenberg-Marquardt pose refinement on pixel reprojection error.

@@ -37,11 +37,17 @@ pub struct RansacOptions {
     pub max_iterations: usize,
     pub seed: u64,
     pub local_optimization: bool,
+    /// With [`Scoring::Weighted`], draw minimal samples with probability proportional to
+    /// mu (the paper's "bias sampling"). Off by default: on the sacre_coeur leave-one-out
+    /// it lowered the localized count from 10/10 to 5/10 (samples crowd onto the best
+    /// candidate's matches).
+    #[serde(default)]
+    pub weighted_sampling: bool,
 }
 
 impl Default for RansacOptions {
     fn default() -> Self {
-        RansacOptions { max_error_px: 8.0, confidence: 0.9999, min_iterations: 100, max_iterations: 10_000, seed: 0, local_optimization: true }
+        RansacOptions { max_error_px: 8.0, confidence: 0.9999, min_iterations: 100, max_iterations: 10_000, seed: 0, local_optimization: true, weighted_sampling: false }
     }
 }
 
@@ -314,7 +320,7 @@ pub fn ransac<E: Estimator>(est: &E, opts: &RansacOptions, scoring: &Scoring) ->
         return None;
     }
     let crit = Criterion::new(opts, scoring, n)?;
-    let cdf = sampling_cdf(scoring, s);
+    let cdf = if opts.weighted_sampling { sampling_cdf(scoring, s) } else { None };
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
     let max_iterations = opts.max_iterations.max(1);
     let min_iterations = opts.min_iterations.min(max_iterations);
@@ -530,7 +536,7 @@ mod tests {
         // draws are inliers, and 100 iterations suffice.
         let pts = line_data(9, 20, 980);
         let est = Line { pts: &pts };
-        let opts = RansacOptions { max_error_px: 2.0, min_iterations: 100, max_iterations: 100, local_optimization: false, ..Default::default() };
+        let opts = RansacOptions { max_error_px: 2.0, min_iterations: 100, max_iterations: 100, local_optimization: false, weighted_sampling: true, ..Default::default() };
         let mu: Vec<f64> = (0..pts.len()).map(|i| if i < 20 { 1.0 } else { 0.01 }).collect();
         let weighted = ransac(&est, &opts, &Scoring::Weighted(mu)).unwrap();
         assert!((weighted.model.0 - 0.5).abs() < 0.05, "{:?}", weighted.model);

@@ -95,6 +95,8 @@ pub struct LocalizerConfig {
     /// For queries without known intrinsics (no file line, no EXIF): search the focal
     /// length that minimises the inliers' reprojection error, from half to twice the guess.
     pub estimate_unknown_focal: bool,
+    /// Weighted RANSAC also biases its sampling by mu (off: it hurt on sacre_coeur).
+    pub weighted_sampling: bool,
 }
 
 impl Default for LocalizerConfig {
@@ -115,6 +117,7 @@ impl Default for LocalizerConfig {
             ransac_max_iterations: 10_000,
             seed: 0,
             estimate_unknown_focal: true,
+            weighted_sampling: false,
         }
     }
 }
@@ -364,7 +367,13 @@ pub fn localize(
 
     // Pose clustering: one pose per candidate from its own matches.
     let t = Instant::now();
-    let plain = RansacOptions { max_error_px: config.pnp_threshold_px, seed: config.seed, max_iterations: config.ransac_max_iterations, ..Default::default() };
+    let plain = RansacOptions {
+        max_error_px: config.pnp_threshold_px,
+        seed: config.seed,
+        max_iterations: config.ransac_max_iterations,
+        weighted_sampling: config.weighted_sampling,
+        ..Default::default()
+    };
     let mut used: Vec<usize> = kept.iter().copied().filter(|&c| !per_candidate[c].is_empty()).collect();
     for &c in &kept {
         if per_candidate[c].is_empty() {
