@@ -39,8 +39,7 @@ pub struct RansacOptions {
     pub local_optimization: bool,
     /// With [`Scoring::Weighted`], draw minimal samples with probability proportional to
     /// mu (the paper's "bias sampling"). Off by default: on the sacre_coeur leave-one-out
-    /// it lowered the localized count from 10/10 to 5/10 (samples crowd onto the best
-    /// candidate's matches).
+    /// with known intrinsics it localized 5/10 against 6/10 without it.
     #[serde(default)]
     pub weighted_sampling: bool,
 }

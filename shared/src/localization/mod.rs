@@ -95,7 +95,8 @@ pub struct LocalizerConfig {
     /// For queries without known intrinsics (no file line, no EXIF): search the focal
     /// length that minimises the inliers' reprojection error, from half to twice the guess.
     pub estimate_unknown_focal: bool,
-    /// Weighted RANSAC also biases its sampling by mu (off: it hurt on sacre_coeur).
+    /// Weighted RANSAC also biases its sampling by mu (off: 5/10 against 6/10 on the
+    /// sacre_coeur leave-one-out).
     pub weighted_sampling: bool,
 }
 
