@@ -1,7 +1,6 @@
 //! `localizer query`: query images through the paper's pipeline against one bundle.
 
 use std::collections::{BTreeMap, BTreeSet};
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
@@ -84,14 +83,6 @@ fn query_paths(inputs: &[PathBuf]) -> Result<Vec<(String, PathBuf)>> {
         bail!("no query images in {:?}", inputs);
     }
     Ok(out)
-}
-
-fn write_atomically(path: &Path, text: &str) -> Result<()> {
-    let tmp = shared::bundle::temporary_path_for(path);
-    std::fs::File::create(&tmp)
-        .and_then(|mut f| f.write_all(text.as_bytes()))
-        .with_context(|| format!("cannot write {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))
 }
 
 fn load_models(bundle: &MapBundle, catalog: Option<&ModelCatalog>, with_depth: bool) -> Result<QueryModels> {
@@ -237,9 +228,9 @@ pub fn run(args: QueryArgs) -> Result<()> {
         bar.inc(1);
     }
     bar.finish_and_clear();
-    write_atomically(&args.out, &lines)?;
+    shared::files::write_atomically(&args.out, lines.as_bytes())?;
     if let Some(r) = &args.report {
-        write_atomically(r, &serde_json::to_string_pretty(&reports)?)?;
+        shared::files::write_atomically(r, serde_json::to_string_pretty(&reports)?.as_bytes())?;
     }
     let ok = reports.iter().filter(|r| r.localized).count();
     if !args.quiet {

@@ -4,7 +4,7 @@ use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::Path;
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use shared::bundle::MapBundle;
 use shared::camera::COLMAP_PIXEL_OFFSET;
 use shared::colmap::{ColmapImage, ColmapModel, ColmapPoint, INVALID_POINT3D_ID};
@@ -83,13 +83,6 @@ pub fn inspect(path: &Path, json: bool) -> Result<()> {
 }
 
 /// Writes `text` to `path` through a temporary file renamed into place.
-fn write_atomically(path: &Path, text: &str) -> Result<()> {
-    let tmp = shared::bundle::temporary_path_for(path);
-    let mut f = std::fs::File::create(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
-    f.write_all(text.as_bytes()).with_context(|| format!("cannot write {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("cannot write {}", path.display()))
-}
-
 pub fn export_poses(path: &Path, out: &Path) -> Result<()> {
     let bundle = MapBundle::open(path)?;
     let mut text = String::new();
@@ -99,7 +92,7 @@ pub fn export_poses(path: &Path, out: &Path) -> Result<()> {
             text.push('\n');
         }
     }
-    write_atomically(out, &text)
+    Ok(shared::files::write_atomically(out, text.as_bytes())?)
 }
 
 pub fn export_intrinsics(path: &Path, out: &Path) -> Result<()> {
@@ -111,7 +104,7 @@ pub fn export_intrinsics(path: &Path, out: &Path) -> Result<()> {
             text.push('\n');
         }
     }
-    write_atomically(out, &text)
+    Ok(shared::files::write_atomically(out, text.as_bytes())?)
 }
 
 /// The bundle as a COLMAP model: every extractor's keypoints concatenated per image.

@@ -4,7 +4,7 @@
 //! [`crate::camera::COLMAP_PIXEL_OFFSET`].
 
 use std::collections::BTreeMap;
-use std::io::{BufReader, Read, Write};
+use std::io::{BufReader, Read};
 use std::path::Path;
 
 use nalgebra::Vector3;
@@ -165,13 +165,7 @@ impl ColmapModel {
     /// Writes the model in COLMAP's text format (cameras.txt, images.txt, points3D.txt).
     pub fn write_text(&self, dir: &Path) -> Result<()> {
         std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
-        let write = |file: &str, body: String| -> Result<()> {
-            let path = dir.join(file);
-            let tmp = dir.join(format!(".{file}.tmp"));
-            let mut f = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
-            f.write_all(body.as_bytes()).map_err(|e| Error::io(&tmp, e))?;
-            std::fs::rename(&tmp, &path).map_err(|e| Error::io(&path, e))
-        };
+        let write = |file: &str, body: String| crate::files::write_atomically(&dir.join(file), body.as_bytes());
         let mut cams = String::from("# Camera list with one line of data per camera:\n#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n");
         for (id, c) in &self.cameras {
             let params: Vec<String> = c.params.iter().map(|p| format!("{p}")).collect();

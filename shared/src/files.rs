@@ -19,6 +19,18 @@ pub fn read_records(path: &Path) -> Result<Vec<(usize, Vec<String>)>> {
         .collect())
 }
 
+/// Writes `bytes` to `path` through a temporary file beside it, renamed into place when
+/// complete, so that readers never see a partial file and an old one survives a failure.
+pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
+    let tmp = crate::bundle::temporary_path_for(path);
+    let written = std::fs::write(&tmp, bytes).map_err(|e| Error::io(&tmp, e));
+    let result = written.and_then(|_| std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e)));
+    if result.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    result
+}
+
 /// Folders that may hold the project checkout: those above the executable, above the
 /// working directory, and above the source tree this crate was built from.
 pub fn search_roots() -> Vec<PathBuf> {
