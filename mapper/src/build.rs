@@ -312,7 +312,8 @@ pub fn run(args: BuildArgs) -> Result<()> {
     };
     let spinner = progress.spinner("matching");
     spinner.set_message(format!("{} pairs x {} extractors", pairs.len(), extractors.len()));
-    let features: Vec<Vec<FeatureSet>> = extracted.iter().map(|e| e.sets.clone()).collect();
+    // Borrowed, not copied: the descriptor sets of a map are tens of megabytes.
+    let features: Vec<&[FeatureSet]> = extracted.iter().map(|e| e.sets.as_slice()).collect();
     let matches = match_pairs(&features, &pairs, &MatchOptions::default());
     spinner.finish_and_clear();
     lap("matching", &mut timings);
