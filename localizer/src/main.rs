@@ -71,6 +71,7 @@ fn eval(a: EvalArgs<'_>) -> Result<()> {
         bail!("--row and --json are alternatives");
     }
     let mut truth = read_poses(gt)?;
+    let mut alignment: Option<serde_json::Value> = None;
     if truth.is_empty() {
         bail!("the ground-truth file {} holds no poses", gt.display());
     }
@@ -83,10 +84,20 @@ fn eval(a: EvalArgs<'_>) -> Result<()> {
         let Some(sim) = shared::geometry::fit_similarity(&from, &to) else {
             bail!("cannot align {} to {}: they share only {} registered images (need 3 not on a line)", gt.display(), bundle_path.display(), common.len());
         };
+        // How well the shared cameras agree after the fit bounds how precise the transferred
+        // ground truth can be: a held-out camera is extrapolated from these.
+        let scale = bundle.scene_scale();
+        let mut residuals: Vec<f64> = from.iter().zip(&to).map(|(f, t)| (sim.apply(f) - t).norm() / scale).collect();
+        residuals.sort_by(f64::total_cmp);
+        alignment = Some(serde_json::json!({
+            "shared_cameras": residuals.len(),
+            "scene_scale": scale,
+            "median_camera_residual_fraction": residuals[residuals.len() / 2],
+            "max_camera_residual_fraction": residuals[residuals.len() - 1],
+        }));
         let in_map: std::collections::BTreeSet<&str> = bundle.images.iter().map(|i| i.name.as_str()).collect();
         truth = truth.into_iter().filter(|(n, _)| !in_map.contains(n.as_str())).map(|(n, p)| (n, sim.transform_pose(&p))).collect();
         if relative {
-            let scale = bundle.scene_scale();
             // Dividing every world coordinate by the scale turns metres into fractions of the scene.
             let shrink = |p: &shared::geometry::Pose| shared::geometry::Pose { rotation: p.rotation, translation: p.translation / scale };
             estimates = estimates.iter().map(|(n, p)| (n.clone(), shrink(p))).collect();
@@ -98,7 +109,11 @@ fn eval(a: EvalArgs<'_>) -> Result<()> {
     }
     let ev = evaluate_poses(&estimates, &truth, &thresholds);
     if json {
-        println!("{}", serde_json::to_string_pretty(&ev)?);
+        let mut value = serde_json::to_value(&ev)?;
+        if let (Some(a), Some(obj)) = (alignment, value.as_object_mut()) {
+            obj.insert("alignment".into(), a);
+        }
+        println!("{}", serde_json::to_string_pretty(&value)?);
     } else if let Some(name) = row {
         let cells: Vec<String> = ev.recall.iter().map(|r| format!("{:.1}", 100.0 * r.fraction)).collect();
         println!(
@@ -109,17 +124,25 @@ fn eval(a: EvalArgs<'_>) -> Result<()> {
             ev.missing
         );
     } else {
+        // With --relative, distances are fractions of the map's scene scale, not metres.
+        let unit = if relative { "x scene scale" } else { "m" };
         for r in &ev.recall {
-            println!("({:.2} m, {:.1} deg): {:.1}%", r.meters, r.degrees, 100.0 * r.fraction);
+            println!("({:.2} {unit}, {:.1} deg): {:.1}%", r.meters, r.degrees, 100.0 * r.fraction);
         }
         println!(
-            "median errors: {:.3} m, {:.3} deg over {} localized; {} of {} missing",
+            "median errors: {:.3} {unit}, {:.3} deg over {} localized; {} of {} missing",
             ev.median_position_error_m,
             ev.median_rotation_error_deg,
             ev.total - ev.missing,
             ev.missing,
             ev.total
         );
+        if let Some(a) = alignment {
+            println!(
+                "alignment to the map: {} shared cameras, residual median {:.4} / max {:.4} of the scene scale",
+                a["shared_cameras"], a["median_camera_residual_fraction"].as_f64().unwrap_or(f64::NAN), a["max_camera_residual_fraction"].as_f64().unwrap_or(f64::NAN)
+            );
+        }
     }
     Ok(())
 }

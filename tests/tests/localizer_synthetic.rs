@@ -62,6 +62,29 @@ fn synthetic_queries_are_localized_within_a_quarter_metre_and_two_degrees() {
     assert_eq!(v["total"], 4);
     assert_eq!(v["recall"][0]["fraction"].as_f64().unwrap(), 1.0, "{v}");
 
+    // Ground truth in another frame (a known similarity away): --align-to-map fits it back
+    // on the shared mapping cameras, and --relative divides by the map's scene scale.
+    let moved = shared::geometry::Similarity {
+        scale: 2.5,
+        rotation: nalgebra::UnitQuaternion::from_euler_angles(0.3, -0.2, 1.1),
+        translation: nalgebra::Vector3::new(4.0, -7.0, 2.0),
+    };
+    let mut all = shared::geometry::read_poses(&scene.join("mapping_poses.txt")).unwrap();
+    all.extend(shared::geometry::read_poses(&scene.join("queries_poses.txt")).unwrap());
+    let text: String = all.iter().map(|(n, p)| shared::geometry::format_pose_line(n, &moved.transform_pose(p)) + "\n").collect();
+    let moved_gt = dir.join("moved_gt.txt");
+    std::fs::write(&moved_gt, text).unwrap();
+    let ev = run("localizer", &["eval", "--poses", s(&poses), "--gt", s(&moved_gt), "--align-to-map", s(&map), "--json"]);
+    assert!(ev.status.success(), "{}", stderr(&ev));
+    let aligned: serde_json::Value = serde_json::from_slice(&ev.stdout).unwrap();
+    assert_eq!(aligned["total"], 4, "only the queries are evaluated: {aligned}");
+    assert!((aligned["median_position_error_m"].as_f64().unwrap() - v["median_position_error_m"].as_f64().unwrap()).abs() < 1e-6, "{aligned} vs {v}");
+    assert!(aligned["alignment"]["max_camera_residual_fraction"].as_f64().unwrap() < 1e-6, "{aligned}");
+    let ev = run("localizer", &["eval", "--poses", s(&poses), "--gt", s(&moved_gt), "--align-to-map", s(&map), "--relative", "--json"]);
+    let relative: serde_json::Value = serde_json::from_slice(&ev.stdout).unwrap();
+    let scale = aligned["alignment"]["scene_scale"].as_f64().unwrap();
+    assert!((relative["median_position_error_m"].as_f64().unwrap() * scale - v["median_position_error_m"].as_f64().unwrap()).abs() < 1e-6, "{relative}");
+
     let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
     let entries = r.as_array().unwrap();
     assert_eq!(entries.len(), 6);
