@@ -11,7 +11,8 @@ in a small exchange format; this script turns them into a COLMAP model:
    trivial rig per camera (rig_id = camera_id), images with the given ids, one
    trivial frame per image (frame_id = image_id), keypoints and raw matches;
 2. geometric verification of exactly the listed pairs (the only pairs that get
-   matches in the database);
+   matches in the database): COLMAP's two-view RANSAC, or at known poses an
+   epipolar check of each match (mode "triangulate")
 3. either incremental SfM (mode "incremental": the largest reconstruction is
    kept) or triangulation at fixed, known poses and intrinsics (mode
    "triangulate");
@@ -274,7 +275,8 @@ def remove_database(path):
 
 def build_database(pycolmap, inp):
     """Fresh database with cameras, trivial rigs, images, trivial frames,
-    keypoints and matches. Returns the list of (name1, name2) pairs written."""
+    keypoints and matches. Returns the keypoints per image_id and the written
+    pairs as {(image_id1, image_id2): unique matches}."""
     db_path = inp["database_path"]
     os.makedirs(os.path.dirname(db_path) or ".", exist_ok=True)
     remove_database(db_path)
@@ -305,7 +307,7 @@ def build_database(pycolmap, inp):
         else:
             merged[key] = (i1, i2, m)
 
-    written = []
+    written = {}
     db = pycolmap.Database.open(db_path)
     try:
         with pycolmap.DatabaseTransaction(db):
@@ -333,7 +335,7 @@ def build_database(pycolmap, inp):
                 if len(m) == 0:
                     continue
                 db.write_matches(i1, i2, np.ascontiguousarray(m, dtype=np.uint32))
-                written.append((images[i1]["name"], images[i2]["name"]))
+                written[(i1, i2)] = m
         # read back what pycolmap stored
         stored = {im.image_id: im for im in db.read_all_images()}
         for iid, im in images.items():
@@ -348,7 +350,7 @@ def build_database(pycolmap, inp):
                db.num_matches()))
     finally:
         db.close()
-    return written
+    return keypoints, written
 
 
 def verify(pycolmap, inp, pairs_written):
@@ -380,6 +382,60 @@ def verify(pycolmap, inp, pairs_written):
         db.close()
     log("verification: %d of %d pairs verified, %d inlier matches"
         % (n_verified, len(pairs_written), n_inl))
+    return n_verified
+
+
+def verify_with_poses(pycolmap, inp, keypoints, pairs_written):
+    """Geometric verification at known poses and intrinsics (mode "triangulate"):
+    a match is an inlier when both keypoints lie within max_reprojection_error
+    pixels of their epipolar lines under the given relative pose. This replaces
+    COLMAP's two-view RANSAC (E, F and H fits with up to 10,000 trials per pair,
+    about 70 ms a pair), which would estimate geometry that is already known,
+    with one vectorised check; hloc's triangulation does the same. Returns the
+    number of verified pairs."""
+    opts = inp["options"]
+    max_error = opts["max_reprojection_error"]
+    cameras = {cid: make_camera(pycolmap, c) for cid, c in inp["cameras"].items()}
+    images = inp["images"]
+    poses = {iid: make_pose(pycolmap, im["cam_from_world"]) for iid, im in images.items()}
+    n_verified = n_inliers = 0
+    db = pycolmap.Database.open(inp["database_path"])
+    try:
+        with pycolmap.DatabaseTransaction(db):
+            for (i1, i2), m in sorted(pairs_written.items()):
+                cam1, cam2 = cameras[images[i1]["camera_id"]], cameras[images[i2]["camera_id"]]
+                relative = poses[i2] * poses[i1].inverse()  # cam2_from_cam1
+                r = relative.rotation.matrix()
+                t = np.asarray(relative.translation, dtype=np.float64)
+                tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+                e = tx @ r
+                # normalised image coordinates (lens distortion removed), as rays z = 1
+                x1 = np.hstack([cam1.cam_from_img(keypoints[i1][m[:, 0]].astype(np.float64)), np.ones((len(m), 1))])
+                x2 = np.hstack([cam2.cam_from_img(keypoints[i2][m[:, 1]].astype(np.float64)), np.ones((len(m), 1))])
+                line2 = x1 @ e.T  # epipolar lines in image 2
+                line1 = x2 @ e  # and in image 1
+                residual = np.abs(np.sum(x2 * line2, axis=1))
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    d2 = residual / np.hypot(line2[:, 0], line2[:, 1]) * cam2.mean_focal_length()
+                    d1 = residual / np.hypot(line1[:, 0], line1[:, 1]) * cam1.mean_focal_length()
+                inliers = np.isfinite(d1) & np.isfinite(d2) & (np.maximum(d1, d2) <= max_error)
+                if inliers.sum() < opts["min_num_matches"]:
+                    continue
+                k1 = np.linalg.inv(cam1.calibration_matrix())
+                k2 = np.linalg.inv(cam2.calibration_matrix())
+                geometry = pycolmap.TwoViewGeometry()
+                geometry.config = pycolmap.TwoViewGeometryConfiguration.CALIBRATED
+                geometry.E = e
+                geometry.F = k2.T @ e @ k1
+                geometry.cam2_from_cam1 = relative
+                geometry.inlier_matches = np.ascontiguousarray(m[inliers], dtype=np.uint32)
+                db.write_two_view_geometry(i1, i2, geometry)
+                n_verified += 1
+                n_inliers += int(inliers.sum())
+    finally:
+        db.close()
+    log("verification at the known poses: %d of %d pairs verified, %d inlier matches"
+        % (n_verified, len(pairs_written), n_inliers))
     return n_verified
 
 
@@ -494,11 +550,14 @@ def run(work_dir):
     secs = {}
 
     t = time.time()
-    pairs_written = build_database(pycolmap, inp)
+    keypoints, pairs_written = build_database(pycolmap, inp)
     secs["database"] = time.time() - t
 
     t = time.time()
-    n_verified = verify(pycolmap, inp, pairs_written)
+    if inp["mode"] == "triangulate":
+        n_verified = verify_with_poses(pycolmap, inp, keypoints, pairs_written)
+    else:
+        n_verified = verify(pycolmap, inp, pairs_written)
     secs["verification"] = time.time() - t
     if n_verified == 0 and inp["mode"] == "incremental":
         raise SfmError("no reconstruction: none of the %d image pairs passed geometric verification "
