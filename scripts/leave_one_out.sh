@@ -7,8 +7,13 @@
 # distance). Features are cached, so only the first map pays for the networks.
 #
 # With --known-intrinsics, each query gets its camera as calibrated by the reconstruction
-# of all 10 (`mapper export-intrinsics`); without it the query's focal length is unknown
-# and searched on the inliers (no EXIF in these photos), with no lens distortion.
+# of all 10 (`mapper export-intrinsics`), its focal refined within the localizer's
+# focal_tolerance (5% by default; pass `--set focal_tolerance=0` through LOCALIZER_ARGS
+# to hold it fixed); without it the query's focal length is unknown and searched on the
+# inliers (no EXIF in these photos), with no lens distortion.
+#
+#   LOCALIZER_ARGS="--set focal_tolerance=0" scripts/leave_one_out.sh ... passes extra
+#   arguments to every `localizer query`.
 #
 #   scripts/leave_one_out.sh [WORK_DIR] [--max-image-size N] [--known-intrinsics]
 #   (defaults: ./leave_one_out, 1024)
@@ -53,7 +58,7 @@ for img in "$images"/*.jpg; do
   ln -s "$img" "$fold/query/"
   "$bin/mapper" build --images "$fold/db" --out "$fold/map.db" "${common[@]}"
   "$bin/localizer" query --map "$fold/map.db" --images "$fold/query" --out "$fold/poses.txt" \
-    --models "$models" --report "$fold/report.json" "${query_intrinsics[@]}" --quiet
+    --models "$models" --report "$fold/report.json" "${query_intrinsics[@]}" ${LOCALIZER_ARGS:-} --quiet
   row="$("$bin/localizer" eval --poses "$fold/poses.txt" --gt "$work/full_poses.txt" \
     --align-to-map "$fold/map.db" --relative --thresholds "0.02,2" --row "$name")"
   # row: | name | recall% | median pos | median rot | missing |

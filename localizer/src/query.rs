@@ -204,6 +204,8 @@ pub fn run(args: QueryArgs) -> Result<()> {
                     Err(e) => failed(format!("{e}")),
                     Ok((mut report, pose, details)) => {
                         report.timings_ms.insert("decode".into(), decode_ms);
+                        // Decode to pose, without the pictures of --viz.
+                        report.timings_ms.insert("total".into(), decode_started.elapsed().as_secs_f64() * 1e3);
                         if let Some(dir) = &args.viz {
                             if let Err(e) = write_viz(dir, name, &image, &map, &details) {
                                 bar.suspend(|| eprintln!("{name}: no pictures: {e:#}"));

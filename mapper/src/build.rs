@@ -63,6 +63,9 @@ pub struct BuildArgs {
     /// Keep COLMAP's work folder (database.db, model) here instead of deleting it.
     #[arg(long)]
     keep_work: Option<PathBuf>,
+    /// Write a JSON summary of the build (seconds per stage, counts) here.
+    #[arg(long)]
+    report: Option<PathBuf>,
     /// No progress bars or summary.
     #[arg(long)]
     quiet: bool,
@@ -485,8 +488,22 @@ pub fn run(args: BuildArgs) -> Result<()> {
     bundle.write(&args.out).with_context(|| format!("cannot write the bundle {}", args.out.display()))?;
     lap("write bundle", &mut timings);
 
+    let registered = bundle.images.iter().filter(|i| i.pose.is_some()).count();
+    if let Some(path) = &args.report {
+        let report = serde_json::json!({
+            "bundle": args.out.display().to_string(),
+            "images": bundle.images.len(),
+            "registered_images": registered,
+            "points3d": bundle.points.len(),
+            "verified_pairs": summary.verified_pairs,
+            "mean_reprojection_error_px": summary.mean_reprojection_error,
+            "stage_seconds": timings.iter().map(|(n, t)| (n.to_string(), *t)).collect::<std::collections::BTreeMap<String, f64>>(),
+            "total_seconds": started.elapsed().as_secs_f64(),
+        });
+        let text = serde_json::to_string_pretty(&report)?;
+        shared::files::write_atomically(path, text.as_bytes()).with_context(|| format!("cannot write the build report {}", path.display()))?;
+    }
     if !args.quiet {
-        let registered = bundle.images.iter().filter(|i| i.pose.is_some()).count();
         eprintln!(
             "wrote {}: {registered}/{} images registered, {} 3D points, mean reprojection error {:.2} px ({} verified pairs)",
             args.out.display(),

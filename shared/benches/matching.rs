@@ -8,10 +8,7 @@ use std::time::Instant;
 use rand::{Rng, SeedableRng};
 use shared::matching::{mutual_nearest_neighbours, MatchOptions};
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
-}
+use shared::evaluation::median;
 
 fn time_runs(runs: usize, mut f: impl FnMut()) -> Vec<f64> {
     f(); // warm-up

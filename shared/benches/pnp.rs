@@ -175,18 +175,7 @@ fn run_ours(set: &Set, camera: &Camera, opts: &RansacOptions, scoring: &Scoring)
     Outcome { pose: report.map(|r| r.model), seconds }
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    v.sort_by(|a, b| a.total_cmp(b));
-    let m = v.len() / 2;
-    if v.len() % 2 == 1 {
-        v[m]
-    } else {
-        0.5 * (v[m - 1] + v[m])
-    }
-}
+use shared::evaluation::median;
 
 const METHODS: [&str; 3] = ["plain", "weighted", "colmap"];
 

@@ -73,7 +73,8 @@ pub struct PoseEvaluation {
     pub errors: BTreeMap<String, (f64, f64)>,
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
+/// The median (mean of the middle two for an even count); NaN when empty.
+pub fn median(mut v: Vec<f64>) -> f64 {
     if v.is_empty() {
         return f64::NAN;
     }

@@ -73,3 +73,85 @@ pub fn line_panels(path: &Path, panels: &[Panel], x_label: &str, y_label: &str, 
     root.present().map_err(|e| fail(e.to_string()))?;
     Ok(())
 }
+
+/// Horizontal stacked bars: one bar per category, one segment per part (`values[part][category]`),
+/// written as a PNG. For time splits, e.g. the stages of a query.
+pub fn stacked_bars(path: &Path, title: &str, categories: &[String], parts: &[String], values: &[Vec<f64>], x_label: &str) -> Result<()> {
+    let fail = |e: String| Error::Invalid(format!("cannot draw {}: {e}", path.display()));
+    if values.len() != parts.len() || values.iter().any(|v| v.len() != categories.len()) {
+        return Err(fail(format!("{} parts x {} categories expected", parts.len(), categories.len())));
+    }
+    let totals: Vec<f64> = (0..categories.len()).map(|c| values.iter().map(|v| v[c]).sum()).collect();
+    let max = totals.iter().copied().fold(0.0, f64::max).max(1e-9) * 1.05;
+    let height = 120 + 34 * categories.len() as u32;
+    let root = BitMapBackend::new(path, (1000, height)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| fail(e.to_string()))?;
+    let n = categories.len();
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 22))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(220)
+        .build_cartesian_2d(0.0..max, 0.0..n as f64)
+        .map_err(|e| fail(e.to_string()))?;
+    let labels: Vec<String> = categories.to_vec();
+    chart
+        .configure_mesh()
+        .disable_y_mesh()
+        .x_desc(x_label)
+        .y_labels(n.max(1) * 2 + 1)
+        .y_label_formatter(&|y| {
+            // Labels sit at the bar centres (i + 0.5); bar i is drawn from the top.
+            let i = (y - 0.5).round();
+            if (y - 0.5 - i).abs() < 1e-6 && i >= 0.0 && (i as usize) < n { labels[n - 1 - i as usize].clone() } else { String::new() }
+        })
+        .light_line_style(RGBColor(235, 235, 235))
+        .draw()
+        .map_err(|e| fail(e.to_string()))?;
+    for (p, name) in parts.iter().enumerate() {
+        let color = PALETTE[p % PALETTE.len()];
+        let bars = (0..n).map(|c| {
+            let start: f64 = values[..p].iter().map(|v| v[c]).sum();
+            let row = (n - 1 - c) as f64;
+            Rectangle::new([(start, row + 0.15), (start + values[p][c], row + 0.85)], color.filled())
+        });
+        chart
+            .draw_series(bars)
+            .map_err(|e| fail(e.to_string()))?
+            .label(name.clone())
+            .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 14, y + 5)], color.filled()));
+    }
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::LowerRight)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .draw()
+        .map_err(|e| fail(e.to_string()))?;
+    root.present().map_err(|e| fail(e.to_string()))?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stacked_bars_draw_each_part_in_proportion() {
+        let dir = std::env::temp_dir().join(format!("semloc-plot-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("bars.png");
+        let categories = vec!["a".to_string(), "b".to_string()];
+        let parts = vec!["first".to_string(), "second".to_string()];
+        // Bar a: 3 + 1; bar b: 0 + 2.
+        stacked_bars(&path, "t", &categories, &parts, &[vec![3.0, 0.0], vec![1.0, 2.0]], "s").unwrap();
+        let img = ::image::open(&path).unwrap().to_rgb8();
+        let count = |c: RGBColor| img.pixels().filter(|p| p.0 == [c.0, c.1, c.2]).count() as f64;
+        let (first, second) = (count(PALETTE[0]), count(PALETTE[1]));
+        // Areas go as the values (3 against 1 + 2 = 3), less the small legend swatches.
+        assert!(first > 1000.0 && second > 1000.0, "{first} {second}");
+        assert!((first / second - 1.0).abs() < 0.15, "{first} {second}");
+        assert!(stacked_bars(&path, "t", &categories, &parts, &[vec![1.0]], "s").is_err(), "mismatched values are refused");
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}

@@ -91,10 +91,11 @@ fn synthetic_queries_are_localized_within_a_quarter_metre_and_two_degrees() {
     let first = &entries[0];
     assert_eq!(first["localized"], true);
     assert!(first["counts"]["scc_dynamic"].as_u64().unwrap() > 0 || first["counts"]["scc_label_mismatch"].as_u64().unwrap() > 0, "{first}");
-    for key in ["decode", "net_r2d2", "net_disk", "net_espnet", "net_pydnet", "retrieval", "matching_scw", "ransac", "dcv"] {
+    for key in ["total", "decode", "net_r2d2", "net_disk", "net_espnet", "net_pydnet", "retrieval", "matching_scw", "ransac", "dcv"] {
         assert!(first["timings_ms"][key].is_number(), "timing {key} missing: {first}");
     }
-    assert_eq!(first["focal_source"], "file");
+    // The focal from the file, refined within focal_tolerance when that fits better.
+    assert!(first["focal_source"] == "file" || first["focal_source"] == "refined", "{first}");
     assert!(entries.iter().any(|q| q["name"] == "zz_broken.png" && q["localized"] == false && q["failure"].as_str().unwrap().contains("zz_broken.png")));
 
     // A bundle of another schema version, and a truncated bundle, are refused by name.

@@ -7,10 +7,7 @@ use shared::bundle::MapBundle;
 use shared::camera::read_intrinsics;
 use shared::geometry::read_poses;
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
-}
+use shared::evaluation::median;
 
 #[test]
 fn points_triangulated_at_known_poses_match_the_ground_truth() {
@@ -23,10 +20,17 @@ fn points_triangulated_at_known_poses_match_the_ground_truth() {
         &[
             "build", "--images", s(&scene.join("mapping")), "--out", s(&out), "--features", "classic",
             "--intrinsics", s(&scene.join("intrinsics.txt")), "--poses", s(&scene.join("mapping_poses.txt")), "--quiet",
+            "--report", s(&dir.join("build.json")),
         ],
     );
     assert!(o.status.success(), "{}", stderr(&o));
     let bundle = MapBundle::open(&out).unwrap();
+    // The build report agrees with the bundle and times every stage.
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("build.json")).unwrap()).unwrap();
+    assert_eq!(report["points3d"].as_u64().unwrap() as usize, bundle.points.len(), "{report}");
+    for stage in ["features", "matching", "COLMAP", "write bundle"] {
+        assert!(report["stage_seconds"][stage].as_f64().is_some_and(|t| t >= 0.0), "stage {stage} missing: {report}");
+    }
     let poses = read_poses(&scene.join("mapping_poses.txt")).unwrap();
     let intrinsics = read_intrinsics(&scene.join("intrinsics.txt")).unwrap();
     assert_eq!(bundle.images.iter().filter(|i| i.pose.is_some()).count(), poses.len(), "every surveyed image keeps its pose");

@@ -95,6 +95,13 @@ pub struct LocalizerConfig {
     /// For queries without known intrinsics (no file line, no EXIF): search the focal
     /// length that minimises the inliers' reprojection error, from half to twice the guess.
     pub estimate_unknown_focal: bool,
+    /// Intrinsics from a file: refine the focal length within this relative tolerance
+    /// (0: keep it fixed). A focal calibrated by another reconstruction is only
+    /// consistent with the map to a few percent; on the sacre_coeur leave-one-out the
+    /// fixed focal put the telephoto views 2-4% of the scene scale off along their
+    /// axes (6/10 localized), refined within 5% they all are (10/10). With an exactly
+    /// calibrated camera it costs a little: median 0.016 -> 0.021 m on the synthetic scene.
+    pub focal_tolerance: f64,
     /// Weighted RANSAC also biases its sampling by mu (off: 5/10 against 6/10 on the
     /// sacre_coeur leave-one-out).
     pub weighted_sampling: bool,
@@ -118,6 +125,7 @@ impl Default for LocalizerConfig {
             ransac_max_iterations: 10_000,
             seed: 0,
             estimate_unknown_focal: true,
+            focal_tolerance: 0.05,
             weighted_sampling: false,
         }
     }
@@ -220,6 +228,20 @@ pub struct QueryDetails {
 
 fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
+}
+
+/// The focal scale in [lo, hi] whose pose, refined on the inliers, reprojects them best:
+/// 25 log-spaced factors, then 13 around the best at a sixth of the step.
+fn search_focal_factor(camera: &Camera, pixels: &[(f64, f64)], points: &[Vector3<f64>], pose: &Pose, lo: f64, hi: f64) -> f64 {
+    let fit = |factor: f64| {
+        let cam = camera.with_focal_scale(factor);
+        let p = refine_pose(&cam, pixels, points, pose, 30);
+        mean_reprojection_error(&cam, pixels, points, &p)
+    };
+    let best = |factors: Vec<f64>| factors.into_iter().map(|f| (fit(f), f)).min_by(|a, b| a.0.total_cmp(&b.0)).map(|(_, f)| f).unwrap_or(1.0);
+    let step = (hi / lo).ln() / 24.0;
+    let coarse = best((0..=24).map(|k| lo * (step * k as f64).exp()).collect());
+    best((-6..=6).map(|k| (coarse * (step / 6.0 * k as f64).exp()).clamp(lo, hi)).collect())
 }
 
 /// Localizes one query image. Never makes a pose up: failures come back with a reason.
@@ -434,34 +456,34 @@ pub fn localize(
         return Ok((report, None, details));
     };
     // Unknown intrinsics: a coarse-to-fine search of the focal length on the inliers, then
-    // RANSAC again with the camera found.
+    // RANSAC again with the camera found. Known intrinsics may be refined within a
+    // tolerance (focal_tolerance): a focal from EXIF, or from another reconstruction, is
+    // only approximately consistent with the map.
     let mut estimated_camera = None;
-    if !focal_known && config.estimate_unknown_focal && result.num_inliers >= config.min_inliers {
+    let focal_range = if !focal_known && config.estimate_unknown_focal {
+        Some((0.5, 2.0))
+    } else if focal_known && config.focal_tolerance > 0.0 {
+        Some((1.0 / (1.0 + config.focal_tolerance), 1.0 + config.focal_tolerance))
+    } else {
+        None
+    };
+    if let (Some((lo, hi)), true) = (focal_range, result.num_inliers >= config.min_inliers) {
         let idx: Vec<usize> = (0..pool.len()).filter(|&i| result.inliers[i]).collect();
         let (ip, ipts): (Vec<(f64, f64)>, Vec<Vector3<f64>>) = idx.iter().map(|&i| (pixels[i], points[i])).unzip();
-        let fit = |factor: f64| {
-            let cam = camera.with_focal_scale(factor);
-            let p = refine_pose(&cam, &ip, &ipts, &result.model, 30);
-            (mean_reprojection_error(&cam, &ip, &ipts, &p), factor)
-        };
-        let coarse = (-12..=12).map(|k| fit(2f64.powf(k as f64 / 12.0))).min_by(|a, b| a.0.total_cmp(&b.0));
-        if let Some((_, f0)) = coarse {
-            let fine = (-6..=6).map(|k| fit(f0 * 2f64.powf(k as f64 / 72.0))).min_by(|a, b| a.0.total_cmp(&b.0));
-            if let Some((_, f1)) = fine {
-                let cam = camera.with_focal_scale(f1);
-                if let Some(r) = estimate_absolute_pose(&cam, &pixels, &points, &plain, &scoring) {
-                    if r.num_inliers >= result.num_inliers {
-                        result = r;
-                        estimated_camera = Some(cam);
-                    }
-                }
+        let factor = search_focal_factor(camera, &ip, &ipts, &result.model, lo, hi);
+        let cam = camera.with_focal_scale(factor);
+        if let Some(r) = estimate_absolute_pose(&cam, &pixels, &points, &plain, &scoring) {
+            if r.num_inliers >= result.num_inliers {
+                result = r;
+                estimated_camera = Some(cam);
             }
         }
     }
     let camera = estimated_camera.as_ref().unwrap_or(camera);
     report.focal_px = camera.mean_focal();
     if estimated_camera.is_some() {
-        report.focal_source = "estimated".into();
+        // "refined": a known focal moved within focal_tolerance; "estimated": searched from a guess.
+        report.focal_source = if focal_known { "refined" } else { "estimated" }.into();
     }
     report.timings_ms.insert("ransac".into(), ms(t));
     let mut inliers: Vec<usize> = (0..pool.len()).filter(|&i| result.inliers[i]).collect();
@@ -511,4 +533,26 @@ pub fn localize(
     report.pose = Some([q[0], q[1], q[2], q[3], tr[0], tr[1], tr[2]]);
     report.localized = true;
     Ok((report, Some(pose), details))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::estimators::synthetic;
+    use rand::SeedableRng;
+
+    #[test]
+    fn the_focal_search_recovers_a_focal_three_percent_off() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let truth = synthetic::cameras().remove(2).with_focal_scale(1.03);
+        let scene = synthetic::scene(&mut rng, &truth, 300, 0.0, 0.3);
+        // The pose the search starts from: the true one, seen through the wrong focal.
+        let given = truth.with_focal_scale(1.0 / 1.03);
+        let start = refine_pose(&given, &scene.pixels, &scene.points, &scene.pose, 30);
+        let factor = search_focal_factor(&given, &scene.pixels, &scene.points, &start, 1.0 / 1.05, 1.05);
+        assert!((factor - 1.03).abs() < 0.003, "factor {factor}");
+        // Outside the tolerance the search stops at its edge instead of wandering off.
+        let capped = search_focal_factor(&given, &scene.pixels, &scene.points, &start, 1.0 / 1.02, 1.02);
+        assert!((capped - 1.02).abs() < 0.002, "capped factor {capped}");
+    }
 }
