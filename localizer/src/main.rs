@@ -61,6 +61,16 @@ struct EvalArgs<'a> {
     relative: bool,
 }
 
+/// How well the shared cameras agree after `--align-to-map`, residuals as fractions of the
+/// map's scene scale.
+#[derive(serde::Serialize)]
+struct Alignment {
+    shared_cameras: usize,
+    scene_scale: f64,
+    median_camera_residual_fraction: f64,
+    max_camera_residual_fraction: f64,
+}
+
 fn eval(a: EvalArgs<'_>) -> Result<()> {
     let EvalArgs { poses, gt, thresholds, json, row, align_to_map, relative } = a;
     let Some(thresholds) = parse_thresholds(thresholds) else {
@@ -71,7 +81,7 @@ fn eval(a: EvalArgs<'_>) -> Result<()> {
         bail!("--row and --json are alternatives");
     }
     let mut truth = read_poses(gt)?;
-    let mut alignment: Option<serde_json::Value> = None;
+    let mut alignment: Option<Alignment> = None;
     if truth.is_empty() {
         bail!("the ground-truth file {} holds no poses", gt.display());
     }
@@ -89,12 +99,12 @@ fn eval(a: EvalArgs<'_>) -> Result<()> {
         let scale = bundle.scene_scale();
         let mut residuals: Vec<f64> = from.iter().zip(&to).map(|(f, t)| (sim.apply(f) - t).norm() / scale).collect();
         residuals.sort_by(f64::total_cmp);
-        alignment = Some(serde_json::json!({
-            "shared_cameras": residuals.len(),
-            "scene_scale": scale,
-            "median_camera_residual_fraction": residuals[residuals.len() / 2],
-            "max_camera_residual_fraction": residuals[residuals.len() - 1],
-        }));
+        alignment = Some(Alignment {
+            shared_cameras: residuals.len(),
+            scene_scale: scale,
+            median_camera_residual_fraction: residuals[residuals.len() / 2],
+            max_camera_residual_fraction: residuals[residuals.len() - 1],
+        });
         let in_map: std::collections::BTreeSet<&str> = bundle.images.iter().map(|i| i.name.as_str()).collect();
         truth = truth.into_iter().filter(|(n, _)| !in_map.contains(n.as_str())).map(|(n, p)| (n, sim.transform_pose(&p))).collect();
         if relative {
@@ -111,7 +121,7 @@ fn eval(a: EvalArgs<'_>) -> Result<()> {
     if json {
         let mut value = serde_json::to_value(&ev)?;
         if let (Some(a), Some(obj)) = (alignment, value.as_object_mut()) {
-            obj.insert("alignment".into(), a);
+            obj.insert("alignment".into(), serde_json::to_value(a)?);
         }
         println!("{}", serde_json::to_string_pretty(&value)?);
     } else if let Some(name) = row {
@@ -140,7 +150,7 @@ fn eval(a: EvalArgs<'_>) -> Result<()> {
         if let Some(a) = alignment {
             println!(
                 "alignment to the map: {} shared cameras, residual median {:.4} / max {:.4} of the scene scale",
-                a["shared_cameras"], a["median_camera_residual_fraction"].as_f64().unwrap_or(f64::NAN), a["max_camera_residual_fraction"].as_f64().unwrap_or(f64::NAN)
+                a.shared_cameras, a.median_camera_residual_fraction, a.max_camera_residual_fraction
             );
         }
     }

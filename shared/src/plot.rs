@@ -29,6 +29,17 @@ const PALETTE: [RGBColor; 8] = [
     RGBColor(127, 127, 127),
 ];
 
+/// The series legend of every figure: lower right, on a translucent white box.
+fn draw_legend<'a, DB: DrawingBackend + 'a, CT: CoordTranslate>(chart: &mut ChartContext<'a, DB, CT>) -> std::result::Result<(), String> {
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::LowerRight)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .draw()
+        .map_err(|e| e.to_string())
+}
+
 /// Side-by-side line charts sharing axis labels and ranges, written as a PNG.
 pub fn line_panels(path: &Path, panels: &[Panel], x_label: &str, y_label: &str, x_range: (f64, f64), y_range: (f64, f64)) -> Result<()> {
     let fail = |e: String| Error::Invalid(format!("cannot draw {}: {e}", path.display()));
@@ -62,13 +73,7 @@ pub fn line_panels(path: &Path, panels: &[Panel], x_label: &str, y_label: &str, 
                 .draw_series(s.points.iter().map(|&p| Circle::new(p, 3, color.filled())))
                 .map_err(|e| fail(e.to_string()))?;
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::LowerRight)
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .draw()
-            .map_err(|e| fail(e.to_string()))?;
+        draw_legend(&mut chart).map_err(fail)?;
     }
     root.present().map_err(|e| fail(e.to_string()))?;
     Ok(())
@@ -121,13 +126,7 @@ pub fn stacked_bars(path: &Path, title: &str, categories: &[String], parts: &[St
             .label(name.clone())
             .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 14, y + 5)], color.filled()));
     }
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::LowerRight)
-        .background_style(WHITE.mix(0.85))
-        .border_style(BLACK)
-        .draw()
-        .map_err(|e| fail(e.to_string()))?;
+    draw_legend(&mut chart).map_err(fail)?;
     root.present().map_err(|e| fail(e.to_string()))?;
     Ok(())
 }

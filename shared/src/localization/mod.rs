@@ -467,7 +467,7 @@ pub fn localize(
     } else {
         None
     };
-    if let (Some((lo, hi)), true) = (focal_range, result.num_inliers >= config.min_inliers) {
+    if let Some((lo, hi)) = focal_range.filter(|_| result.num_inliers >= config.min_inliers) {
         let idx: Vec<usize> = (0..pool.len()).filter(|&i| result.inliers[i]).collect();
         let (ip, ipts): (Vec<(f64, f64)>, Vec<Vector3<f64>>) = idx.iter().map(|&i| (pixels[i], points[i])).unzip();
         let factor = search_focal_factor(camera, &ip, &ipts, &result.model, lo, hi);

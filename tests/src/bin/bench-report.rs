@@ -98,7 +98,6 @@ fn pnp_section(out: &Path, md: &mut String) -> Result<()> {
     let _ = writeln!(md, "| outliers | sets | success % plain / weighted / COLMAP | total s plain / weighted / COLMAP | time plain / COLMAP |");
     let _ = writeln!(md, "|---|---|---|---|---|");
     let mut ratios: Vec<String> = settings.keys().map(|k| k.0.clone()).collect();
-    ratios.dedup();
     ratios.sort_by(|a, b| a.parse::<f64>().unwrap_or(0.0).total_cmp(&b.parse::<f64>().unwrap_or(0.0)));
     ratios.dedup();
     for ratio in &ratios {
