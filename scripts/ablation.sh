@@ -2,7 +2,9 @@
 # Ablation of the query pipeline on the synthetic scene of data_samples (cars moved,
 # lighting changed): the map is built with r2d2+disk and espnet at the scene's surveyed
 # poses, then the queries are localized with the full pipeline and with each stage
-# disabled alone (pydnet drives DCV). Prints a Markdown table.
+# disabled alone (pydnet drives DCV). Prints a Markdown table. The queries' network
+# outputs are cached (`localizer query --cache`), so only the first configuration runs the
+# networks.
 #
 #   scripts/ablation.sh [WORK_DIR] [extra make-scene args]     (default WORK_DIR: ./ablation)
 set -euo pipefail
@@ -26,6 +28,6 @@ for cfg in full scw scc multi cluster wransac dcv; do
   if [ "$cfg" != full ]; then disable="$cfg"; label="without $cfg"; fi
   "$bin/localizer" query --map "$work/map.db" --images "$work/scene/queries" --out "$work/poses_$cfg.txt" \
     --intrinsics "$work/scene/queries_intrinsics.txt" --models "$models" --report "$work/report_$cfg.json" \
-    --disable "$disable" --quiet
+    --disable "$disable" --cache "$work/features.sqlite" --quiet
   "$bin/localizer" eval --poses "$work/poses_$cfg.txt" --gt "$work/scene/queries_poses.txt" --row "$label"
 done

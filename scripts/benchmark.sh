@@ -57,14 +57,14 @@ speed() {  # speed NAME IMAGES_DIR QUERY_DIR SIZE [mapper args...]
   mkdir -p "$dir"
   "$bin/mapper" build --images "$images" --out "$dir/map.db" --models "$models" --features r2d2,disk \
     --max-image-size "$size" --cache "$out/features.sqlite" --report "$dir/build.json" --quiet "$@"
+  # No --cache here: these timings are the networks' own. The pictures come from the K=10
+  # run at 1024 (writing them is not part of the reported total).
   for k in 5 10 20; do
+    local viz=()
+    [ "$size" = 1024 ] && [ "$k" = 10 ] && viz=(--viz "$out/viz/${name}_$size")
     "$bin/localizer" query --map "$dir/map.db" --images "$queries" --out "$dir/poses_k$k.txt" --models "$models" \
-      --report "$dir/report_k$k.json" --top-k "$k" --quiet "${query_args[@]}"
+      --report "$dir/report_k$k.json" --top-k "$k" --quiet "${viz[@]}" "${query_args[@]}"
   done
-  # The pictures come from a separate run (--viz time is not query time), at 1024 only.
-  [ "$size" = 1024 ] || return 0
-  "$bin/localizer" query --map "$dir/map.db" --images "$(ls "$queries"/* | head -1)" --out "$dir/viz_poses.txt" --models "$models" \
-    --viz "$out/viz/${name}_$size" --quiet "${query_args[@]}"
 }
 
 section "query speed on sacre_coeur (map of all 10, 5 of them as queries)"
@@ -83,14 +83,14 @@ speed synthetic "$scene/mapping" "$scene/queries" 640 --intrinsics "$scene/intri
 speed synthetic "$scene/mapping" "$scene/queries" 1024 --intrinsics "$scene/intrinsics.txt" --poses "$scene/mapping_poses.txt"
 done_section speed_synthetic
 
-section "ablation on the synthetic scene (640, top-K 10, each stage disabled alone; the full pipeline is the speed run)"
+section "ablation on the synthetic scene (640, top-K 10, each stage disabled alone; the full pipeline is the speed run; networks cached after the first)"
 mkdir -p "$out/ablation"
 cp "$scene/queries_poses.txt" "$out/ablation/gt.txt"
 cp "$out/speed/synthetic_640/poses_k10.txt" "$out/ablation/poses_full.txt"
 for stage in scw scc multi cluster wransac dcv; do
   "$bin/localizer" query --map "$out/speed/synthetic_640/map.db" --images "$scene/queries" --out "$out/ablation/poses_$stage.txt" \
     --intrinsics "$scene/queries_intrinsics.txt" --models "$models" --report "$out/ablation/report_$stage.json" \
-    --disable "$stage" --quiet
+    --disable "$stage" --cache "$out/ablation/cache.sqlite" --quiet
 done
 done_section ablation
 

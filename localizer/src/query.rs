@@ -13,8 +13,9 @@ use shared::depth::DepthPredictor;
 use shared::features::{build_extractors, ExtractionConfig};
 use shared::geometry::format_pose_line;
 use shared::localization::stages::SccVerdict;
-use shared::localization::{localize, LocalizerConfig, MapIndex, QueryDetails, QueryModels, QueryReport, Stage};
-use shared::model_runtime::{ModelCatalog, Task};
+use shared::features::cache::FeatureCache;
+use shared::localization::{localize, LocalizerConfig, MapIndex, QueryDetails, QueryImage, QueryModels, QueryReport, Stage};
+use shared::model_runtime::{sha256_hex, ModelCatalog, Task};
 use shared::retrieval::GlobalDescriptorModel;
 use shared::semantics::Segmenter;
 
@@ -51,6 +52,12 @@ pub struct QueryArgs {
     /// TOML file with pipeline thresholds (see LocalizerConfig).
     #[arg(long)]
     config: Option<PathBuf>,
+    /// Cache of the networks' outputs (features, keypoint labels, depth, global
+    /// descriptors), keyed by each query file's content: re-running the same queries with
+    /// other settings (--set, --disable, --top-k) then runs no network. Off by default, so
+    /// that timings are the networks' own.
+    #[arg(long, value_name = "FILE")]
+    cache: Option<PathBuf>,
     /// Override one threshold, `name=value` (the LocalizerConfig field names, e.g.
     /// `--set dcv_threshold=2.5 --set scw_alpha2=2`); applied after --config.
     #[arg(long = "set", value_name = "NAME=VALUE")]
@@ -85,7 +92,7 @@ fn query_paths(inputs: &[PathBuf]) -> Result<Vec<(String, PathBuf)>> {
     Ok(out)
 }
 
-fn load_models(bundle: &MapBundle, catalog: Option<&ModelCatalog>, with_depth: bool) -> Result<QueryModels> {
+fn load_models(bundle: &MapBundle, catalog: Option<&ModelCatalog>, with_depth: bool, cache: Option<FeatureCache>) -> Result<QueryModels> {
     let cfg = &bundle.config;
     let extraction = ExtractionConfig {
         max_image_size: cfg["max_image_size"].as_u64().unwrap_or(1024) as u32,
@@ -114,7 +121,7 @@ fn load_models(bundle: &MapBundle, catalog: Option<&ModelCatalog>, with_depth: b
         (None, Some(n)) => bail!("the map's global descriptors come from model '{n}': pass --models"),
         _ => None,
     };
-    Ok(QueryModels { extractors, segmenter, depth, global })
+    Ok(QueryModels { extractors, segmenter, depth, global, cache })
 }
 
 /// At most this many match lines per picture, evenly sampled, so that a person can read it.
@@ -178,7 +185,8 @@ pub fn run(args: QueryArgs) -> Result<()> {
         Some(d) => Some(ModelCatalog::load(&d)?),
         None => None,
     };
-    let models = load_models(&bundle, catalog.as_ref(), !disabled.contains(&Stage::Dcv))?;
+    let cache = args.cache.as_deref().map(FeatureCache::open).transpose()?;
+    let models = load_models(&bundle, catalog.as_ref(), !disabled.contains(&Stage::Dcv), cache)?;
     let map = MapIndex::new(bundle);
     let intrinsics = match &args.intrinsics {
         Some(p) => read_intrinsics(p)?,
@@ -196,11 +204,16 @@ pub fn run(args: QueryArgs) -> Result<()> {
         let decode_started = std::time::Instant::now();
         let loaded = shared::image::load_rgb(path);
         let decode_ms = decode_started.elapsed().as_secs_f64() * 1e3;
+        // The cache key is the file's content, as the mapper's.
+        let sha256 = match (&models.cache, &loaded) {
+            (Some(_), Ok(_)) => std::fs::read(path).ok().map(|bytes| sha256_hex(&bytes)),
+            _ => None,
+        };
         let report = match loaded {
             Err(e) => failed(e.to_string()),
             Ok(image) => match camera_for_image(name, path, image.width(), image.height(), &intrinsics) {
                 Err(e) => failed(e.to_string()),
-                Ok((camera, source)) => match localize(&map, &models, &config, &disabled, name, &image, &camera, source == IntrinsicsSource::File) {
+                Ok((camera, source)) => match localize(&map, &models, &config, &disabled, &QueryImage { name, image: &image, sha256 }, &camera, source == IntrinsicsSource::File) {
                     Err(e) => failed(format!("{e}")),
                     Ok((mut report, pose, details)) => {
                         report.timings_ms.insert("decode".into(), decode_ms);

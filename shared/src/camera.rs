@@ -79,6 +79,48 @@ impl CameraModel {
     }
 }
 
+/// A camera's projection as plain coefficients. Every model here is COLMAP's OPENCV with
+/// some coefficients zero, so one formula serves them all: the same result as a match on
+/// the model, but without a branch per point, so that loops over many points (scoring
+/// RANSAC hypotheses) vectorise. [`Camera::project`] goes through it too.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Projection {
+    pub fx: f64,
+    pub fy: f64,
+    /// Principal point in COLMAP's pixel convention.
+    pub cx: f64,
+    pub cy: f64,
+    pub k1: f64,
+    pub k2: f64,
+    pub p1: f64,
+    pub p2: f64,
+    /// False for the pinhole models, whose distortion is the identity.
+    pub distorted: bool,
+}
+
+impl Projection {
+    /// Distortion of normalised coordinates: radial `1 + k1 r^2 + k2 r^4` and OPENCV's
+    /// tangential terms.
+    #[inline(always)]
+    pub fn distort(&self, u: f64, v: f64) -> (f64, f64) {
+        if !self.distorted {
+            return (u, v);
+        }
+        let (u2, v2, uv) = (u * u, v * v, u * v);
+        let r2 = u2 + v2;
+        let radial = 1.0 + self.k1 * r2 + self.k2 * r2 * r2;
+        (u * radial + 2.0 * self.p1 * uv + self.p2 * (r2 + 2.0 * u2), v * radial + 2.0 * self.p2 * uv + self.p1 * (r2 + 2.0 * v2))
+    }
+
+    /// Toolkit pixel coordinates of the camera-frame point (x, y, z), which must be in
+    /// front of the camera (`z > 0`; the caller checks).
+    #[inline(always)]
+    pub fn pixel(&self, x: f64, y: f64, z: f64) -> (f64, f64) {
+        let (u, v) = self.distort(x / z, y / z);
+        (self.fx * u + self.cx - COLMAP_PIXEL_OFFSET, self.fy * v + self.cy - COLMAP_PIXEL_OFFSET)
+    }
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Camera {
     pub model: CameraModel,
@@ -117,28 +159,23 @@ impl Camera {
         0.5 * (fx + fy)
     }
 
+    /// The camera's projection as plain coefficients (see [`Projection`]).
+    pub fn projection(&self) -> Projection {
+        let (fx, fy, cx, cy) = self.focal_and_centre();
+        let p = &self.params;
+        let (k1, k2, p1, p2) = match self.model {
+            CameraModel::SimplePinhole | CameraModel::Pinhole => (0.0, 0.0, 0.0, 0.0),
+            CameraModel::SimpleRadial => (p[3], 0.0, 0.0, 0.0),
+            CameraModel::Radial => (p[3], p[4], 0.0, 0.0),
+            CameraModel::OpenCv => (p[4], p[5], p[6], p[7]),
+        };
+        let distorted = !matches!(self.model, CameraModel::SimplePinhole | CameraModel::Pinhole);
+        Projection { fx, fy, cx, cy, k1, k2, p1, p2, distorted }
+    }
+
     /// Distortion of normalised coordinates (COLMAP's models).
     fn distort(&self, u: f64, v: f64) -> (f64, f64) {
-        let p = &self.params;
-        match self.model {
-            CameraModel::SimplePinhole | CameraModel::Pinhole => (u, v),
-            CameraModel::SimpleRadial => {
-                let r2 = u * u + v * v;
-                (u * (1.0 + p[3] * r2), v * (1.0 + p[3] * r2))
-            }
-            CameraModel::Radial => {
-                let r2 = u * u + v * v;
-                let f = 1.0 + p[3] * r2 + p[4] * r2 * r2;
-                (u * f, v * f)
-            }
-            CameraModel::OpenCv => {
-                let (k1, k2, p1, p2) = (p[4], p[5], p[6], p[7]);
-                let (u2, v2, uv) = (u * u, v * v, u * v);
-                let r2 = u2 + v2;
-                let radial = 1.0 + k1 * r2 + k2 * r2 * r2;
-                (u * radial + 2.0 * p1 * uv + p2 * (r2 + 2.0 * u2), v * radial + 2.0 * p2 * uv + p1 * (r2 + 2.0 * v2))
-            }
-        }
+        self.projection().distort(u, v)
     }
 
     /// Projects a point in camera coordinates to toolkit pixel coordinates; `None` behind the camera.
@@ -146,9 +183,8 @@ impl Camera {
         if p.z <= 1e-12 {
             return None;
         }
-        let (fx, fy, cx, cy) = self.focal_and_centre();
-        let (u, v) = self.distort(p.x / p.z, p.y / p.z);
-        Some(Vector2::new(fx * u + cx - COLMAP_PIXEL_OFFSET, fy * v + cy - COLMAP_PIXEL_OFFSET))
+        let (x, y) = self.projection().pixel(p.x, p.y, p.z);
+        Some(Vector2::new(x, y))
     }
 
     /// Normalised, undistorted image coordinates (x/z, y/z) of a toolkit pixel.

@@ -18,6 +18,23 @@ pub struct DepthMap {
 }
 
 impl DepthMap {
+    /// The map as numbers (width, height, the two scales, then the values), for a cache.
+    pub fn to_f32s(&self) -> Vec<f32> {
+        let mut out = Vec::with_capacity(4 + self.values.len());
+        out.extend([self.width as f32, self.height as f32, self.scale_x, self.scale_y]);
+        out.extend_from_slice(&self.values);
+        out
+    }
+
+    /// The inverse of [`DepthMap::to_f32s`]; `None` for numbers that are not such a map.
+    pub fn from_f32s(v: &[f32]) -> Option<DepthMap> {
+        let &[w, h, scale_x, scale_y] = v.first_chunk::<4>()?;
+        let values = &v[4..];
+        let (width, height) = (w as usize, h as usize);
+        let ok = width > 0 && height > 0 && values.len() == width * height && scale_x > 0.0 && scale_y > 0.0;
+        ok.then(|| DepthMap { width, height, values: values.to_vec(), scale_x, scale_y })
+    }
+
     /// Bilinear relative depth at original-image pixel (x, y).
     pub fn depth_at(&self, x: f32, y: f32) -> f32 {
         let mx = (x + 0.5) / self.scale_x - 0.5;
@@ -79,6 +96,11 @@ impl DepthPredictor {
 
     pub fn sha256(&self) -> &str {
         &self.model.sha256
+    }
+
+    /// What the output depends on besides the image: the model and the input size.
+    pub fn fingerprint(&self) -> String {
+        format!("depth:{}:{}", self.model.sha256, self.max_image_size)
     }
 
     pub fn name(&self) -> &str {

@@ -45,6 +45,11 @@ impl GlobalDescriptorModel {
         &self.model.sha256
     }
 
+    /// What the output depends on besides the image: the model and the input size.
+    pub fn fingerprint(&self) -> String {
+        format!("global:{}:{}", self.model.sha256, self.max_image_size)
+    }
+
     pub fn name(&self) -> &str {
         self.model.name()
     }

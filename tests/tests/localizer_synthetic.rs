@@ -44,7 +44,7 @@ fn synthetic_queries_are_localized_within_a_quarter_metre_and_two_degrees() {
         "localizer",
         &[
             "query", "--map", s(&map), "--images", s(&queries), "--out", s(&poses), "--intrinsics", s(&intr_path), "--models", s(&models()),
-            "--report", s(&report), "--viz", s(&dir.join("viz")),
+            "--report", s(&report), "--viz", s(&dir.join("viz")), "--cache", s(&dir.join("query_cache.sqlite")),
         ],
     );
     assert!(o.status.success(), "{}", stderr(&o));
@@ -97,6 +97,25 @@ fn synthetic_queries_are_localized_within_a_quarter_metre_and_two_degrees() {
     // The focal from the file, refined within focal_tolerance when that fits better.
     assert!(first["focal_source"] == "file" || first["focal_source"] == "refined", "{first}");
     assert!(entries.iter().any(|q| q["name"] == "zz_broken.png" && q["localized"] == false && q["failure"].as_str().unwrap().contains("zz_broken.png")));
+
+    assert!(entries.iter().all(|q| q["networks_cached"] == false), "the first run computes every output");
+
+    // The same queries again through the cache: no network runs, and the same poses.
+    let cached_report = dir.join("report_cached.json");
+    let poses_cached = dir.join("poses_cached.txt");
+    let o = run(
+        "localizer",
+        &[
+            "query", "--map", s(&map), "--images", s(&queries), "--out", s(&poses_cached), "--intrinsics", s(&intr_path), "--models",
+            s(&models()), "--report", s(&cached_report), "--cache", s(&dir.join("query_cache.sqlite")), "--quiet",
+        ],
+    );
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(std::fs::read_to_string(&poses_cached).unwrap(), std::fs::read_to_string(&poses).unwrap());
+    let rc: serde_json::Value = serde_json::from_slice(&std::fs::read(&cached_report).unwrap()).unwrap();
+    let localized: Vec<_> = rc.as_array().unwrap().iter().filter(|q| q["localized"] == true).collect();
+    assert_eq!(localized.len(), entries.iter().filter(|q| q["localized"] == true).count(), "{rc}");
+    assert!(localized.iter().all(|q| q["networks_cached"] == true), "{rc}");
 
     // A bundle of another schema version, and a truncated bundle, are refused by name.
     let other = dir.join("other.db");

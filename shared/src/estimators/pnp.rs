@@ -8,7 +8,7 @@ use nalgebra::{Matrix3, Vector3};
 use super::p3p::{p3p_raw, pose_from_rt};
 use super::ransac::{ransac, Estimator, RansacOptions, RansacReport, Scoring};
 use super::refine::{refine_pose_indexed, RefineOptions, RobustLoss};
-use crate::camera::Camera;
+use crate::camera::{Camera, Projection};
 use crate::geometry::Pose;
 
 /// Levenberg-Marquardt iterations of each local-optimisation re-estimate.
@@ -58,6 +58,18 @@ pub struct AbsolutePoseEstimator<'a> {
     pub points: &'a [Vector3<f64>],
     /// Unit bearings of the pixels.
     pub bearings: Vec<Vector3<f64>>,
+    /// The data again, one array per coordinate, for the vectorised scoring loop.
+    columns: Columns,
+    projection: Projection,
+}
+
+/// Pixels and world points one coordinate per array.
+struct Columns {
+    u: Vec<f64>,
+    v: Vec<f64>,
+    x: Vec<f64>,
+    y: Vec<f64>,
+    z: Vec<f64>,
 }
 
 impl<'a> AbsolutePoseEstimator<'a> {
@@ -71,7 +83,32 @@ impl<'a> AbsolutePoseEstimator<'a> {
                 Vector3::new(n.x, n.y, 1.0).normalize()
             })
             .collect();
-        AbsolutePoseEstimator { camera, pixels, points, bearings }
+        let columns = Columns {
+            u: pixels.iter().map(|p| p.0).collect(),
+            v: pixels.iter().map(|p| p.1).collect(),
+            x: points.iter().map(|p| p.x).collect(),
+            y: points.iter().map(|p| p.y).collect(),
+            z: points.iter().map(|p| p.z).collect(),
+        };
+        AbsolutePoseEstimator { camera, pixels, points, bearings, columns, projection: camera.projection() }
+    }
+}
+
+/// Squared pixel reprojection error of world point `(x, y, z)` observed at `(u, v)`;
+/// infinite behind the camera or when not a number. Branch-free, so that loops over it
+/// vectorise.
+#[inline(always)]
+fn reprojection_error_sq(projection: &Projection, r: &Matrix3<f64>, t: &Vector3<f64>, (u, v): (f64, f64), (x, y, z): (f64, f64, f64)) -> f64 {
+    let xc = r[(0, 0)] * x + r[(0, 1)] * y + r[(0, 2)] * z + t.x;
+    let yc = r[(1, 0)] * x + r[(1, 1)] * y + r[(1, 2)] * z + t.y;
+    let zc = r[(2, 0)] * x + r[(2, 1)] * y + r[(2, 2)] * z + t.z;
+    let (pu, pv) = projection.pixel(xc, yc, zc);
+    // `min` turns NaN into infinity; both selects compile to blends, not branches.
+    let e = ((pu - u) * (pu - u) + (pv - v) * (pv - v)).min(f64::INFINITY);
+    if zc > 1e-12 {
+        e
+    } else {
+        f64::INFINITY
     }
 }
 
@@ -105,18 +142,46 @@ impl Estimator for AbsolutePoseEstimator<'_> {
 
     #[inline]
     fn error_sq(&self, m: &PoseHypothesis, i: usize) -> f64 {
-        let xc = m.rotation * self.points[i] + m.pose.translation;
-        match self.camera.project(&xc) {
-            Some(p) => {
-                let (u, v) = self.pixels[i];
-                let e = (p.x - u) * (p.x - u) + (p.y - v) * (p.y - v);
-                if e.is_nan() {
-                    f64::INFINITY
-                } else {
-                    e
-                }
+        let c = &self.columns;
+        reprojection_error_sq(&self.projection, &m.rotation, &m.pose.translation, (c.u[i], c.v[i]), (c.x[i], c.y[i], c.z[i]))
+    }
+
+    fn errors_sq(&self, m: &PoseHypothesis, first: usize, out: &mut [f64]) {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2 (checked just above), all the function requires.
+            return unsafe { self.errors_sq_avx2(m, first, out) };
+        }
+        self.errors_sq_portable(m, first, out)
+    }
+}
+
+impl AbsolutePoseEstimator<'_> {
+    /// [`Estimator::errors_sq`] compiled for AVX2: four points per instruction instead of
+    /// two, with the same results (no fused multiply-add, so the same rounding).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn errors_sq_avx2(&self, m: &PoseHypothesis, first: usize, out: &mut [f64]) {
+        self.errors_sq_portable(m, first, out)
+    }
+
+    #[inline(always)]
+    fn errors_sq_portable(&self, m: &PoseHypothesis, first: usize, out: &mut [f64]) {
+        let c = &self.columns;
+        let n = out.len();
+        let (u, v, x, y, z) = (&c.u[first..first + n], &c.v[first..first + n], &c.x[first..first + n], &c.y[first..first + n], &c.z[first..first + n]);
+        let (r, t) = (m.rotation, m.pose.translation);
+        // One loop per kind of projection, so that the loop body has no branch and vectorises.
+        let mut projection = self.projection;
+        if projection.distorted {
+            for k in 0..n {
+                out[k] = reprojection_error_sq(&projection, &r, &t, (u[k], v[k]), (x[k], y[k], z[k]));
             }
-            None => f64::INFINITY,
+        } else {
+            projection.distorted = false;
+            for k in 0..n {
+                out[k] = reprojection_error_sq(&projection, &r, &t, (u[k], v[k]), (x[k], y[k], z[k]));
+            }
         }
     }
 }
@@ -218,6 +283,38 @@ mod tests {
         assert!(estimate_absolute_pose(cam, &s.pixels[..2], &s.points[..2], &RansacOptions::default(), &Scoring::Inliers).is_none());
         assert!(estimate_absolute_pose(cam, &s.pixels[..5], &s.points[..4], &RansacOptions::default(), &Scoring::Inliers).is_none());
         assert!(estimate_absolute_pose(cam, &s.pixels, &s.points, &RansacOptions::default(), &Scoring::Weighted(vec![1.0; 3])).is_none());
+    }
+
+    #[test]
+    fn block_errors_equal_single_errors_and_the_camera_projection() {
+        for (k, cam) in cameras().iter().enumerate() {
+            let mut rng = ChaCha8Rng::seed_from_u64(60 + k as u64);
+            let mut s = scene(&mut rng, cam, 150, 0.3, 1.0);
+            // A few points behind the camera and one that is not a number.
+            for j in 0..5 {
+                let xc = s.pose.transform(&s.points[j]);
+                s.points.push(s.pose.inverse().transform(&(-xc)));
+                s.pixels.push(s.pixels[j]);
+            }
+            s.points.push(Vector3::new(f64::NAN, 0.0, 1.0));
+            s.pixels.push((1.0, 1.0));
+            let est = AbsolutePoseEstimator::new(cam, &s.pixels, &s.points);
+            let model = PoseHypothesis::new(s.pose);
+            // An odd start and length, to cross the ends of the arrays.
+            let mut block = vec![0.0; s.points.len() - 7];
+            est.errors_sq(&model, 7, &mut block);
+            for (j, &e) in block.iter().enumerate() {
+                let i = 7 + j;
+                assert_eq!(e.to_bits(), est.error_sq(&model, i).to_bits(), "camera {k}, point {i}");
+                let expected = match cam.project(&s.pose.transform(&s.points[i])) {
+                    Some(p) => (p.x - s.pixels[i].0).powi(2) + (p.y - s.pixels[i].1).powi(2),
+                    None => f64::INFINITY,
+                };
+                let expected = if expected.is_nan() { f64::INFINITY } else { expected };
+                assert!(e == expected || (e - expected).abs() <= 1e-9 * expected.max(1.0), "camera {k}, point {i}: {e} against {expected}");
+            }
+            assert!(block[block.len() - 6..].iter().all(|e| *e == f64::INFINITY));
+        }
     }
 
     #[test]

@@ -95,7 +95,20 @@ pub trait Estimator {
     /// Squared error of correspondence `i` under `model`; infinite when the model cannot
     /// explain it at all (say, a point behind the camera).
     fn error_sq(&self, model: &Self::Model, i: usize) -> f64;
+    /// The squared errors of correspondences `first..first + out.len()`, the same values
+    /// as [`Estimator::error_sq`]. Scoring hypotheses is most of RANSAC's time, so
+    /// estimators override this with a loop the compiler can vectorise; by default it
+    /// calls `error_sq` one by one.
+    fn errors_sq(&self, model: &Self::Model, first: usize, out: &mut [f64]) {
+        for (k, e) in out.iter_mut().enumerate() {
+            *e = self.error_sq(model, first + k);
+        }
+    }
 }
+
+/// Correspondences scored per [`Estimator::errors_sq`] call; the early exit of scoring is
+/// checked once per block.
+const SCORE_BLOCK: usize = 64;
 
 /// Thresholds from [`LO_THRESHOLD_MULTIPLIER`] `* e_t` down to `e_t` in this many steps.
 const LO_STEPS: usize = 4;
@@ -140,44 +153,54 @@ impl Criterion {
     }
 
     /// Scores a model with thresholds scaled by `sqrt(scale_sq)`; `None` as soon as it
-    /// cannot reach `bound`'s score (then it is not better than `bound`).
+    /// cannot reach `bound`'s score (then it is not better than `bound`). Errors come in
+    /// blocks of [`SCORE_BLOCK`] from [`Estimator::errors_sq`]; the sums run in index
+    /// order, so the result does not depend on the block size.
     #[inline]
     fn score<E: Estimator>(&self, est: &E, model: &E::Model, scale_sq: f64, bound: Option<&Score>) -> Option<Score> {
         let n = est.num_data();
         let mut count = 0usize;
         let mut sse = 0.0;
-        match &self.weighted {
-            None => {
-                let thr = self.thr_sq * scale_sq;
-                let need = bound.map_or(0, |b| b.count);
-                for i in 0..n {
-                    let e = est.error_sq(model, i);
-                    if e < thr {
-                        count += 1;
-                        sse += e;
-                    } else if count + (n - i - 1) < need {
+        let mut value = 0.0;
+        let mut errors = [0.0f64; SCORE_BLOCK];
+        let mut first = 0;
+        while first < n {
+            let end = (first + SCORE_BLOCK).min(n);
+            let block = &mut errors[..end - first];
+            est.errors_sq(model, first, block);
+            match &self.weighted {
+                None => {
+                    let thr = self.thr_sq * scale_sq;
+                    for &e in block.iter() {
+                        if e < thr {
+                            count += 1;
+                            sse += e;
+                        }
+                    }
+                    if count + (n - end) < bound.map_or(0, |b| b.count) {
                         return None;
                     }
                 }
-                Some(Score { value: count as f64, sse, count })
-            }
-            Some(thr) => {
-                let need = bound.map_or(f64::NEG_INFINITY, |b| b.value);
-                let mut value = 0.0;
-                for (i, &t) in thr.iter().enumerate() {
-                    let t = t * scale_sq;
-                    let e = est.error_sq(model, i);
-                    if e < t {
-                        count += 1;
-                        sse += e;
-                        value += 1.0 - e / t;
-                    } else if value + ((n - i - 1) as f64) < need {
+                Some(thr) => {
+                    for (&e, &t) in block.iter().zip(&thr[first..end]) {
+                        let t = t * scale_sq;
+                        if e < t {
+                            count += 1;
+                            sse += e;
+                            value += 1.0 - e / t;
+                        }
+                    }
+                    if value + ((n - end) as f64) < bound.map_or(f64::NEG_INFINITY, |b| b.value) {
                         return None;
                     }
                 }
-                Some(Score { value, sse, count })
             }
+            first = end;
         }
+        if self.weighted.is_none() {
+            value = count as f64;
+        }
+        Some(Score { value, sse, count })
     }
 
     #[inline]

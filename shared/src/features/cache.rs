@@ -1,7 +1,9 @@
 //! A feature cache: keypoints and descriptors keyed by the image's content hash and the
 //! extractor's fingerprint (model sha256 and settings), plus keypoint labels keyed by the
-//! segmentation model too. Rebuilding a map after one image changed recomputes that
-//! image only. One SQLite file; a damaged cache is reported, never trusted.
+//! segmentation model too, and other network outputs (depth maps, global descriptors) as
+//! numbers keyed by their model's fingerprint. Rebuilding a map after one image changed
+//! recomputes that image only; re-localizing the same queries with other settings runs no
+//! network. One SQLite file; a damaged cache is reported, never trusted.
 
 use std::path::{Path, PathBuf};
 
@@ -35,6 +37,8 @@ impl FeatureCache {
              CREATE TABLE IF NOT EXISTS features (image_sha256 TEXT NOT NULL, fingerprint TEXT NOT NULL, extractor TEXT NOT NULL,
                 dim INTEGER NOT NULL, keypoints BLOB NOT NULL, descriptors BLOB NOT NULL, PRIMARY KEY (image_sha256, fingerprint));
              CREATE TABLE IF NOT EXISTS labels (image_sha256 TEXT NOT NULL, fingerprint TEXT NOT NULL, labels BLOB NOT NULL,
+                PRIMARY KEY (image_sha256, fingerprint));
+             CREATE TABLE IF NOT EXISTS outputs (image_sha256 TEXT NOT NULL, fingerprint TEXT NOT NULL, value BLOB NOT NULL,
                 PRIMARY KEY (image_sha256, fingerprint));",
         )
         .map_err(err)?;
@@ -93,6 +97,23 @@ impl FeatureCache {
             .map_err(self.err())?;
         Ok(())
     }
+
+    /// A network output stored as numbers by [`FeatureCache::put_output`].
+    pub fn get_output(&self, image_sha256: &str, fingerprint: &str) -> Result<Option<Vec<f32>>> {
+        let blob: Option<Vec<u8>> = self
+            .db
+            .query_row("SELECT value FROM outputs WHERE image_sha256 = ?1 AND fingerprint = ?2", params![image_sha256, fingerprint], |r| r.get(0))
+            .optional()
+            .map_err(self.err())?;
+        Ok(blob.filter(|b| b.len() % 4 == 0).map(|b| f32s(&b)))
+    }
+
+    pub fn put_output(&self, image_sha256: &str, fingerprint: &str, value: &[f32]) -> Result<()> {
+        self.db
+            .execute("INSERT OR REPLACE INTO outputs VALUES (?1, ?2, ?3)", params![image_sha256, fingerprint, blob_f32(value.iter().copied())])
+            .map_err(self.err())?;
+        Ok(())
+    }
 }
 
 #[cfg(test)]
@@ -112,6 +133,9 @@ mod tests {
         assert!(cache.get_features("abc", "other").unwrap().is_none());
         cache.put_labels("abc", "fp+seg", &[3, 255]).unwrap();
         assert_eq!(cache.get_labels("abc", "fp+seg").unwrap(), Some(vec![3, 255]));
+        assert!(cache.get_output("abc", "depth").unwrap().is_none());
+        cache.put_output("abc", "depth", &[2.0, 1.0, 0.5, 0.5, 7.0, 8.0]).unwrap();
+        assert_eq!(cache.get_output("abc", "depth").unwrap(), Some(vec![2.0, 1.0, 0.5, 0.5, 7.0, 8.0]));
         std::fs::remove_dir_all(&dir).ok();
     }
 }

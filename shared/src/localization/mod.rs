@@ -14,8 +14,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::bundle::MapBundle;
 use crate::camera::Camera;
-use crate::depth::DepthPredictor;
+use crate::depth::{DepthMap, DepthPredictor};
 use crate::estimators::{estimate_absolute_pose, estimate_homography, mean_reprojection_error, refine_pose, RansacOptions, Scoring};
+use crate::features::cache::FeatureCache;
 use crate::features::{FeatureSet, LocalFeatureExtractor};
 use crate::geometry::Pose;
 use crate::matching::{match_feature_sets, MatchOptions};
@@ -131,12 +132,133 @@ impl Default for LocalizerConfig {
     }
 }
 
-/// The networks a query needs, loaded once.
+/// The networks a query needs, loaded once, and an optional cache of their outputs.
 pub struct QueryModels {
     pub extractors: Vec<Box<dyn LocalFeatureExtractor>>,
     pub segmenter: Option<Segmenter>,
     pub depth: Option<DepthPredictor>,
     pub global: Option<GlobalDescriptorModel>,
+    /// Network outputs are looked up here first (by the query's content hash and each
+    /// model's fingerprint) and stored after they are computed; their timings then say
+    /// how long the lookup took.
+    pub cache: Option<FeatureCache>,
+}
+
+/// One query image.
+pub struct QueryImage<'a> {
+    pub name: &'a str,
+    pub image: &'a RgbImage,
+    /// SHA-256 of the image file, the key of [`QueryModels::cache`] (no caching without it).
+    pub sha256: Option<String>,
+}
+
+/// What the networks say about a query.
+struct NetworkOutputs {
+    features: Vec<FeatureSet>,
+    /// Per extractor, the label of each keypoint.
+    labels: Vec<Vec<u8>>,
+    depth: Option<DepthMap>,
+    global: Option<Vec<f32>>,
+    /// Milliseconds the global descriptor took.
+    global_ms: f64,
+}
+
+/// Runs the query's networks (or finds their outputs in the cache), timing each.
+fn run_networks(models: &QueryModels, query: &QueryImage, with_depth: bool, report: &mut QueryReport) -> Result<NetworkOutputs> {
+    let image = query.image;
+    let cache = models.cache.as_ref().zip(query.sha256.as_deref());
+    // Cleared by any output that had to be computed.
+    report.networks_cached = cache.is_some();
+    let t = Instant::now();
+    let mut features = Vec::new();
+    for ex in &models.extractors {
+        let t1 = Instant::now();
+        let fp = ex.fingerprint();
+        let set = match cache.map(|(c, sha)| c.get_features(sha, &fp)).transpose()?.flatten() {
+            Some(set) => set,
+            None => {
+                report.networks_cached = false;
+                let set = ex.extract(image)?;
+                if let Some((c, sha)) = cache {
+                    c.put_features(sha, &fp, &set)?;
+                }
+                set
+            }
+        };
+        features.push(set);
+        report.timings_ms.insert(format!("net_{}", ex.name()), ms(t1));
+    }
+    let mut labels: Vec<Vec<u8>> = features.iter().map(|f| vec![UNLABELED; f.len()]).collect();
+    if let Some(seg) = &models.segmenter {
+        let t1 = Instant::now();
+        // Keyed as the mapper keys keypoint labels: extractor fingerprint + segmentation model.
+        let keys: Vec<String> = models.extractors.iter().map(|ex| format!("{}+{}", ex.fingerprint(), seg.sha256())).collect();
+        let mut label_map = None;
+        for (x, set) in features.iter().enumerate() {
+            let cached = cache.map(|(c, sha)| c.get_labels(sha, &keys[x])).transpose()?.flatten().filter(|l| l.len() == set.len());
+            labels[x] = match cached {
+                Some(l) => l,
+                None => {
+                    report.networks_cached = false;
+                    if label_map.is_none() {
+                        label_map = Some(seg.segment(image)?);
+                    }
+                    let map = label_map.as_ref().expect("computed above");
+                    let l: Vec<u8> = set.keypoints.iter().map(|k| map.label_at(k.x, k.y)).collect();
+                    if let Some((c, sha)) = cache {
+                        c.put_labels(sha, &keys[x], &l)?;
+                    }
+                    l
+                }
+            };
+        }
+        report.timings_ms.insert(format!("net_{}", seg.name()), ms(t1));
+    }
+    let depth = match &models.depth {
+        Some(d) if with_depth => {
+            let t1 = Instant::now();
+            let fp = d.fingerprint();
+            let map = match cache.map(|(c, sha)| c.get_output(sha, &fp)).transpose()?.flatten().and_then(|v| DepthMap::from_f32s(&v)) {
+                Some(m) => m,
+                None => {
+                    report.networks_cached = false;
+                    let m = d.predict(image)?;
+                    if let Some((c, sha)) = cache {
+                        c.put_output(sha, &fp, &m.to_f32s())?;
+                    }
+                    m
+                }
+            };
+            report.timings_ms.insert(format!("net_{}", d.name()), ms(t1));
+            Some(map)
+        }
+        _ => None,
+    };
+    report.timings_ms.insert("networks".into(), ms(t));
+    // The global descriptor counts as retrieval time.
+    let mut global_ms = 0.0;
+    let global = match &models.global {
+        Some(g) => {
+            let t1 = Instant::now();
+            let fp = g.fingerprint();
+            let v = match cache.map(|(c, sha)| c.get_output(sha, &fp)).transpose()?.flatten().filter(|v| v.len() == g.dim()) {
+                Some(v) => v,
+                None => {
+                    report.networks_cached = false;
+                    let v = g.describe(image)?;
+                    if let Some((c, sha)) = cache {
+                        c.put_output(sha, &fp, &v)?;
+                    }
+                    v
+                }
+            };
+            global_ms = ms(t1);
+            report.timings_ms.insert(format!("net_{}", g.name()), global_ms);
+            Some(v)
+        }
+        None => None,
+    };
+    Ok(NetworkOutputs { features, labels, depth, global, global_ms })
 }
 
 /// The map, with what the pipeline derives from it once.
@@ -202,6 +324,9 @@ pub struct QueryReport {
     pub counts: MatchCounts,
     pub mean_reprojection_error_px: Option<f64>,
     pub timings_ms: std::collections::BTreeMap<String, f64>,
+    /// Every network output came from the cache (`--cache`): the network timings are
+    /// lookups, not inference.
+    pub networks_cached: bool,
 }
 
 /// One 2D-3D correspondence and where it came from.
@@ -250,55 +375,26 @@ pub fn localize(
     models: &QueryModels,
     config: &LocalizerConfig,
     disabled: &BTreeSet<Stage>,
-    name: &str,
-    image: &RgbImage,
+    query: &QueryImage,
     camera: &Camera,
     focal_known: bool,
 ) -> Result<(QueryReport, Option<Pose>, QueryDetails)> {
     let on = |s: Stage| !disabled.contains(&s);
-    let mut report = QueryReport { name: name.to_string(), focal_px: camera.mean_focal(), ..Default::default() };
+    let mut report = QueryReport { name: query.name.to_string(), focal_px: camera.mean_focal(), ..Default::default() };
     let bundle = &map.bundle;
 
     // Networks.
-    let t = Instant::now();
-    let mut features = Vec::new();
-    for ex in &models.extractors {
-        let t1 = Instant::now();
-        features.push(ex.extract(image)?);
-        report.timings_ms.insert(format!("net_{}", ex.name()), ms(t1));
-    }
-    let t1 = Instant::now();
-    let label_map = models.segmenter.as_ref().map(|s| s.segment(image)).transpose()?;
-    if let Some(s) = &models.segmenter {
-        report.timings_ms.insert(format!("net_{}", s.name()), ms(t1));
-    }
-    let query_labels: Vec<Vec<u8>> = features
-        .iter()
-        .map(|f| f.keypoints.iter().map(|k| label_map.as_ref().map(|m| m.label_at(k.x, k.y)).unwrap_or(UNLABELED)).collect())
-        .collect();
-    let t1 = Instant::now();
-    let depth = if on(Stage::Dcv) { models.depth.as_ref().map(|d| d.predict(image)).transpose()? } else { None };
-    if let Some(d) = &models.depth {
-        if on(Stage::Dcv) {
-            report.timings_ms.insert(format!("net_{}", d.name()), ms(t1));
-        }
-    }
-    report.timings_ms.insert("networks".into(), ms(t));
+    let NetworkOutputs { features, labels: query_labels, depth, global, global_ms } = run_networks(models, query, on(Stage::Dcv), &mut report)?;
 
-    // Retrieval.
+    // Retrieval; the global network's time counts as part of it.
     let t = Instant::now();
-    let query_global = match (&models.global, &map.codebook) {
-        (Some(g), _) => {
-            let t1 = Instant::now();
-            let v = g.describe(image)?;
-            report.timings_ms.insert(format!("net_{}", g.name()), ms(t1));
-            v
-        }
+    let query_global = match (global, &map.codebook) {
+        (Some(v), _) => v,
         (None, Some(cb)) => cb.describe(&features[0].descriptors),
         (None, None) => return Err(Error::Invalid("the map has no global descriptors and no global model is configured".into())),
     };
     let retrieved = top_k_cosine(&query_global, &map.global_matrix, config.top_k);
-    report.timings_ms.insert("retrieval".into(), ms(t));
+    report.timings_ms.insert("retrieval".into(), global_ms + ms(t));
 
     // Per candidate: matches per extractor, homography check, SCW (Eq. 1).
     let t = Instant::now();
