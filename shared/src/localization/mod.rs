@@ -163,54 +163,60 @@ struct NetworkOutputs {
     global_ms: f64,
 }
 
+/// A network output from the cache when it has one (`get`), else computed and stored
+/// there (`put`); `computed` is set when it had to be computed.
+fn cached_or_computed<T>(
+    cache: Option<(&FeatureCache, &str)>,
+    computed: &mut bool,
+    get: impl FnOnce(&FeatureCache, &str) -> Result<Option<T>>,
+    compute: impl FnOnce() -> Result<T>,
+    put: impl FnOnce(&FeatureCache, &str, &T) -> Result<()>,
+) -> Result<T> {
+    if let Some(v) = cache.map(|(c, sha)| get(c, sha)).transpose()?.flatten() {
+        return Ok(v);
+    }
+    *computed = true;
+    let v = compute()?;
+    if let Some((c, sha)) = cache {
+        put(c, sha, &v)?;
+    }
+    Ok(v)
+}
+
 /// Runs the query's networks (or finds their outputs in the cache), timing each.
 fn run_networks(models: &QueryModels, query: &QueryImage, with_depth: bool, report: &mut QueryReport) -> Result<NetworkOutputs> {
     let image = query.image;
     let cache = models.cache.as_ref().zip(query.sha256.as_deref());
-    // Cleared by any output that had to be computed.
-    report.networks_cached = cache.is_some();
+    let mut computed = false;
     let t = Instant::now();
     let mut features = Vec::new();
     for ex in &models.extractors {
         let t1 = Instant::now();
         let fp = ex.fingerprint();
-        let set = match cache.map(|(c, sha)| c.get_features(sha, &fp)).transpose()?.flatten() {
-            Some(set) => set,
-            None => {
-                report.networks_cached = false;
-                let set = ex.extract(image)?;
-                if let Some((c, sha)) = cache {
-                    c.put_features(sha, &fp, &set)?;
-                }
-                set
-            }
-        };
+        let set = cached_or_computed(cache, &mut computed, |c, sha| c.get_features(sha, &fp), || ex.extract(image), |c, sha, set| c.put_features(sha, &fp, set))?;
         features.push(set);
         report.timings_ms.insert(format!("net_{}", ex.name()), ms(t1));
     }
     let mut labels: Vec<Vec<u8>> = features.iter().map(|f| vec![UNLABELED; f.len()]).collect();
     if let Some(seg) = &models.segmenter {
         let t1 = Instant::now();
-        // Keyed as the mapper keys keypoint labels: extractor fingerprint + segmentation model.
-        let keys: Vec<String> = models.extractors.iter().map(|ex| format!("{}+{}", ex.fingerprint(), seg.sha256())).collect();
         let mut label_map = None;
-        for (x, set) in features.iter().enumerate() {
-            let cached = cache.map(|(c, sha)| c.get_labels(sha, &keys[x])).transpose()?.flatten().filter(|l| l.len() == set.len());
-            labels[x] = match cached {
-                Some(l) => l,
-                None => {
-                    report.networks_cached = false;
+        for ((ex, set), kp_labels) in models.extractors.iter().zip(&features).zip(&mut labels) {
+            // Keyed as the mapper keys keypoint labels: extractor fingerprint + segmentation model.
+            let key = format!("{}+{}", ex.fingerprint(), seg.sha256());
+            *kp_labels = cached_or_computed(
+                cache,
+                &mut computed,
+                |c, sha| Ok(c.get_labels(sha, &key)?.filter(|l| l.len() == set.len())),
+                || {
                     if label_map.is_none() {
                         label_map = Some(seg.segment(image)?);
                     }
                     let map = label_map.as_ref().expect("computed above");
-                    let l: Vec<u8> = set.keypoints.iter().map(|k| map.label_at(k.x, k.y)).collect();
-                    if let Some((c, sha)) = cache {
-                        c.put_labels(sha, &keys[x], &l)?;
-                    }
-                    l
-                }
-            };
+                    Ok(set.keypoints.iter().map(|k| map.label_at(k.x, k.y)).collect())
+                },
+                |c, sha, l| c.put_labels(sha, &key, l),
+            )?;
         }
         report.timings_ms.insert(format!("net_{}", seg.name()), ms(t1));
     }
@@ -218,17 +224,13 @@ fn run_networks(models: &QueryModels, query: &QueryImage, with_depth: bool, repo
         Some(d) if with_depth => {
             let t1 = Instant::now();
             let fp = d.fingerprint();
-            let map = match cache.map(|(c, sha)| c.get_output(sha, &fp)).transpose()?.flatten().and_then(|v| DepthMap::from_f32s(&v)) {
-                Some(m) => m,
-                None => {
-                    report.networks_cached = false;
-                    let m = d.predict(image)?;
-                    if let Some((c, sha)) = cache {
-                        c.put_output(sha, &fp, &m.to_f32s())?;
-                    }
-                    m
-                }
-            };
+            let map = cached_or_computed(
+                cache,
+                &mut computed,
+                |c, sha| Ok(c.get_output(sha, &fp)?.and_then(|v| DepthMap::from_f32s(&v))),
+                || d.predict(image),
+                |c, sha, m| c.put_output(sha, &fp, &m.to_f32s()),
+            )?;
             report.timings_ms.insert(format!("net_{}", d.name()), ms(t1));
             Some(map)
         }
@@ -241,23 +243,20 @@ fn run_networks(models: &QueryModels, query: &QueryImage, with_depth: bool, repo
         Some(g) => {
             let t1 = Instant::now();
             let fp = g.fingerprint();
-            let v = match cache.map(|(c, sha)| c.get_output(sha, &fp)).transpose()?.flatten().filter(|v| v.len() == g.dim()) {
-                Some(v) => v,
-                None => {
-                    report.networks_cached = false;
-                    let v = g.describe(image)?;
-                    if let Some((c, sha)) = cache {
-                        c.put_output(sha, &fp, &v)?;
-                    }
-                    v
-                }
-            };
+            let v = cached_or_computed(
+                cache,
+                &mut computed,
+                |c, sha| Ok(c.get_output(sha, &fp)?.filter(|v| v.len() == g.dim())),
+                || g.describe(image),
+                |c, sha, v| c.put_output(sha, &fp, v),
+            )?;
             global_ms = ms(t1);
             report.timings_ms.insert(format!("net_{}", g.name()), global_ms);
             Some(v)
         }
         None => None,
     };
+    report.networks_cached = cache.is_some() && !computed;
     Ok(NetworkOutputs { features, labels, depth, global, global_ms })
 }
 
