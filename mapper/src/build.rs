@@ -13,7 +13,7 @@ use nalgebra::Vector3;
 use shared::bundle::{Codebook, ExtractorRecord, ImageFeatures, MapBundle, MapImage, MapPoint, ModelRecord, Observation};
 use shared::camera::{camera_for_image, read_intrinsics, Camera, IntrinsicsSource};
 use shared::features::cache::FeatureCache;
-use shared::features::{build_extractors, default_extractor_names, ExtractionConfig, FeatureSet, LocalFeatureExtractor};
+use shared::features::{build_extractors, default_extractor_names, ExtractionConfig, FeatureSet};
 use shared::geometry::read_poses;
 use shared::matching::{match_pairs, MatchOptions};
 use shared::model_runtime::{sha256_hex, ModelCatalog, Task};
@@ -476,7 +476,7 @@ pub fn run(args: BuildArgs) -> Result<()> {
         models,
         labels: segmenter.as_ref().map(|s| s.labels.clone()).unwrap_or_else(LabelSet::default),
         cameras: bundle_cameras,
-        extractors: extractors.iter().map(|e: &Box<dyn LocalFeatureExtractor>| ExtractorRecord { name: e.name().into(), dim: e.descriptor_dim(), fingerprint: e.fingerprint() }).collect(),
+        extractors: extractors.iter().map(|e| ExtractorRecord { name: e.name().into(), dim: e.descriptor_dim(), fingerprint: e.fingerprint() }).collect(),
         images,
         points,
         observations,

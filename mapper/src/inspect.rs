@@ -68,7 +68,7 @@ pub fn inspect(path: &Path, json: bool) -> Result<()> {
     )?;
     writeln!(out, "  labeled points: {:.1}%", 100.0 * s["labeled_points_fraction"].as_f64().unwrap_or(0.0))?;
     let mut hist: Vec<(String, u64)> = s["label_histogram"].as_object().map(|o| o.iter().map(|(k, v)| (k.clone(), v.as_u64().unwrap_or(0))).collect()).unwrap_or_default();
-    hist.sort_by(|a, b| b.1.cmp(&a.1));
+    hist.sort_by_key(|h| std::cmp::Reverse(h.1));
     let hist: Vec<String> = hist.iter().map(|(k, v)| format!("{k} {v}")).collect();
     writeln!(out, "  labels: {}", hist.join(", "))?;
     for (name, n) in s["extractors"].as_object().into_iter().flatten() {

@@ -20,7 +20,7 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Extract features, run COLMAP, label the 3D points, write one SQLite bundle.
-    Build(build::BuildArgs),
+    Build(Box<build::BuildArgs>),
     /// Print a bundle's contents and statistics.
     Inspect {
         bundle: PathBuf,
@@ -51,7 +51,7 @@ enum Command {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Build(args) => build::run(args),
+        Command::Build(args) => build::run(*args),
         Command::Inspect { bundle, json } => inspect::inspect(&bundle, json),
         Command::ExportPoses { bundle, out } => inspect::export_poses(&bundle, &out),
         Command::ExportColmap { bundle, out } => inspect::export_colmap(&bundle, &out),

@@ -141,7 +141,7 @@ fn main() {
         n,
         n
     );
-    let mut panels: Vec<Panel> = categories.iter().map(|c| Panel { title: format!("{c}"), series: vec![] }).collect();
+    let mut panels: Vec<Panel> = categories.iter().map(|c| Panel { title: c.to_string(), series: vec![] }).collect();
     for (name, _) in &methods {
         for (ci, cat) in categories.iter().enumerate() {
             let (sum, count, matches) = &mma[&(name.to_string(), cat.to_string())];

@@ -16,7 +16,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::features::FeatureSet;
 
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
 pub struct MatchOptions {
     /// Lowe's ratio test on distances: keep a match when best / second best < ratio.
@@ -25,11 +25,6 @@ pub struct MatchOptions {
     pub min_similarity: Option<f32>,
 }
 
-impl Default for MatchOptions {
-    fn default() -> Self {
-        MatchOptions { ratio: None, min_similarity: None }
-    }
-}
 
 /// A correspondence between row `query` of the first set and row `train` of the second.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]

@@ -34,12 +34,15 @@ fn place(p: (f32, f32), t: (f32, f32)) -> (f32, f32) {
     ((p.0 + 0.5) * t.0 - 0.5 + t.1, (p.1 + 0.5) * t.0 - 0.5)
 }
 
+/// One match to draw: query point, database point (pixels of each image), colour.
+pub type MatchLine = ((f32, f32), (f32, f32), Rgb<u8>);
+
 /// The query (left) beside a database image (right), with one line per match from the
 /// query point to the database point, in the given colour; rejected lines are drawn first
 /// so that kept ones stay visible.
-pub fn matches_figure(query: &RgbImage, database: &RgbImage, matches: &[((f32, f32), (f32, f32), Rgb<u8>)], height: u32) -> RgbImage {
+pub fn matches_figure(query: &RgbImage, database: &RgbImage, matches: &[MatchLine], height: u32) -> RgbImage {
     let (mut canvas, t) = side_by_side(query, database, height);
-    let mut ordered: Vec<&((f32, f32), (f32, f32), Rgb<u8>)> = matches.iter().collect();
+    let mut ordered: Vec<&MatchLine> = matches.iter().collect();
     ordered.sort_by_key(|m| m.2 == CYAN);
     for (a, b, colour) in ordered {
         let (pa, pb) = (place(*a, t[0]), place(*b, t[1]));

@@ -63,7 +63,7 @@ impl FeatureCache {
         let kp = f32s(&kp);
         let descriptors = f32s(&desc);
         let dim = dim as usize;
-        if kp.len() % 6 != 0 || descriptors.len() != kp.len() / 6 * dim {
+        if !kp.len().is_multiple_of(6) || descriptors.len() != kp.len() / 6 * dim {
             return Ok(None);
         }
         let keypoints = kp

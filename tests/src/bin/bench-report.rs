@@ -26,6 +26,15 @@ const ABLATIONS: [(&str, &str); 7] = [
     ("dcv", "without dcv"),
 ];
 
+/// A PnP benchmark setting: camera model, matches, outlier ratio, noise (as in pnp.csv).
+type PnpSetting = (String, usize, String, String);
+
+/// One method's figures in a setting: success rate, median ms, total ms, trials.
+type PnpFigures = (f64, f64, f64, f64);
+
+/// Writes one section of the report from the results folder.
+type Section = fn(&Path, &mut String) -> Result<()>;
+
 fn read_json(path: &Path) -> Result<Value> {
     let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
     serde_json::from_slice(&bytes).with_context(|| format!("{} is not valid JSON", path.display()))
@@ -81,7 +90,7 @@ fn pnp_section(out: &Path, md: &mut String) -> Result<()> {
     let (c_cam, c_n, c_out, c_noise, c_trials, c_method, c_success, c_ms, c_total) =
         (col("camera")?, col("matches")?, col("outlier_ratio")?, col("noise_px")?, col("trials")?, col("method")?, col("success_rate")?, col("median_ms")?, col("total_ms")?);
     // setting -> method -> (success, median ms, total ms, trials)
-    let mut settings: BTreeMap<(String, usize, String, String), BTreeMap<String, (f64, f64, f64, f64)>> = BTreeMap::new();
+    let mut settings: BTreeMap<PnpSetting, BTreeMap<String, PnpFigures>> = BTreeMap::new();
     for line in lines.filter(|l| !l.trim().is_empty()) {
         let f: Vec<&str> = line.split(',').collect();
         let num = |i: usize| f.get(i).and_then(|x| x.parse::<f64>().ok()).unwrap_or(f64::NAN);
@@ -390,7 +399,7 @@ fn run(out: &Path) -> Result<()> {
         let parts: Vec<String> = times.lines().map(|l| format!("{l} s")).collect();
         let _ = writeln!(md, "Suite sections: {}.\n", parts.join(", "));
     }
-    let sections: [(&str, fn(&Path, &mut String) -> Result<()>); 6] = [
+    let sections: [(&str, Section); 6] = [
         ("PnP", pnp_section),
         ("MMA", mma_section),
         ("speed", speed_section),
