@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 use crate::bundle::MapBundle;
 use crate::camera::Camera;
 use crate::depth::{DepthMap, DepthPredictor};
-use crate::estimators::{estimate_absolute_pose, estimate_homography, mean_reprojection_error, refine_pose, RansacOptions, Scoring};
+use crate::estimators::{estimate_absolute_pose, estimate_homography, mean_reprojection_error, refine_pose, RansacOptions, RansacReport, Scoring};
 use crate::features::cache::FeatureCache;
 use crate::features::{FeatureSet, LocalFeatureExtractor};
 use crate::geometry::Pose;
@@ -94,7 +94,8 @@ pub struct LocalizerConfig {
     pub ransac_max_iterations: usize,
     pub seed: u64,
     /// For queries without known intrinsics (no file line, no EXIF): search the focal
-    /// length that minimises the inliers' reprojection error, from half to twice the guess.
+    /// length that minimises the inliers' reprojection error, from half to twice the guess,
+    /// then twice more within 15 % of the estimate.
     pub estimate_unknown_focal: bool,
     /// Intrinsics from a file: refine the focal length within this relative tolerance
     /// (0: keep it fixed). A focal calibrated by another reconstruction is only
@@ -354,6 +355,22 @@ fn ms(t: Instant) -> f64 {
     t.elapsed().as_secs_f64() * 1e3
 }
 
+/// The first search of an unknown focal, as factors of the guess (1.2 x the longest side).
+const UNKNOWN_FOCAL_RANGE: (f64, f64) = (0.5, 2.0);
+/// Searches of an unknown focal in all (the first included); the later ones look within
+/// this factor either way of the estimate, from the pose and inliers that RANSAC found
+/// with it. So the focal may end up at 2 x 1.15^2 = 2.6 x the guess: sacre_coeur's
+/// telephoto views have about 2.2 x, and the first search stopped at its edge of 2 x.
+/// It also corrects a first search made from a poor pose (the pose RANSAC found with the
+/// guessed focal). On the sacre_coeur leave-one-out with the focal unknown, one search
+/// localized 5/10, the misses' focals 8-12 % off the reference reconstruction's; with
+/// the rounds every focal is within 3 % of it and all 10 are inside (2 % of the scene
+/// scale, 2 deg).
+const UNKNOWN_FOCAL_ROUNDS: usize = 3;
+const UNKNOWN_FOCAL_REFINE: f64 = 1.15;
+/// A search that moves the focal by less than this (log factor, about 0.5 %) ends the rounds.
+const UNKNOWN_FOCAL_SETTLED: f64 = 0.005;
+
 /// The focal scale in [lo, hi] whose pose, refined on the inliers, reprojects them best:
 /// 25 log-spaced factors, then 13 around the best at a sixth of the step.
 fn search_focal_factor(camera: &Camera, pixels: &[(f64, f64)], points: &[Vector3<f64>], pose: &Pose, lo: f64, hi: f64) -> f64 {
@@ -366,6 +383,46 @@ fn search_focal_factor(camera: &Camera, pixels: &[(f64, f64)], points: &[Vector3
     let step = (hi / lo).ln() / 24.0;
     let coarse = best((0..=24).map(|k| lo * (step * k as f64).exp()).collect());
     best((-6..=6).map(|k| (coarse * (step / 6.0 * k as f64).exp()).clamp(lo, hi)).collect())
+}
+
+/// The focal search of [`localize`]: for each range in turn, the focal factor (of the
+/// current camera) whose pose best reprojects the current inliers, then RANSAC again
+/// with that camera, kept while it keeps at least as many inliers. Stops when a search
+/// moves the focal by less than [`UNKNOWN_FOCAL_SETTLED`]. Returns the camera found (none
+/// if no search was kept) and the RANSAC result that goes with it.
+#[allow(clippy::too_many_arguments)]
+fn search_focal(
+    camera: &Camera,
+    pixels: &[(f64, f64)],
+    points: &[Vector3<f64>],
+    mut result: RansacReport<Pose>,
+    ranges: &[(f64, f64)],
+    opts: &RansacOptions,
+    scoring: &Scoring,
+    min_inliers: usize,
+) -> (Option<Camera>, RansacReport<Pose>) {
+    let mut estimated: Option<Camera> = None;
+    for &(lo, hi) in ranges {
+        if result.num_inliers < min_inliers {
+            break;
+        }
+        let current = estimated.as_ref().unwrap_or(camera);
+        let (ip, ipts): (Vec<(f64, f64)>, Vec<Vector3<f64>>) =
+            result.inliers.iter().zip(pixels.iter().zip(points)).filter(|(&inlier, _)| inlier).map(|(_, (&px, &pt))| (px, pt)).unzip();
+        let factor = search_focal_factor(current, &ip, &ipts, &result.model, lo, hi);
+        let cam = current.with_focal_scale(factor);
+        match estimate_absolute_pose(&cam, pixels, points, opts, scoring) {
+            Some(r) if r.num_inliers >= result.num_inliers => {
+                result = r;
+                estimated = Some(cam);
+            }
+            _ => break,
+        }
+        if factor.ln().abs() < UNKNOWN_FOCAL_SETTLED {
+            break;
+        }
+    }
+    (estimated, result)
 }
 
 /// Localizes one query image. Never makes a pose up: failures come back with a reason.
@@ -545,35 +602,25 @@ pub fn localize(
         Scoring::Inliers
     };
     let (pixels, points): (Vec<(f64, f64)>, Vec<Vector3<f64>>) = pool.iter().map(|m| (m.pixel, m.point)).unzip();
-    let Some(mut result) = estimate_absolute_pose(camera, &pixels, &points, &plain, &scoring) else {
+    let Some(result) = estimate_absolute_pose(camera, &pixels, &points, &plain, &scoring) else {
         report.failure = Some("RANSAC found no pose".into());
         details.features = features;
         return Ok((report, None, details));
     };
     // Unknown intrinsics: a coarse-to-fine search of the focal length on the inliers, then
-    // RANSAC again with the camera found. Known intrinsics may be refined within a
-    // tolerance (focal_tolerance): a focal from EXIF, or from another reconstruction, is
-    // only approximately consistent with the map.
-    let mut estimated_camera = None;
-    let focal_range = if !focal_known && config.estimate_unknown_focal {
-        Some((0.5, 2.0))
+    // RANSAC again with the camera found; then narrower searches around the estimate,
+    // each from the pose and inliers of the previous one (see UNKNOWN_FOCAL_ROUNDS).
+    // Known intrinsics may be refined within a tolerance (focal_tolerance), in one round:
+    // a focal from EXIF, or from another reconstruction, is only approximately
+    // consistent with the map.
+    let focal_ranges: Vec<(f64, f64)> = if !focal_known && config.estimate_unknown_focal {
+        std::iter::once(UNKNOWN_FOCAL_RANGE).chain(std::iter::repeat_n((1.0 / UNKNOWN_FOCAL_REFINE, UNKNOWN_FOCAL_REFINE), UNKNOWN_FOCAL_ROUNDS - 1)).collect()
     } else if focal_known && config.focal_tolerance > 0.0 {
-        Some((1.0 / (1.0 + config.focal_tolerance), 1.0 + config.focal_tolerance))
+        vec![(1.0 / (1.0 + config.focal_tolerance), 1.0 + config.focal_tolerance)]
     } else {
-        None
+        Vec::new()
     };
-    if let Some((lo, hi)) = focal_range.filter(|_| result.num_inliers >= config.min_inliers) {
-        let idx: Vec<usize> = (0..pool.len()).filter(|&i| result.inliers[i]).collect();
-        let (ip, ipts): (Vec<(f64, f64)>, Vec<Vector3<f64>>) = idx.iter().map(|&i| (pixels[i], points[i])).unzip();
-        let factor = search_focal_factor(camera, &ip, &ipts, &result.model, lo, hi);
-        let cam = camera.with_focal_scale(factor);
-        if let Some(r) = estimate_absolute_pose(&cam, &pixels, &points, &plain, &scoring) {
-            if r.num_inliers >= result.num_inliers {
-                result = r;
-                estimated_camera = Some(cam);
-            }
-        }
-    }
+    let (estimated_camera, result) = search_focal(camera, &pixels, &points, result, &focal_ranges, &plain, &scoring, config.min_inliers);
     let camera = estimated_camera.as_ref().unwrap_or(camera);
     report.focal_px = camera.mean_focal();
     if estimated_camera.is_some() {
@@ -649,5 +696,41 @@ mod tests {
         // Outside the tolerance the search stops at its edge instead of wandering off.
         let capped = search_focal_factor(&given, &scene.pixels, &scene.points, &start, 1.0 / 1.02, 1.02);
         assert!((capped - 1.02).abs() < 0.002, "capped factor {capped}");
+    }
+
+    /// A telephoto view (focal 2.25 x the default guess) of points 25 to 40 m away, as
+    /// sacre_coeur's distant views: the rounds of search find the focal and the pose.
+    #[test]
+    fn an_unknown_telephoto_focal_is_found_by_the_rounds_of_search() {
+        use rand::Rng;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(21);
+        let guess = Camera::simple_radial(1000, 700, crate::camera::DEFAULT_FOCAL_FACTOR * 1000.0);
+        let truth = guess.with_focal_scale(2.25);
+        let pose = synthetic::random_pose(&mut rng);
+        let noise = rand_distr::Normal::new(0.0, 0.7).unwrap();
+        let (mut pixels, mut points) = (Vec::new(), Vec::new());
+        for k in 0..400 {
+            let px = (rng.random_range(0.0..999.0), rng.random_range(0.0..699.0));
+            let n = truth.unproject(px.0, px.1);
+            let xc = Vector3::new(n.x, n.y, 1.0) * rng.random_range(25.0..40.0);
+            points.push(pose.inverse().transform(&xc));
+            // A quarter outliers: random pixels.
+            pixels.push(if k % 4 == 0 {
+                (rng.random_range(0.0..999.0), rng.random_range(0.0..699.0))
+            } else {
+                use rand_distr::Distribution;
+                (px.0 + noise.sample(&mut rng), px.1 + noise.sample(&mut rng))
+            });
+        }
+        let opts = RansacOptions::default();
+        let first = estimate_absolute_pose(&guess, &pixels, &points, &opts, &Scoring::Inliers).expect("a pose with the guessed focal");
+        let ranges: Vec<(f64, f64)> =
+            std::iter::once(UNKNOWN_FOCAL_RANGE).chain(std::iter::repeat_n((1.0 / UNKNOWN_FOCAL_REFINE, UNKNOWN_FOCAL_REFINE), UNKNOWN_FOCAL_ROUNDS - 1)).collect();
+        let (camera, result) = search_focal(&guess, &pixels, &points, first, &ranges, &opts, &Scoring::Inliers, 12);
+        let focal = camera.expect("the search keeps a camera").mean_focal();
+        assert!((focal / truth.mean_focal() - 1.0).abs() < 0.02, "focal {focal} against {}", truth.mean_focal());
+        let depth = 32.5;
+        assert!(result.model.position_error(&pose) < 0.02 * depth, "position error {}", result.model.position_error(&pose));
+        assert!(result.model.rotation_error_deg(&pose) < 0.5, "rotation error {}", result.model.rotation_error_deg(&pose));
     }
 }
