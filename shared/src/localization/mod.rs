@@ -368,6 +368,12 @@ const UNKNOWN_FOCAL_RANGE: (f64, f64) = (0.5, 2.0);
 /// scale, 2 deg).
 const UNKNOWN_FOCAL_ROUNDS: usize = 3;
 const UNKNOWN_FOCAL_REFINE: f64 = 1.15;
+/// The search minimises the inliers' reprojection error; RANSAC with the focal found is a
+/// guard against a search gone wrong, which loses many inliers. A focal that fits better
+/// may trade a boundary inlier or two: on one sacre_coeur fold (known intrinsics) the
+/// refined focal kept 947 of 948 inliers, and refusing it for that left the pose 2.4 % of
+/// the scene scale off.
+const FOCAL_SEARCH_MAX_INLIER_LOSS: f64 = 0.01;
 /// A search that moves the focal by less than this (log factor, about 0.5 %) ends the rounds.
 const UNKNOWN_FOCAL_SETTLED: f64 = 0.005;
 
@@ -387,7 +393,8 @@ fn search_focal_factor(camera: &Camera, pixels: &[(f64, f64)], points: &[Vector3
 
 /// The focal search of [`localize`]: for each range in turn, the focal factor (of the
 /// current camera) whose pose best reprojects the current inliers, then RANSAC again
-/// with that camera, kept while it keeps at least as many inliers. Stops when a search
+/// with that camera, kept while it keeps its inliers (within
+/// [`FOCAL_SEARCH_MAX_INLIER_LOSS`]). Stops when a search
 /// moves the focal by less than [`UNKNOWN_FOCAL_SETTLED`]. Returns the camera found (none
 /// if no search was kept) and the RANSAC result that goes with it.
 #[allow(clippy::too_many_arguments)]
@@ -412,7 +419,7 @@ fn search_focal(
         let factor = search_focal_factor(current, &ip, &ipts, &result.model, lo, hi);
         let cam = current.with_focal_scale(factor);
         match estimate_absolute_pose(&cam, pixels, points, opts, scoring) {
-            Some(r) if r.num_inliers >= result.num_inliers => {
+            Some(r) if r.num_inliers as f64 >= (1.0 - FOCAL_SEARCH_MAX_INLIER_LOSS) * result.num_inliers as f64 => {
                 result = r;
                 estimated = Some(cam);
             }
