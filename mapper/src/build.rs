@@ -12,7 +12,7 @@ use nalgebra::Vector3;
 
 use shared::bundle::{Codebook, ExtractorRecord, ImageFeatures, MapBundle, MapImage, MapPoint, ModelRecord, Observation};
 use shared::camera::{camera_for_image, read_intrinsics, Camera, IntrinsicsSource};
-use shared::features::cache::FeatureCache;
+use shared::features::cache::{labels_fingerprint, FeatureCache};
 use shared::features::{build_extractors, default_extractor_names, ExtractionConfig, FeatureSet};
 use shared::geometry::read_poses;
 use shared::matching::{match_pairs, MatchOptions};
@@ -243,7 +243,7 @@ pub fn run(args: BuildArgs) -> Result<()> {
             };
             let kp_labels = match &segmenter {
                 Some(seg) => {
-                    let key = format!("{fp}+{}", seg.sha256());
+                    let key = labels_fingerprint(&fp, seg.sha256());
                     match cache.get_labels(&sha256, &key)?.filter(|l| l.len() == set.len()) {
                         Some(l) => l,
                         None => {

@@ -173,11 +173,6 @@ impl Camera {
         Projection { fx, fy, cx, cy, k1, k2, p1, p2, distorted }
     }
 
-    /// Distortion of normalised coordinates (COLMAP's models).
-    fn distort(&self, u: f64, v: f64) -> (f64, f64) {
-        self.projection().distort(u, v)
-    }
-
     /// Projects a point in camera coordinates to toolkit pixel coordinates; `None` behind the camera.
     pub fn project(&self, p: &Vector3<f64>) -> Option<Vector2<f64>> {
         if p.z <= 1e-12 {
@@ -194,10 +189,11 @@ impl Camera {
         if matches!(self.model, CameraModel::SimplePinhole | CameraModel::Pinhole) {
             return Vector2::new(du, dv);
         }
+        let projection = self.projection();
         // Fixed-point iteration on the distortion, as COLMAP does; converges for sane lenses.
         let (mut u, mut v) = (du, dv);
         for _ in 0..100 {
-            let (ddu, ddv) = self.distort(u, v);
+            let (ddu, ddv) = projection.distort(u, v);
             let (nu, nv) = (u + du - ddu, v + dv - ddv);
             let step = (nu - u).abs() + (nv - v).abs();
             u = nu;

@@ -171,7 +171,8 @@ impl AbsolutePoseEstimator<'_> {
         let n = out.len();
         let (u, v, x, y, z) = (&c.u[first..first + n], &c.v[first..first + n], &c.x[first..first + n], &c.y[first..first + n], &c.z[first..first + n]);
         let (r, t) = (m.rotation, m.pose.translation);
-        // One loop per kind of projection, so that the loop body has no branch and vectorises.
+        // One loop per kind of projection, so that the loop body has no branch and vectorises
+        // (setting the flag again in the second branch makes it a constant there).
         let mut projection = self.projection;
         if projection.distorted {
             for k in 0..n {

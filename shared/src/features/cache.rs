@@ -25,6 +25,12 @@ fn f32s(b: &[u8]) -> Vec<f32> {
     b.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
 }
 
+/// The key of keypoint labels: they depend on the extractor (its fingerprint) and the
+/// segmentation model (its sha256). The mapper and the localizer share it.
+pub fn labels_fingerprint(extractor_fingerprint: &str, segmenter_sha256: &str) -> String {
+    format!("{extractor_fingerprint}+{segmenter_sha256}")
+}
+
 impl FeatureCache {
     pub fn open(path: &Path) -> Result<Self> {
         if let Some(dir) = path.parent() {

@@ -16,7 +16,7 @@ use crate::bundle::MapBundle;
 use crate::camera::Camera;
 use crate::depth::{DepthMap, DepthPredictor};
 use crate::estimators::{estimate_absolute_pose, estimate_homography, mean_reprojection_error, refine_pose, RansacOptions, RansacReport, Scoring};
-use crate::features::cache::FeatureCache;
+use crate::features::cache::{labels_fingerprint, FeatureCache};
 use crate::features::{FeatureSet, LocalFeatureExtractor};
 use crate::geometry::Pose;
 use crate::matching::{match_feature_sets, MatchOptions};
@@ -203,8 +203,7 @@ fn run_networks(models: &QueryModels, query: &QueryImage, with_depth: bool, repo
         let t1 = Instant::now();
         let mut label_map = None;
         for ((ex, set), kp_labels) in models.extractors.iter().zip(&features).zip(&mut labels) {
-            // Keyed as the mapper keys keypoint labels: extractor fingerprint + segmentation model.
-            let key = format!("{}+{}", ex.fingerprint(), seg.sha256());
+            let key = labels_fingerprint(&ex.fingerprint(), seg.sha256());
             *kp_labels = cached_or_computed(
                 cache,
                 &mut computed,
