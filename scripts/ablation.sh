@@ -19,15 +19,15 @@ mkdir -p "$work"
 "$bin/make-scene" --out "$work/scene" --no-depth-preview "$@" >&2
 "$bin/mapper" build --images "$work/scene/mapping" --out "$work/map.db" --models "$models" \
   --features r2d2,disk --max-image-size 640 --intrinsics "$work/scene/intrinsics.txt" \
-  --poses "$work/scene/mapping_poses.txt" --cache "$work/features.sqlite" --quiet
+  --poses "$work/scene/mapping_poses.txt" --cache "$work/network_outputs.sqlite" --quiet
 
 echo "| configuration | (0.25 m, 2 deg) % | (0.5 m, 5 deg) % | (5 m, 10 deg) % | median position error m | median rotation error deg | missing |"
 echo "|---|---|---|---|---|---|---|"
 for cfg in full scw scc multi cluster wransac dcv; do
-  disable=""; label="full pipeline"
-  if [ "$cfg" != full ]; then disable="$cfg"; label="without $cfg"; fi
+  disable=(); label="full pipeline"
+  if [ "$cfg" != full ]; then disable=(--disable "$cfg"); label="without $cfg"; fi
   "$bin/localizer" query --map "$work/map.db" --images "$work/scene/queries" --out "$work/poses_$cfg.txt" \
     --intrinsics "$work/scene/queries_intrinsics.txt" --models "$models" --report "$work/report_$cfg.json" \
-    --disable "$disable" --cache "$work/features.sqlite" --quiet
+    ${disable[@]+"${disable[@]}"} --cache "$work/network_outputs.sqlite" --quiet
   "$bin/localizer" eval --poses "$work/poses_$cfg.txt" --gt "$work/scene/queries_poses.txt" --row "$label"
 done

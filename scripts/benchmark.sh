@@ -36,8 +36,8 @@ section "PnP beside pycolmap (shared/benches/pnp.rs)"
 (cd "$root" && PNP_OUT="$out/pnp" cargo bench -q -p shared --bench pnp) > "$out/pnp.txt"
 done_section pnp
 
-section "MMA of the extractors (shared/benches/mma.rs)"
-(cd "$root" && MMA_OUT="$out/mma" cargo bench -q -p shared --bench mma) > "$out/mma.txt"
+section "MMA of the extractors (tests/benches/mma.rs)"
+(cd "$root" && MMA_OUT="$out/mma" cargo bench -q -p integration-tests --bench mma) > "$out/mma.txt"
 done_section mma
 
 section "PyTorch comparison"
@@ -56,7 +56,7 @@ speed() {  # speed NAME IMAGES_DIR QUERY_DIR SIZE [mapper args...]
   local dir="$out/speed/${name}_${size}"
   mkdir -p "$dir"
   "$bin/mapper" build --images "$images" --out "$dir/map.db" --models "$models" --features r2d2,disk \
-    --max-image-size "$size" --cache "$out/features.sqlite" --report "$dir/build.json" --quiet "$@"
+    --max-image-size "$size" --cache "$out/network_outputs.sqlite" --report "$dir/build.json" --quiet "$@"
   # No --cache here: these timings are the networks' own. The pictures come from the K=10
   # run at 1024 (writing them is not part of the reported total).
   for k in 5 10 20; do
@@ -102,12 +102,12 @@ for n in 50 200 1000; do
     --no-depth-preview > /dev/null
   peak "$dir/build_peak.txt" "$bin/mapper" build --images "$dir/scene/mapping" --out "$dir/map.db" --models "$models" \
     --features classic --max-image-size 320 --intrinsics "$dir/scene/intrinsics.txt" --poses "$dir/scene/mapping_poses.txt" \
-    --cache "$dir/features.sqlite" --report "$dir/build.json" --quiet
+    --cache "$dir/network_outputs.sqlite" --report "$dir/build.json" --quiet
   "$bin/mapper" inspect "$dir/map.db" --json > "$dir/inspect.json"
   peak "$dir/query_peak.txt" "$bin/localizer" query --map "$dir/map.db" --images "$dir/scene/queries" --out "$dir/poses.txt" \
     --intrinsics "$dir/scene/queries_intrinsics.txt" --models "$models" --report "$dir/report.json" --quiet
   "$bin/localizer" eval --poses "$dir/poses.txt" --gt "$dir/scene/queries_poses.txt" --json > "$dir/eval.json"
-  rm -rf "$dir/scene/mapping" "$dir/features.sqlite"
+  rm -rf "$dir/scene/mapping" "$dir/network_outputs.sqlite"
 done
 done_section scaling
 

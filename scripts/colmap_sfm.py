@@ -24,7 +24,8 @@ in a small exchange format; this script turns them into a COLMAP model:
 
 Input, all paths relative to WORK_DIR -- sfm_input.json:
 
-    {"mode": "incremental" | "triangulate",
+    {"run_id": "any string, echoed in the output",
+     "mode": "incremental" | "triangulate",
      "database_path": "database.db", "output_path": "model", "image_path": "images",
      "cameras": [{"camera_id": 1, "model": "SIMPLE_RADIAL", "width": 1024, "height": 768,
                   "params": [f, cx, cy, k], "has_prior_focal_length": false}],
@@ -42,12 +43,15 @@ little-endian uint32, num_matches x 2 (keypoint index in image_id1, keypoint
 index in image_id2). cam_from_world is the world-to-camera transform, quaternion
 (w, x, y, z). Camera models: SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV.
 
-Output: WORK_DIR/sfm_output.json, {"ok": true, "registered_images": N,
+Output: WORK_DIR/sfm_output.json, {"ok": true, "run_id": .., "registered_images": N,
 "num_points3D": P, "verified_pairs": K, "mean_reprojection_error": e,
 "seconds": {"database": .., "verification": .., "mapping": ..},
-"pycolmap_version": ".."}, or {"ok": false, "error": "..."} with exit code 1.
-Progress lines go to stderr, prefixed "colmap_sfm: ". pycolmap's own logging
-is silenced (errors only) unless SEMLOC_VERBOSE=1.
+"pycolmap_version": ".."}, or {"ok": false, "run_id": .., "error": "..."} with exit
+code 1. The run_id is the input's, so that a caller never takes an output left by
+another run for its own. Progress lines go to stderr as they happen, prefixed
+"colmap_sfm: " ("colmap_sfm: warning: " for warnings). pycolmap's own logging is
+silenced (errors only) unless SEMLOC_VERBOSE=1. The script was written for
+pycolmap PYCOLMAP_VERSION and warns when it runs with another.
 """
 
 import json
@@ -62,6 +66,8 @@ import traceback
 import numpy as np
 
 PREFIX = "colmap_sfm: "
+# The pycolmap release this script was written and tested for (scripts/requirements.txt).
+PYCOLMAP_VERSION = "4.2.1"
 SUPPORTED_MODELS = ("SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
 MODEL_FILES = ("cameras", "images", "points3D", "rigs", "frames")
 DEFAULT_OPTIONS = {
@@ -544,6 +550,10 @@ def run(work_dir):
     pycolmap.logging.minloglevel = 0 if verbose else 2  # 2 = errors only
     pycolmap.logging.logtostderr = True  # never log files
     pycolmap.set_random_seed(inp["options"]["seed"])
+    if pycolmap.__version__ != PYCOLMAP_VERSION:
+        log("warning: this script was written for pycolmap %s but runs with %s; its database and "
+            "model calls may behave differently (scripts/setup.sh installs %s)"
+            % (PYCOLMAP_VERSION, pycolmap.__version__, PYCOLMAP_VERSION))
 
     log("pycolmap %s, mode %s: %d images, %d cameras, %d pairs"
         % (pycolmap.__version__, inp["mode"], len(inp["images"]), len(inp["cameras"]), len(inp["pairs"])))
@@ -609,26 +619,43 @@ def main(argv):
         log("error: %s is not a directory" % work_dir)
         return 1
     out_json = os.path.join(work_dir, "sfm_output.json")
+    run_id = read_run_id(work_dir)
+
+    def finish(record):
+        record["run_id"] = run_id
+        write_json_atomic(out_json, record)
+
     # Written first so that a hard crash inside COLMAP (abort) leaves a clear
     # record instead of a stale or missing result.
-    write_json_atomic(out_json, {"ok": False,
-                                 "error": "colmap_sfm.py did not finish (crashed or was killed); "
-                                          "rerun with SEMLOC_VERBOSE=1 for COLMAP's log"})
+    finish({"ok": False,
+            "error": "colmap_sfm.py did not finish (crashed or was killed); "
+                     "rerun with SEMLOC_VERBOSE=1 for COLMAP's log"})
     try:
         result = run(work_dir)
     except SfmError as e:
         log("error: %s" % e)
-        write_json_atomic(out_json, {"ok": False, "error": str(e)})
+        finish({"ok": False, "error": str(e)})
         return 1
     except Exception as e:  # pycolmap raises RuntimeError/ValueError on failed checks
         if os.environ.get("SEMLOC_VERBOSE", "") == "1":
             traceback.print_exc()
         msg = "%s: %s" % (type(e).__name__, str(e).strip() or "(no message)")
         log("error: %s" % msg)
-        write_json_atomic(out_json, {"ok": False, "error": msg})
+        finish({"ok": False, "error": msg})
         return 1
-    write_json_atomic(out_json, result)
+    finish(result)
     return 0
+
+
+def read_run_id(work_dir):
+    """The input's run_id, or None when there is no readable one (the input check
+    reports what is wrong with the input)."""
+    try:
+        with open(os.path.join(work_dir, "sfm_input.json")) as f:
+            run_id = json.load(f).get("run_id")
+        return run_id if isinstance(run_id, str) else None
+    except (OSError, ValueError, AttributeError):
+        return None
 
 
 if __name__ == "__main__":

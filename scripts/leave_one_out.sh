@@ -35,7 +35,7 @@ models="${SEMLOC_MODELS:-$root/../shared/models}"
 bin="$root/target/release"
 mkdir -p "$work"
 [ -x "$bin/localizer" ] || (cd "$root" && cargo build --release --workspace --quiet)
-common=(--models "$models" --features r2d2,disk --max-image-size "$size" --cache "$work/features.sqlite" --quiet)
+common=(--models "$models" --features r2d2,disk --max-image-size "$size" --cache "$work/network_outputs.sqlite" --quiet)
 
 "$bin/mapper" build --images "$images" --out "$work/full.db" "${common[@]}"
 "$bin/mapper" export-poses "$work/full.db" --out "$work/full_poses.txt"

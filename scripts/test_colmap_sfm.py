@@ -284,7 +284,7 @@ def make_scene(work, rng, mode, n_images=8, n_points=1500, focal_known=True,
         images.append(dict(image_id=int(iid), name=names[iid], camera_id=camera_of[iid],
                            keypoints="keypoints/%d.bin" % iid,
                            num_keypoints=int(len(sc.kps[iid])), cam_from_world=pose))
-    cfg = dict(mode=mode, database_path="database.db", output_path="model",
+    cfg = dict(run_id="test-%s-%s" % (mode, os.path.basename(work)), mode=mode, database_path="database.db", output_path="model",
                image_path="images", cameras=cameras, images=images, pairs=pairs,
                options=dict(min_num_matches=15, refine_focal_length=not focal_known,
                             refine_extra_params=not focal_known, max_reprojection_error=4.0,
@@ -449,6 +449,7 @@ def test_failure(root, rng):
     check(p.returncode == 1, "exit code 1 (got %d)" % p.returncode)
     check(out is not None and out.get("ok") is False and isinstance(out.get("error"), str),
           "sfm_output.json has ok=false and an error: %r" % (out and out.get("error")))
+    check(out is not None and out.get("run_id") == sc_run_id(work), "the output carries the input's run_id")
 
 
 def test_bad_input(root):
@@ -460,9 +461,18 @@ def test_bad_input(root):
     cfg["images"][0]["num_keypoints"] += 1
     with open(os.path.join(work, "sfm_input.json"), "w") as f:
         json.dump(cfg, f)
+    # A successful result of an earlier run in the same folder must not survive.
+    with open(os.path.join(work, "sfm_output.json"), "w") as f:
+        json.dump({"ok": True, "run_id": "an-earlier-run", "registered_images": 9}, f)
     p, out, dt = run_script(work)
     check(p.returncode == 1 and out is not None and out.get("ok") is False,
           "exit code 1 and ok=false: %r" % (out and out.get("error")))
+    check(out is not None and out.get("run_id") == cfg["run_id"], "the stale result was replaced by this run's")
+
+
+def sc_run_id(work):
+    with open(os.path.join(work, "sfm_input.json")) as f:
+        return json.load(f)["run_id"]
 
 
 def main():

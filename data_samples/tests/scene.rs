@@ -6,10 +6,12 @@ use data_samples::*;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-fn tmpdir(tag: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("data_samples_test_{tag}_{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
+/// A fresh temporary folder (removed when dropped) and a scene folder inside it that
+/// does not exist yet.
+fn tmpdir(tag: &str) -> (tempfile::TempDir, PathBuf) {
+    let d = tempfile::Builder::new().prefix(&format!("data_samples_test_{tag}_")).tempdir().unwrap();
+    let scene = d.path().join("scene");
+    (d, scene)
 }
 
 fn small() -> Options {
@@ -34,7 +36,7 @@ fn all_files(root: &Path) -> BTreeMap<String, Vec<u8>> {
 
 #[test]
 fn same_seed_gives_identical_bytes() {
-    let (a, b, c) = (tmpdir("det_a"), tmpdir("det_b"), tmpdir("det_c"));
+    let ((_ta, a), (_tb, b), (_tc, c)) = (tmpdir("det_a"), tmpdir("det_b"), tmpdir("det_c"));
     let o = small();
     generate(&a, &o).unwrap();
     generate(&b, &o).unwrap();
@@ -78,14 +80,11 @@ fn same_seed_gives_identical_bytes() {
     assert_eq!(js["seed"], 7);
     assert_eq!(js["mapping_count"], 4);
     assert!(js["mapping_cars"].as_array().unwrap().len() >= 4);
-    for d in [a, b, c] {
-        let _ = std::fs::remove_dir_all(d);
-    }
 }
 
 #[test]
 fn pose_and_intrinsics_files_match_the_cameras() {
-    let dir = tmpdir("poses");
+    let (_temporary, dir) = tmpdir("poses");
     let o = small();
     generate(&dir, &o).unwrap();
     let scene = build_scene(o.seed);
@@ -134,7 +133,6 @@ fn pose_and_intrinsics_files_match_the_cameras() {
             assert!(*z > 0.1 && *z < 200.0, "depth {z}");
         }
     }
-    let _ = std::fs::remove_dir_all(dir);
 }
 
 /// Inverse depth interpolated bilinearly between pixel centres (exact on planes),

@@ -3,6 +3,7 @@
 //!
 mod query;
 
+use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -118,40 +119,44 @@ fn eval(a: EvalArgs<'_>) -> Result<()> {
         }
     }
     let ev = evaluate_poses(&estimates, &truth, &thresholds);
+    let mut out = std::io::stdout().lock();
     if json {
         let mut value = serde_json::to_value(&ev)?;
         if let (Some(a), Some(obj)) = (alignment, value.as_object_mut()) {
             obj.insert("alignment".into(), serde_json::to_value(a)?);
         }
-        println!("{}", serde_json::to_string_pretty(&value)?);
+        writeln!(out, "{}", serde_json::to_string_pretty(&value)?)?;
     } else if let Some(name) = row {
         let cells: Vec<String> = ev.recall.iter().map(|r| format!("{:.1}", 100.0 * r.fraction)).collect();
-        println!(
+        writeln!(
+            out,
             "| {name} | {} | {:.3} | {:.3} | {} |",
             cells.join(" | "),
             ev.median_position_error_m,
             ev.median_rotation_error_deg,
             ev.missing
-        );
+        )?;
     } else {
         // With --relative, distances are fractions of the map's scene scale, not metres.
         let unit = if relative { "x scene scale" } else { "m" };
         for r in &ev.recall {
-            println!("({:.2} {unit}, {:.1} deg): {:.1}%", r.meters, r.degrees, 100.0 * r.fraction);
+            writeln!(out, "({:.2} {unit}, {:.1} deg): {:.1}%", r.meters, r.degrees, 100.0 * r.fraction)?;
         }
-        println!(
+        writeln!(
+            out,
             "median errors: {:.3} {unit}, {:.3} deg over {} localized; {} of {} missing",
             ev.median_position_error_m,
             ev.median_rotation_error_deg,
             ev.total - ev.missing,
             ev.missing,
             ev.total
-        );
+        )?;
         if let Some(a) = alignment {
-            println!(
+            writeln!(
+                out,
                 "alignment to the map: {} shared cameras, residual median {:.4} / max {:.4} of the scene scale",
                 a.shared_cameras, a.median_camera_residual_fraction, a.max_camera_residual_fraction
-            );
+            )?;
         }
     }
     Ok(())
@@ -171,11 +176,5 @@ fn main() -> ExitCode {
             relative,
         }),
     };
-    match result {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("localizer: error: {e:#}");
-            ExitCode::FAILURE
-        }
-    }
+    shared::cli::exit_code("localizer", result)
 }

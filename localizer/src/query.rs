@@ -5,19 +5,14 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use indicatif::{ProgressBar, ProgressStyle};
 
 use shared::bundle::MapBundle;
 use shared::camera::{camera_for_image, read_intrinsics, IntrinsicsSource};
-use shared::depth::DepthPredictor;
-use shared::features::{build_extractors, ExtractionConfig};
 use shared::geometry::format_pose_line;
 use shared::localization::stages::SccVerdict;
-use shared::features::cache::FeatureCache;
 use shared::localization::{localize, LocalizerConfig, MapIndex, QueryDetails, QueryImage, QueryModels, QueryReport, Stage};
-use shared::model_runtime::{sha256_hex, ModelCatalog, Task};
-use shared::retrieval::GlobalDescriptorModel;
-use shared::semantics::Segmenter;
+use shared::model_runtime::{sha256_hex, ModelCatalog};
+use shared::network_cache::NetworkOutputCache;
 
 #[derive(Args, Debug)]
 pub struct QueryArgs {
@@ -42,9 +37,9 @@ pub struct QueryArgs {
     /// Database images retrieved per query.
     #[arg(long)]
     top_k: Option<usize>,
-    /// Stages to switch off: scw, scc, multi, cluster, wransac, dcv (comma-separated).
-    #[arg(long, default_value = "")]
-    disable: String,
+    /// Stages to switch off (comma-separated).
+    #[arg(long, value_delimiter = ',')]
+    disable: Vec<Stage>,
     /// Write pictures here: matches kept (cyan) and rejected by SCC (red) against the best
     /// candidate, and the depth map beside the inliers coloured by DCV.
     #[arg(long)]
@@ -66,22 +61,15 @@ pub struct QueryArgs {
     quiet: bool,
 }
 
+/// The query images: the images of each folder (in name order, named relative to it),
+/// and each file given by itself.
 fn query_paths(inputs: &[PathBuf]) -> Result<Vec<(String, PathBuf)>> {
     let mut out = Vec::new();
     for p in inputs {
         if p.is_dir() {
-            let mut files: Vec<PathBuf> = std::fs::read_dir(p)
-                .with_context(|| format!("cannot list {}", p.display()))?
-                .filter_map(|e| e.ok().map(|e| e.path()))
-                .filter(|f| f.is_file() && shared::image::has_image_extension(f))
-                .collect();
-            files.sort();
-            for f in files {
-                let name = f.strip_prefix(p).unwrap_or(&f).to_string_lossy().into_owned();
-                out.push((name, f));
-            }
+            out.extend(shared::image::list_images(p)?.images.into_iter().map(|f| (shared::image::file_name(&f), f)));
         } else if p.is_file() {
-            out.push((p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(), p.clone()));
+            out.push((shared::image::file_name(p), p.clone()));
         } else {
             bail!("query input {} does not exist", p.display());
         }
@@ -90,38 +78,6 @@ fn query_paths(inputs: &[PathBuf]) -> Result<Vec<(String, PathBuf)>> {
         bail!("no query images in {:?}", inputs);
     }
     Ok(out)
-}
-
-fn load_models(bundle: &MapBundle, catalog: Option<&ModelCatalog>, with_depth: bool, cache: Option<FeatureCache>) -> Result<QueryModels> {
-    let cfg = &bundle.config;
-    let extraction = ExtractionConfig {
-        max_image_size: cfg["max_image_size"].as_u64().unwrap_or(1024) as u32,
-        max_keypoints: cfg["max_keypoints"].as_u64().unwrap_or(4096) as usize,
-        ..Default::default()
-    };
-    let names: Vec<String> = bundle.extractors.iter().map(|e| e.name.clone()).collect();
-    let extractors = build_extractors(&names, catalog, &extraction)
-        .context("the map's extractors must be available to describe queries the same way (pass --models)")?;
-    for (e, rec) in extractors.iter().zip(&bundle.extractors) {
-        if e.fingerprint() != rec.fingerprint {
-            bail!("extractor {} differs from the one the map was built with (model or settings changed); rebuild the map or use the same models", rec.name);
-        }
-    }
-    let seg_name = bundle.models.iter().find(|m| m.task == Task::SemanticSegmentation.as_str()).map(|m| m.name.clone());
-    let segmenter = match (catalog, seg_name) {
-        (Some(c), Some(n)) => Segmenter::from_catalog(c, Some(&n), extraction.max_image_size)?,
-        _ => None,
-    };
-    let depth = match catalog {
-        Some(c) if with_depth => DepthPredictor::from_catalog(c, None, extraction.max_image_size)?,
-        _ => None,
-    };
-    let global = match (catalog, bundle.global_descriptor_kind.strip_prefix("onnx:")) {
-        (Some(c), Some(n)) => GlobalDescriptorModel::from_catalog(c, Some(n), extraction.max_image_size)?,
-        (None, Some(n)) => bail!("the map's global descriptors come from model '{n}': pass --models"),
-        _ => None,
-    };
-    Ok(QueryModels { extractors, segmenter, depth, global, cache })
 }
 
 /// At most this many match lines per picture, evenly sampled, so that a person can read it.
@@ -133,8 +89,7 @@ fn write_viz(dir: &Path, name: &str, query: &image::RgbImage, map: &MapIndex, de
     let stem = Path::new(name).file_stem().map(|s| s.to_string_lossy().replace('/', "_")).unwrap_or_default();
     if let Some(best) = details.best_candidate {
         let db = &map.bundle.images[best];
-        let folder = map.bundle.config["images_folder"].as_str().unwrap_or(".");
-        let db_path = Path::new(folder).join(&db.name);
+        let db_path = map.bundle.config.images_folder.join(&db.name);
         let db_image = shared::image::load_rgb(&db_path).with_context(|| format!("the map's image {} is not readable", db_path.display()))?;
         let step = (details.best_matches.len() / VIZ_MAX_LINES).max(1);
         let lines: Vec<_> = details
@@ -156,90 +111,103 @@ fn write_viz(dir: &Path, name: &str, query: &image::RgbImage, map: &MapIndex, de
     Ok(())
 }
 
-pub fn run(args: QueryArgs) -> Result<()> {
-    let disabled: BTreeSet<Stage> = Stage::parse_list(&args.disable)?;
-    let mut config: LocalizerConfig = match &args.config {
-        Some(p) => toml::from_str(&std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?)
+/// The thresholds: defaults, then the `--config` file, then each `--set NAME=VALUE`.
+fn configuration(args: &QueryArgs) -> Result<LocalizerConfig> {
+    let mut config = match &args.config {
+        Some(p) => LocalizerConfig::from_toml(&std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?)
             .with_context(|| format!("bad config file {}", p.display()))?,
         None => LocalizerConfig::default(),
     };
-    if !args.overrides.is_empty() {
-        let mut table = toml::Table::try_from(&config).context("cannot represent the configuration")?;
-        for o in &args.overrides {
-            let Some((key, value)) = o.split_once('=') else {
-                bail!("--set takes NAME=VALUE, not '{o}'");
-            };
-            let value: toml::Value = toml::from_str::<toml::Table>(&format!("v = {value}"))
-                .ok()
-                .and_then(|mut t| t.remove("v"))
-                .unwrap_or_else(|| toml::Value::String(value.to_string()));
-            table.insert(key.trim().to_string(), value);
-        }
-        config = table.try_into().context("bad --set (unknown name or wrong type; names are those of LocalizerConfig)")?;
-    }
+    config.set(&args.overrides)?;
     if let Some(k) = args.top_k {
         config.top_k = k;
     }
+    Ok(config)
+}
+
+/// What a query run needs besides the query.
+struct QueryRun<'a> {
+    map: &'a MapIndex,
+    models: &'a QueryModels,
+    config: &'a LocalizerConfig,
+    disabled: &'a BTreeSet<Stage>,
+    intrinsics: &'a BTreeMap<String, shared::camera::Camera>,
+    viz: Option<&'a Path>,
+}
+
+/// A query that could not even be tried: its file is not a whole image, or its
+/// intrinsics do not fit it. Said even with --quiet; the command fails once the other
+/// queries are done.
+struct BadInput(String);
+
+impl QueryRun<'_> {
+    /// Localizes one query file. An error is a failure of the machinery (a network, the
+    /// cache), which ends the command.
+    fn localize_file(&self, name: &str, path: &Path, bar: &indicatif::ProgressBar) -> Result<std::result::Result<(QueryReport, Option<shared::geometry::Pose>), BadInput>> {
+        let decode_started = std::time::Instant::now();
+        let read = std::fs::read(path).map_err(|e| e.to_string()).and_then(|bytes| Ok((shared::image::decode_rgb(&bytes)?, bytes)));
+        let decode_ms = decode_started.elapsed().as_secs_f64() * 1e3;
+        let (image, bytes) = match read {
+            Ok(read) => read,
+            Err(why) => return Ok(Err(BadInput(format!("cannot read image {}: {why}", path.display())))),
+        };
+        let (camera, source) = match camera_for_image(name, path, image.width(), image.height(), self.intrinsics) {
+            Ok(c) => c,
+            Err(e) => return Ok(Err(BadInput(e.to_string()))),
+        };
+        // The cache key is the file's content, as the mapper's.
+        let sha256 = self.models.cache.is_some().then(|| sha256_hex(&bytes));
+        let query = QueryImage { name, image: &image, sha256 };
+        let (mut report, pose, details) = localize(self.map, self.models, self.config, self.disabled, &query, &camera, source == IntrinsicsSource::File)
+            .with_context(|| format!("cannot localize {}", path.display()))?;
+        report.timings_ms.insert("decode".into(), decode_ms);
+        // Decode to pose, without the pictures of --viz.
+        report.timings_ms.insert("total".into(), decode_started.elapsed().as_secs_f64() * 1e3);
+        if let Some(dir) = self.viz {
+            if let Err(e) = write_viz(dir, name, &image, self.map, &details) {
+                bar.suspend(|| eprintln!("{name}: no pictures: {e:#}"));
+            }
+        }
+        if report.focal_source.is_empty() {
+            report.focal_source = source.name().to_string();
+        }
+        Ok(Ok((report, pose)))
+    }
+}
+
+pub fn run(args: QueryArgs) -> Result<()> {
+    let disabled: BTreeSet<Stage> = args.disable.iter().copied().collect();
+    let config = configuration(&args)?;
     let bundle = MapBundle::open(&args.map)?;
-    let catalog = match ModelCatalog::resolve_dir(args.models.as_deref()) {
-        Some(d) => Some(ModelCatalog::load(&d)?),
-        None => None,
-    };
-    let cache = args.cache.as_deref().map(FeatureCache::open).transpose()?;
-    let models = load_models(&bundle, catalog.as_ref(), !disabled.contains(&Stage::Dcv), cache)?;
+    let catalog = ModelCatalog::resolve_dir(args.models.as_deref()).map(|d| ModelCatalog::load(&d)).transpose()?;
+    let cache = args.cache.as_deref().map(NetworkOutputCache::open).transpose()?;
+    let models = QueryModels::for_map(&bundle, catalog.as_ref(), !disabled.contains(&Stage::Dcv), cache)
+        .context("the map's models must be available to describe queries the same way (pass --models)")?;
     let map = MapIndex::new(bundle);
-    let intrinsics = match &args.intrinsics {
-        Some(p) => read_intrinsics(p)?,
-        None => BTreeMap::new(),
-    };
+    let intrinsics = args.intrinsics.as_deref().map(read_intrinsics).transpose()?.unwrap_or_default();
     let queries = query_paths(&args.images)?;
-    let bar = if args.quiet { ProgressBar::hidden() } else { ProgressBar::new(queries.len() as u64) };
-    bar.set_style(ProgressStyle::with_template("{prefix:>10} [{bar:30}] {pos}/{len} {msg} (eta {eta})").unwrap_or_else(|_| ProgressStyle::default_bar()).progress_chars("=> "));
-    bar.set_prefix("localizing");
-    let mut lines = String::new();
-    let mut reports: Vec<QueryReport> = Vec::new();
+    let run = QueryRun { map: &map, models: &models, config: &config, disabled: &disabled, intrinsics: &intrinsics, viz: args.viz.as_deref() };
+    let bar = shared::cli::bar(queries.len(), "localizing", args.quiet);
+    let (mut lines, mut reports, mut bad_input) = (String::new(), Vec::new(), Vec::new());
     for (name, path) in &queries {
         bar.set_message(name.clone());
-        let failed = |why: String| QueryReport { name: name.clone(), failure: Some(why), ..Default::default() };
-        let decode_started = std::time::Instant::now();
-        let loaded = shared::image::load_rgb(path);
-        let decode_ms = decode_started.elapsed().as_secs_f64() * 1e3;
-        // The cache key is the file's content, as the mapper's.
-        let sha256 = match (&models.cache, &loaded) {
-            (Some(_), Ok(_)) => std::fs::read(path).ok().map(|bytes| sha256_hex(&bytes)),
-            _ => None,
-        };
-        let report = match loaded {
-            Err(e) => failed(e.to_string()),
-            Ok(image) => match camera_for_image(name, path, image.width(), image.height(), &intrinsics) {
-                Err(e) => failed(e.to_string()),
-                Ok((camera, source)) => match localize(&map, &models, &config, &disabled, &QueryImage { name, image: &image, sha256 }, &camera, source == IntrinsicsSource::File) {
-                    Err(e) => failed(format!("{e}")),
-                    Ok((mut report, pose, details)) => {
-                        report.timings_ms.insert("decode".into(), decode_ms);
-                        // Decode to pose, without the pictures of --viz.
-                        report.timings_ms.insert("total".into(), decode_started.elapsed().as_secs_f64() * 1e3);
-                        if let Some(dir) = &args.viz {
-                            if let Err(e) = write_viz(dir, name, &image, &map, &details) {
-                                bar.suspend(|| eprintln!("{name}: no pictures: {e:#}"));
-                            }
-                        }
-                        if report.focal_source.is_empty() {
-                            report.focal_source = serde_json::to_value(source).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default();
-                        }
-                        if let Some(p) = pose {
-                            lines += &format_pose_line(name, &p);
-                            lines.push('\n');
-                        }
-                        report
-                    }
-                },
-            },
-        };
-        if let Some(why) = &report.failure {
-            bar.suspend(|| eprintln!("{name}: not localized: {why}"));
+        match run.localize_file(name, path, &bar)? {
+            Ok((report, pose)) => {
+                if let Some(why) = &report.failure {
+                    bar.suspend(|| eprintln!("{name}: not localized: {why}"));
+                }
+                if let Some(p) = pose {
+                    lines += &format_pose_line(name, &p);
+                    lines.push('\n');
+                }
+                reports.push(report);
+            }
+            Err(BadInput(why)) => {
+                bar.suspend(|| eprintln!("warning: {name}: not localized: {why}"));
+                reports.push(QueryReport { name: name.clone(), failure: Some(why), ..Default::default() });
+                bad_input.push(name.clone());
+            }
         }
-        reports.push(report);
         bar.inc(1);
     }
     bar.finish_and_clear();
@@ -250,6 +218,9 @@ pub fn run(args: QueryArgs) -> Result<()> {
     let ok = reports.iter().filter(|r| r.localized).count();
     if !args.quiet {
         eprintln!("localized {ok} of {} queries; poses in {}", reports.len(), args.out.display());
+    }
+    if !bad_input.is_empty() {
+        bail!("{} of {} queries could not be tried (unreadable image, or intrinsics that do not fit it): {}; the others' poses are in {}", bad_input.len(), reports.len(), bad_input.join(", "), args.out.display());
     }
     Ok(())
 }

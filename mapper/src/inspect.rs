@@ -6,8 +6,6 @@ use std::path::Path;
 
 use anyhow::Result;
 use shared::bundle::MapBundle;
-use shared::camera::COLMAP_PIXEL_OFFSET;
-use shared::colmap::{ColmapImage, ColmapModel, ColmapPoint, INVALID_POINT3D_ID};
 use shared::geometry::format_pose_line;
 use shared::semantics::UNLABELED;
 
@@ -82,7 +80,7 @@ pub fn inspect(path: &Path, json: bool) -> Result<()> {
     Ok(())
 }
 
-/// Writes `text` to `path` through a temporary file renamed into place.
+/// Writes the registered images' poses, through a temporary file renamed into place.
 pub fn export_poses(path: &Path, out: &Path) -> Result<()> {
     let bundle = MapBundle::open(path)?;
     let mut text = String::new();
@@ -107,38 +105,8 @@ pub fn export_intrinsics(path: &Path, out: &Path) -> Result<()> {
     Ok(shared::files::write_atomically(out, text.as_bytes())?)
 }
 
-/// The bundle as a COLMAP model: every extractor's keypoints concatenated per image.
-pub fn to_colmap(bundle: &MapBundle) -> ColmapModel {
-    let mut model = ColmapModel { cameras: bundle.cameras.clone(), ..Default::default() };
-    let mut offsets: Vec<Vec<u32>> = Vec::new();
-    for (i, im) in bundle.images.iter().enumerate() {
-        let mut offs = Vec::new();
-        let mut points2d = Vec::new();
-        for f in &im.features {
-            offs.push(points2d.len() as u32);
-            for (k, p) in f.features.keypoints.iter().zip(&f.point_ids) {
-                let pid = if *p >= 0 { *p as u64 } else { INVALID_POINT3D_ID };
-                points2d.push((k.x as f64 + COLMAP_PIXEL_OFFSET, k.y as f64 + COLMAP_PIXEL_OFFSET, pid));
-            }
-        }
-        offsets.push(offs);
-        if let Some(pose) = im.pose {
-            model.images.insert(i as u32 + 1, ColmapImage { name: im.name.clone(), camera_id: im.camera_id, pose, points2d });
-        }
-    }
-    for (id, p) in bundle.points.iter().enumerate() {
-        model.points.insert(id as u64, ColmapPoint { xyz: p.xyz, rgb: p.rgb, error: p.reprojection_error, track: Vec::new() });
-    }
-    for o in &bundle.observations {
-        if let Some(p) = model.points.get_mut(&(o.point_id as u64)) {
-            p.track.push((o.image + 1, offsets[o.image as usize][o.extractor as usize] + o.keypoint));
-        }
-    }
-    model
-}
-
 pub fn export_colmap(path: &Path, out: &Path) -> Result<()> {
     let bundle = MapBundle::open(path)?;
-    to_colmap(&bundle).write_text(out)?;
+    shared::mapping::to_colmap(&bundle).write_text(out)?;
     Ok(())
 }

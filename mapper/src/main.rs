@@ -57,13 +57,5 @@ fn main() -> ExitCode {
         Command::ExportColmap { bundle, out } => inspect::export_colmap(&bundle, &out),
         Command::ExportIntrinsics { bundle, out } => inspect::export_intrinsics(&bundle, &out),
     };
-    match result {
-        Ok(()) => ExitCode::SUCCESS,
-        // A closed pipe (`mapper inspect ... | head`) is not an error of the mapper's.
-        Err(e) if e.downcast_ref::<std::io::Error>().is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("mapper: error: {e:#}");
-            ExitCode::FAILURE
-        }
-    }
+    shared::cli::exit_code("mapper", result)
 }

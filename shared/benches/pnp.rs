@@ -12,7 +12,8 @@
 //! error below 1% of the mean depth.
 //!
 //! `cargo bench -p shared --bench pnp` prints a table per setting and a summary per outlier
-//! ratio, and writes target/pnp/pnp.csv (PNP_OUT=DIR to choose). It runs
+//! ratio, and writes target/pnp/pnp.csv (PNP_OUT=DIR to choose). With PNP_LO_ABLATION=1 it
+//! also compares our RANSAC with and without local optimisation. It runs
 //! scripts/colmap_pnp.py with `PNP_PYTHON` (default: the checkout's .venv/bin/python, else
 //! python3), which needs pycolmap and numpy.
 
@@ -228,17 +229,8 @@ fn fmt_err(v: f64, digits: usize) -> String {
     }
 }
 
-fn main() -> Result<()> {
-    let trials: usize = env_parse("PNP_TRIALS", 10)?;
-    let max_error: f64 = env_parse("PNP_MAX_ERROR", 4.0)?;
-    ensure!(trials > 0, "PNP_TRIALS must be positive");
-    ensure!(max_error > 0.0 && max_error.is_finite(), "PNP_MAX_ERROR must be positive");
-    let out_dir = std::env::var_os("PNP_OUT").map(PathBuf::from).unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../target/pnp"));
-    std::fs::create_dir_all(&out_dir).with_context(|| format!("create {}", out_dir.display()))?;
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scripts/colmap_pnp.py");
-    ensure!(script.exists(), "{} not found", script.display());
-
-    let cams = cameras()?;
+/// Every setting of the grid, and `trials` sets of each.
+fn settings_and_sets(cams: &[Camera], trials: usize) -> Result<(Vec<Setting>, Vec<Set>)> {
     let mut settings = Vec::new();
     for camera in 0..cams.len() {
         for &n in &MATCH_COUNTS {
@@ -255,12 +247,121 @@ fn main() -> Result<()> {
             sets.push(make_set(si, s, &cams[s.camera], 1_000_003 * si as u64 + k as u64)?);
         }
     }
+    Ok((settings, sets))
+}
 
-    let tmp = std::env::temp_dir().join(format!("pnp-bench-{}", std::process::id()));
-    std::fs::create_dir_all(&tmp).with_context(|| format!("create {}", tmp.display()))?;
-    let sets_path = tmp.join("sets.f64");
-    let results_path = tmp.join("colmap.f64");
-    write_sets(&sets_path, &sets, &settings, &cams)?;
+/// pycolmap's `estimate_and_refine_absolute_pose` on every set, through scripts/colmap_pnp.py.
+fn run_colmap_all(sets: &[Set], settings: &[Setting], cams: &[Camera], max_error: f64) -> Result<Vec<Outcome>> {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scripts/colmap_pnp.py");
+    ensure!(script.exists(), "{} not found", script.display());
+    let tmp = tempfile::Builder::new().prefix("pnp-bench-").tempdir().context("create a temporary folder")?;
+    let sets_path = tmp.path().join("sets.f64");
+    let results_path = tmp.path().join("colmap.f64");
+    write_sets(&sets_path, sets, settings, cams)?;
+    let py = python();
+    let status = Command::new(&py)
+        .arg(&script)
+        .arg(&sets_path)
+        .arg(&results_path)
+        .arg(max_error.to_string())
+        .arg(COLMAP_SEED.to_string())
+        .env("OMP_NUM_THREADS", "1")
+        .status()
+        .with_context(|| format!("run {} {}", py.display(), script.display()))?;
+    if !status.success() {
+        bail!("{} {} failed ({status}); it needs pycolmap and numpy (PNP_PYTHON=... to choose the interpreter)", py.display(), script.display());
+    }
+    read_results(&results_path, sets.len())
+}
+
+/// One table row per setting (and the CSV), then a summary per outlier ratio.
+fn report(settings: &[Setting], sets: &[Set], cams: &[Camera], outcomes: [&[Outcome]; 3]) -> Result<String> {
+    let set_refs: Vec<&Set> = sets.iter().collect();
+    let mut csv = String::from("camera,matches,outlier_ratio,noise_px,trials,method,success_rate,median_rot_deg,median_pos_cm,median_ms,total_ms\n");
+    println!();
+    println!(
+        "{:<13} {:>5} {:>4} {:>5} | {:^17} | {:^20} | {:^20} | {:^23} | {:>6}",
+        "camera", "n", "outl", "noise", "success % P/W/C", "rot err deg P/W/C", "pos err cm P/W/C", "median ms P/W/C", "P/C t"
+    );
+    let mut by_ratio: Vec<Vec<usize>> = vec![Vec::new(); OUTLIER_RATIOS.len()];
+    let mut by_setting: Vec<Vec<usize>> = vec![Vec::new(); settings.len()];
+    for (i, set) in sets.iter().enumerate() {
+        by_setting[set.setting].push(i);
+        let r = OUTLIER_RATIOS.iter().position(|&r| r == settings[set.setting].outlier_ratio).context("outlier ratio")?;
+        by_ratio[r].push(i);
+    }
+    let three = |st: &[Stats], f: &dyn Fn(&Stats) -> String| -> String { st.iter().map(f).collect::<Vec<_>>().join(" ") };
+    for (si, s) in settings.iter().enumerate() {
+        let st: Vec<Stats> = (0..3).map(|m| stats(&set_refs, &outcomes, m, &by_setting[si])).collect();
+        let name = cams[s.camera].model.name();
+        println!(
+            "{:<13} {:>5} {:>4.1} {:>5.1} | {} | {} | {} | {} | {:>6.2}",
+            name,
+            s.n,
+            s.outlier_ratio,
+            s.noise_px,
+            three(&st, &|x| format!("{:>5.0}", 100.0 * x.success)),
+            three(&st, &|x| format!("{:>6}", fmt_err(x.rot_deg, 3))),
+            three(&st, &|x| format!("{:>6}", fmt_err(x.pos_cm, 2))),
+            three(&st, &|x| format!("{:>7.2}", x.ms)),
+            st[0].ms / st[2].ms,
+        );
+        for (m, x) in st.iter().enumerate() {
+            let _ = writeln!(
+                csv,
+                "{},{},{},{},{},{},{:.4},{},{},{:.4},{:.4}",
+                name, s.n, s.outlier_ratio, s.noise_px, by_setting[si].len(), METHODS[m], x.success, x.rot_deg, x.pos_cm, x.ms, x.total_ms
+            );
+        }
+    }
+    println!();
+    println!("summary per outlier ratio (all cameras, match counts and noise levels):");
+    for (ri, &ratio) in OUTLIER_RATIOS.iter().enumerate() {
+        let st: Vec<Stats> = (0..3).map(|m| stats(&set_refs, &outcomes, m, &by_ratio[ri])).collect();
+        let slash = |f: &dyn Fn(&Stats) -> String| st.iter().map(f).collect::<Vec<_>>().join(" / ");
+        println!(
+            "outliers {:.1}: success {} (plain/weighted/colmap); median rot {} deg; median pos {} cm; total {} ms; plain/colmap time {:.2}",
+            ratio,
+            slash(&|x| format!("{:.1}%", 100.0 * x.success)),
+            slash(&|x| fmt_err(x.rot_deg, 3)),
+            slash(&|x| fmt_err(x.pos_cm, 2)),
+            slash(&|x| format!("{:.0}", x.total_ms)),
+            st[0].total_ms / st[2].total_ms,
+        );
+    }
+    Ok(csv)
+}
+
+/// With PNP_LO_ABLATION=1: our RANSAC with and without local optimisation on the sets
+/// of 1,000 matches, success and median time per outlier ratio.
+fn local_optimisation_ablation(settings: &[Setting], sets: &[Set], cams: &[Camera], max_error: f64) {
+    println!();
+    println!("local optimisation (LO-RANSAC) on and off, sets of 1000 matches:");
+    for &ratio in &OUTLIER_RATIOS {
+        let chosen: Vec<&Set> = sets.iter().filter(|s| settings[s.setting].n == 1000 && settings[s.setting].outlier_ratio == ratio).collect();
+        let row: Vec<String> = [true, false]
+            .into_iter()
+            .map(|lo| {
+                let opts = RansacOptions { max_error_px: max_error, local_optimization: lo, ..RansacOptions::default() };
+                let outcomes: Vec<Outcome> = chosen.iter().map(|s| run_ours(s, &cams[settings[s.setting].camera], &opts, &Scoring::Inliers)).collect();
+                let ok = outcomes.iter().zip(&chosen).filter(|(o, s)| errors(o, s).ok).count();
+                let ms = median(outcomes.iter().map(|o| 1e3 * o.seconds).collect());
+                format!("LO {}: success {ok}/{}, median {ms:.2} ms", if lo { "on" } else { "off" }, chosen.len())
+            })
+            .collect();
+        println!("outliers {ratio:.1}: {}", row.join("; "));
+    }
+}
+
+fn main() -> Result<()> {
+    let trials: usize = env_parse("PNP_TRIALS", 10)?;
+    let max_error: f64 = env_parse("PNP_MAX_ERROR", 4.0)?;
+    ensure!(trials > 0, "PNP_TRIALS must be positive");
+    ensure!(max_error > 0.0 && max_error.is_finite(), "PNP_MAX_ERROR must be positive");
+    let out_dir = std::env::var_os("PNP_OUT").map(PathBuf::from).unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("../target/pnp"));
+    std::fs::create_dir_all(&out_dir).with_context(|| format!("create {}", out_dir.display()))?;
+    let cams = cameras()?;
+    let (settings, sets) = settings_and_sets(&cams, trials)?;
     println!("{} settings x {} trials = {} sets; threshold {} px for both", settings.len(), trials, sets.len(), max_error);
 
     // Ours, plain and weighted (mu = 1), one call at a time on this thread.
@@ -278,98 +379,13 @@ fn main() -> Result<()> {
         weighted.push(run_ours(set, cam, &opts, w));
     }
     println!("ours: {:.1} s for both modes", t0.elapsed().as_secs_f64());
-
-    // COLMAP, once for all sets.
     let t0 = Instant::now();
-    let py = python();
-    let status = Command::new(&py)
-        .arg(&script)
-        .arg(&sets_path)
-        .arg(&results_path)
-        .arg(max_error.to_string())
-        .arg(COLMAP_SEED.to_string())
-        .env("OMP_NUM_THREADS", "1")
-        .status()
-        .with_context(|| format!("run {} {}", py.display(), script.display()))?;
-    if !status.success() {
-        bail!("{} {} failed ({status}); it needs pycolmap and numpy (PNP_PYTHON=... to choose the interpreter)", py.display(), script.display());
-    }
-    let colmap = read_results(&results_path, sets.len())?;
+    let colmap = run_colmap_all(&sets, &settings, &cams, max_error)?;
     println!("colmap: {:.1} s (including the Python start)", t0.elapsed().as_secs_f64());
-    if let Err(e) = std::fs::remove_dir_all(&tmp) {
-        eprintln!("warning: could not remove {}: {e}", tmp.display());
-    }
 
-    let set_refs: Vec<&Set> = sets.iter().collect();
-    let outcomes: [&[Outcome]; 3] = [&plain, &weighted, &colmap];
-    let mut csv = String::from("camera,matches,outlier_ratio,noise_px,trials,method,success_rate,median_rot_deg,median_pos_cm,median_ms,total_ms\n");
-
-    println!();
-    println!(
-        "{:<13} {:>5} {:>4} {:>5} | {:^17} | {:^20} | {:^20} | {:^23} | {:>6}",
-        "camera", "n", "outl", "noise", "success % P/W/C", "rot err deg P/W/C", "pos err cm P/W/C", "median ms P/W/C", "P/C t"
-    );
-    let mut by_ratio: Vec<Vec<usize>> = vec![Vec::new(); OUTLIER_RATIOS.len()];
-    let mut by_setting: Vec<Vec<usize>> = vec![Vec::new(); settings.len()];
-    for (i, set) in sets.iter().enumerate() {
-        by_setting[set.setting].push(i);
-        let r = OUTLIER_RATIOS.iter().position(|&r| r == settings[set.setting].outlier_ratio).context("outlier ratio")?;
-        by_ratio[r].push(i);
-    }
-    for (si, s) in settings.iter().enumerate() {
-        let st: Vec<Stats> = (0..3).map(|m| stats(&set_refs, &outcomes, m, &by_setting[si])).collect();
-        let name = cams[s.camera].model.name();
-        println!(
-            "{:<13} {:>5} {:>4.1} {:>5.1} | {:>5.0} {:>5.0} {:>5.0} | {:>6} {:>6} {:>6} | {:>6} {:>6} {:>6} | {:>7.2} {:>7.2} {:>7.2} | {:>6.2}",
-            name,
-            s.n,
-            s.outlier_ratio,
-            s.noise_px,
-            100.0 * st[0].success,
-            100.0 * st[1].success,
-            100.0 * st[2].success,
-            fmt_err(st[0].rot_deg, 3),
-            fmt_err(st[1].rot_deg, 3),
-            fmt_err(st[2].rot_deg, 3),
-            fmt_err(st[0].pos_cm, 2),
-            fmt_err(st[1].pos_cm, 2),
-            fmt_err(st[2].pos_cm, 2),
-            st[0].ms,
-            st[1].ms,
-            st[2].ms,
-            st[0].ms / st[2].ms,
-        );
-        for (m, x) in st.iter().enumerate() {
-            let _ = writeln!(
-                csv,
-                "{},{},{},{},{},{},{:.4},{},{},{:.4},{:.4}",
-                name, s.n, s.outlier_ratio, s.noise_px, by_setting[si].len(), METHODS[m], x.success, x.rot_deg, x.pos_cm, x.ms, x.total_ms
-            );
-        }
-    }
-
-    println!();
-    println!("summary per outlier ratio (all cameras, match counts and noise levels):");
-    for (ri, &ratio) in OUTLIER_RATIOS.iter().enumerate() {
-        let st: Vec<Stats> = (0..3).map(|m| stats(&set_refs, &outcomes, m, &by_ratio[ri])).collect();
-        println!(
-            "outliers {:.1}: success {:.1}% / {:.1}% / {:.1}% (plain/weighted/colmap); median rot {} / {} / {} deg; median pos {} / {} / {} cm; \
-             total {:.0} / {:.0} / {:.0} ms; plain/colmap time {:.2}",
-            ratio,
-            100.0 * st[0].success,
-            100.0 * st[1].success,
-            100.0 * st[2].success,
-            fmt_err(st[0].rot_deg, 3),
-            fmt_err(st[1].rot_deg, 3),
-            fmt_err(st[2].rot_deg, 3),
-            fmt_err(st[0].pos_cm, 2),
-            fmt_err(st[1].pos_cm, 2),
-            fmt_err(st[2].pos_cm, 2),
-            st[0].total_ms,
-            st[1].total_ms,
-            st[2].total_ms,
-            st[0].total_ms / st[2].total_ms,
-        );
+    let csv = report(&settings, &sets, &cams, [&plain, &weighted, &colmap])?;
+    if std::env::var("PNP_LO_ABLATION").is_ok_and(|v| v == "1") {
+        local_optimisation_ablation(&settings, &sets, &cams, max_error);
     }
     let out_dir = out_dir.canonicalize().unwrap_or(out_dir);
     let csv_path = out_dir.join("pnp.csv");

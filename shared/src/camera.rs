@@ -233,6 +233,23 @@ pub enum IntrinsicsSource {
     Default,
 }
 
+impl IntrinsicsSource {
+    pub const ALL: [IntrinsicsSource; 3] = [IntrinsicsSource::File, IntrinsicsSource::Exif, IntrinsicsSource::Default];
+
+    /// The name in reports and bundles (as serialised).
+    pub fn name(self) -> &'static str {
+        match self {
+            IntrinsicsSource::File => "file",
+            IntrinsicsSource::Exif => "exif",
+            IntrinsicsSource::Default => "default",
+        }
+    }
+
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|s| s.name() == name)
+    }
+}
+
 /// Parses an intrinsics file: one line per image, `name MODEL width height params...`;
 /// `#` starts a comment.
 pub fn read_intrinsics(path: &Path) -> Result<BTreeMap<String, Camera>> {
@@ -328,9 +345,8 @@ mod tests {
 
     #[test]
     fn intrinsics_file_parses_and_reports_bad_lines() {
-        let dir = std::env::temp_dir().join(format!("semloc-intr-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let p = dir.join("intrinsics.txt");
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("intrinsics.txt");
         std::fs::write(&p, "# comment\na.jpg PINHOLE 640 480 500 500 320 240\nb.jpg OPENCV 800 600 1 2 3 4 5 6 7 8\n").unwrap();
         let m = read_intrinsics(&p).unwrap();
         assert_eq!(m["a.jpg"].model, CameraModel::Pinhole);
@@ -344,6 +360,5 @@ mod tests {
         let m: BTreeMap<String, Camera> = [("x.jpg".to_string(), Camera::simple_radial(100, 50, 80.0))].into();
         let e = camera_for_image("x.jpg", Path::new("x.jpg"), 200, 100, &m).unwrap_err().to_string();
         assert!(e.contains("100x50") && e.contains("200x100"), "{e}");
-        std::fs::remove_dir_all(&dir).ok();
     }
 }

@@ -3,9 +3,9 @@
 
 use ::image::RgbImage;
 
-use crate::image::{resize_exact, resize_to_longest_side, sample_bilinear, to_network_input, Resized};
-use crate::model_runtime::{ModelCatalog, ModelSpec, OnnxModel, Task};
-use crate::{Error, Result};
+use crate::image::sample_bilinear;
+use crate::model_runtime::{ModelCatalog, Task, TaskNetwork};
+use crate::Result;
 
 /// Relative depth at the network's resolution, sampled in original-image coordinates.
 #[derive(Clone, Debug)]
@@ -62,26 +62,17 @@ impl DepthMap {
 }
 
 pub struct DepthPredictor {
-    model: OnnxModel,
-    max_image_size: u32,
+    network: TaskNetwork,
 }
 
 impl DepthPredictor {
+    /// The monocular depth model named `name`, else the manifest's first one.
     pub fn from_catalog(catalog: &ModelCatalog, name: Option<&str>, max_image_size: u32) -> Result<Option<Self>> {
-        let spec = match name {
-            Some(n) => Some(catalog.get(n).filter(|m| m.task == Task::MonocularDepth).ok_or_else(|| {
-                Error::Invalid(format!("no monocular_depth model named '{n}' in {}", catalog.manifest_path.display()))
-            })?),
-            None => catalog.by_task(Task::MonocularDepth).next(),
-        };
-        spec.map(|s| Self::load(catalog, s, max_image_size)).transpose()
+        TaskNetwork::from_catalog(catalog, Task::MonocularDepth, name, max_image_size, 1)?.map(Self::new).transpose()
     }
 
-    pub fn load(catalog: &ModelCatalog, spec: &ModelSpec, max_image_size: u32) -> Result<Self> {
-        let model = OnnxModel::load(catalog, spec)?;
-        if model.outputs.len() != 1 {
-            return Err(model.contract(format!("a depth model has one output, found {}", model.outputs.len())));
-        }
+    fn new(network: TaskNetwork) -> Result<Self> {
+        let model = &network.model;
         let s = &model.outputs[0].shape;
         let ok = match s.len() {
             4 => s[1] == 1 || s[1] == -1,
@@ -91,37 +82,30 @@ impl DepthPredictor {
         if !ok {
             return Err(model.contract(format!("depth output has shape {s:?}; expected [1, 1, H, W] or [1, H, W]")));
         }
-        Ok(DepthPredictor { model, max_image_size })
+        Ok(DepthPredictor { network })
     }
 
-    pub fn sha256(&self) -> &str {
-        &self.model.sha256
+    pub fn network(&self) -> &TaskNetwork {
+        &self.network
     }
 
     /// What the output depends on besides the image: the model and the input size.
     pub fn fingerprint(&self) -> String {
-        format!("depth:{}:{}", self.model.sha256, self.max_image_size)
-    }
-
-    pub fn name(&self) -> &str {
-        self.model.name()
+        self.network.fingerprint("depth")
     }
 
     /// Relative depth of an image. Fixed-size models get the image resized to their size
     /// (aspect not kept); the map is sampled back in original coordinates.
     pub fn predict(&self, image: &RgbImage) -> Result<DepthMap> {
-        let resized: Resized = match self.model.spec.fixed_size {
-            Some([h, w]) => resize_exact(image, w, h),
-            None => resize_to_longest_side(image, self.max_image_size),
-        };
+        let (resized, input) = self.network.prepare(image);
         let (w, h) = (resized.image.width() as usize, resized.image.height() as usize);
-        let input = to_network_input(&resized.image, self.model.spec.size_multiple.unwrap_or(1));
-        let values = self.model.run(&input, |out| {
+        let model = &self.network.model;
+        let values = model.run(&input, |out| {
             let d = out.single()?;
             let s = d.shape().to_vec();
             let (mh, mw) = (s[s.len() - 2], s[s.len() - 1]);
             if d.len() != mh * mw || mh < h || mw < w {
-                return Err(self.model.contract(format!("depth output {s:?} does not cover the {h}x{w} input")));
+                return Err(model.contract(format!("depth output {s:?} does not cover the {h}x{w} input")));
             }
             let data: Vec<f32> = d.iter().copied().collect();
             let mut values = Vec::with_capacity(w * h);
@@ -129,7 +113,7 @@ impl DepthPredictor {
                 values.extend_from_slice(&data[y * mw..y * mw + w]);
             }
             if values.iter().any(|v| !v.is_finite()) {
-                return Err(self.model.contract("depth output contains non-finite values".into()));
+                return Err(model.contract("depth output contains non-finite values".into()));
             }
             Ok(values)
         })?;

@@ -8,8 +8,9 @@ pub enum Error {
     #[error("cannot read image {path}: {reason}")]
     ImageRead { path: PathBuf, reason: String },
 
-    #[error("cannot read {path}: {source}")]
-    Io { path: PathBuf, #[source] source: std::io::Error },
+    /// The I/O error is part of the message, not a separate cause, so that it is said once.
+    #[error("{path}: {error}")]
+    Io { path: PathBuf, error: std::io::Error },
 
     #[error("model manifest {path}: {reason}")]
     Manifest { path: PathBuf, reason: String },
@@ -22,6 +23,15 @@ pub enum Error {
 
     #[error("ONNX Runtime library not found ({reason}). Run scripts/setup.sh to create .venv with onnxruntime, or set SEMLOC_ORT_LIB to the path of libonnxruntime.so")]
     RuntimeMissing { reason: String },
+
+    #[error("ONNX Runtime library {path} was found but cannot be loaded: {reason}. Run scripts/setup.sh to reinstall it, or set SEMLOC_ORT_LIB to a working libonnxruntime.so")]
+    RuntimeLoad { path: PathBuf, reason: String },
+
+    #[error("map bundle {path} is damaged: {place}: {reason}; build it again with `mapper build`")]
+    Bundle { path: PathBuf, place: String, reason: String },
+
+    #[error("network-output cache {path}: {reason} (delete the file to start afresh)")]
+    Cache { path: PathBuf, reason: String },
 
     #[error("ONNX Runtime error in model '{name}': {reason}")]
     Runtime { name: String, reason: String },
@@ -37,6 +47,6 @@ pub type Result<T, E = Error> = std::result::Result<T, E>;
 
 impl Error {
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        Error::Io { path: path.into(), source }
+        Error::Io { path: path.into(), error: source }
     }
 }

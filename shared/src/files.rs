@@ -1,5 +1,6 @@
-//! Small file helpers shared by the stages: line-oriented text records, and the folders
-//! searched for the project's own files (the Python environment, scripts).
+//! Small file helpers shared by the stages: line-oriented text records, files written
+//! atomically, and the folders searched for the project's own files (the Python
+//! environment, scripts).
 
 use std::path::{Path, PathBuf};
 
@@ -19,16 +20,28 @@ pub fn read_records(path: &Path) -> Result<Vec<(usize, Vec<String>)>> {
         .collect())
 }
 
-/// Writes `bytes` to `path` through a temporary file beside it, renamed into place when
-/// complete, so that readers never see a partial file and an old one survives a failure.
-pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = crate::bundle::temporary_path_for(path);
-    let written = std::fs::write(&tmp, bytes).map_err(|e| Error::io(&tmp, e));
-    let result = written.and_then(|_| std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e)));
+/// A temporary path beside `target`, so that the final rename stays on one file system.
+pub fn temporary_path_for(target: &Path) -> PathBuf {
+    let name = target.file_name().and_then(|n| n.to_str()).unwrap_or("output");
+    target.with_file_name(format!(".{name}.partial-{}", std::process::id()))
+}
+
+/// Creates `path` through `write`, which fills a temporary file beside it; the file is
+/// renamed into place only when `write` succeeded, so that readers never see a partial
+/// file and an old one survives a failure or an interruption.
+pub fn write_atomically_with(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
+    let tmp = temporary_path_for(path);
+    let _ = std::fs::remove_file(&tmp);
+    let result = write(&tmp).and_then(|_| std::fs::rename(&tmp, path).map_err(|e| Error::io(path, e)));
     if result.is_err() {
         let _ = std::fs::remove_file(&tmp);
     }
     result
+}
+
+/// Writes `bytes` to `path` atomically (see [`write_atomically_with`]).
+pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
+    write_atomically_with(path, |tmp| std::fs::write(tmp, bytes).map_err(|e| Error::io(tmp, e)))
 }
 
 /// Folders that may hold the project checkout: those above the executable, above the
@@ -43,4 +56,25 @@ pub fn search_roots() -> Vec<PathBuf> {
     }
     roots.extend(Path::new(env!("CARGO_MANIFEST_DIR")).ancestors().map(Path::to_path_buf));
     roots
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_failed_write_leaves_the_old_file_and_no_temporary() {
+        let dir = tempfile::tempdir().unwrap();
+        let target = dir.path().join("out.txt");
+        write_atomically(&target, b"old").unwrap();
+        let failed = write_atomically_with(&target, |tmp| {
+            std::fs::write(tmp, b"half").unwrap();
+            Err(Error::Invalid("interrupted".into()))
+        });
+        assert!(failed.is_err());
+        assert_eq!(std::fs::read(&target).unwrap(), b"old");
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1, "the temporary file was removed");
+        write_atomically(&target, b"new").unwrap();
+        assert_eq!(std::fs::read(&target).unwrap(), b"new");
+    }
 }

@@ -171,15 +171,13 @@ mod tests {
         assert!((pose.center() - centre).norm() < 1e-12);
         let p = Vector3::new(0.3, 0.2, 5.0);
         assert!((pose.inverse().transform(&pose.transform(&p)) - p).norm() < 1e-12);
-        let dir = std::env::temp_dir().join(format!("semloc-poses-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let f = dir.join("poses.txt");
+        let dir = tempfile::tempdir().unwrap();
+        let f = dir.path().join("poses.txt");
         std::fs::write(&f, format!("{}\n", format_pose_line("a b.jpg", &pose).replacen("a b.jpg", "ab.jpg", 1))).unwrap();
         let back = read_poses(&f).unwrap();
         assert!(back["ab.jpg"].rotation_error_deg(&pose) < 1e-6 && back["ab.jpg"].position_error(&pose) < 1e-6);
         std::fs::write(&f, "x.jpg 1 0 0 0 1 2\n").unwrap();
         assert!(read_poses(&f).unwrap_err().to_string().contains("poses.txt:1"));
-        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]

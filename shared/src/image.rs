@@ -7,32 +7,55 @@
 //! Pixel convention everywhere in the toolkit: the centre of the top-left pixel is
 //! (0, 0), x to the right, y down (COLMAP uses (0.5, 0.5); the bundle converts).
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
-use ::image::{imageops::FilterType, DynamicImage, ImageDecoder, ImageReader, RgbImage};
+use ::image::{imageops::FilterType, DynamicImage, ImageDecoder, ImageFormat, ImageReader, RgbImage};
 use ndarray::Array4;
 
 use crate::{Error, Result};
 
-/// Decodes an image file to RGB8 with its EXIF orientation applied.
+/// Decodes an image file to RGB8 with its EXIF orientation applied. Files that decode
+/// only in part (a JPEG cut short, say, which the decoder would fill with grey) are
+/// refused: they are lost input, not an image.
 pub fn load_rgb(path: &Path) -> Result<RgbImage> {
     let fail = |reason: String| Error::ImageRead { path: path.to_path_buf(), reason };
-    let reader = ImageReader::open(path)
-        .map_err(|e| fail(e.to_string()))?
-        .with_guessed_format()
-        .map_err(|e| fail(e.to_string()))?;
-    if reader.format().is_none() {
-        return Err(fail("not a JPEG, PNG or TIFF image".into()));
+    let bytes = std::fs::read(path).map_err(|e| fail(e.to_string()))?;
+    decode_rgb(&bytes).map_err(fail)
+}
+
+/// [`load_rgb`] on the bytes of an image file.
+pub fn decode_rgb(bytes: &[u8]) -> std::result::Result<RgbImage, String> {
+    let reader = ImageReader::new(std::io::Cursor::new(bytes)).with_guessed_format().map_err(|e| e.to_string())?;
+    let format = reader.format().ok_or("not a JPEG, PNG or TIFF image")?;
+    if format == ImageFormat::Jpeg {
+        check_complete_jpeg(bytes)?;
     }
-    let mut decoder = reader.into_decoder().map_err(|e| fail(e.to_string()))?;
-    let orientation = decoder.orientation().map_err(|e| fail(e.to_string()))?;
-    let mut image = DynamicImage::from_decoder(decoder).map_err(|e| fail(e.to_string()))?;
+    let mut decoder = reader.into_decoder().map_err(|e| e.to_string())?;
+    let orientation = decoder.orientation().map_err(|e| e.to_string())?;
+    let mut image = DynamicImage::from_decoder(decoder).map_err(|e| e.to_string())?;
     image.apply_orientation(orientation);
     let rgb = image.to_rgb8();
     if rgb.width() < 16 || rgb.height() < 16 {
-        return Err(fail(format!("image is only {}x{} pixels", rgb.width(), rgb.height())));
+        return Err(format!("image is only {}x{} pixels", rgb.width(), rgb.height()));
     }
     Ok(rgb)
+}
+
+/// The `image` crate decodes JPEG leniently (as browsers do): missing scan data becomes
+/// grey. A strict decode of the same bytes tells a file that ends before its last scan
+/// (truncated: refused) from one with harmless non-conformance (accepted, as before).
+fn check_complete_jpeg(bytes: &[u8]) -> std::result::Result<(), String> {
+    use zune_core::bytestream::ZCursor;
+    use zune_core::options::DecoderOptions;
+    use zune_jpeg::errors::DecodeErrors;
+    let options = DecoderOptions::default().set_strict_mode(true);
+    match zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(bytes), options).decode() {
+        Err(DecodeErrors::ExhaustedData) => Err("the JPEG data ends early (the file is truncated)".into()),
+        Err(DecodeErrors::FormatStatic(m)) if m.contains("end of buffer") || m.contains("End of image") => {
+            Err(format!("the JPEG data ends early ({m}; the file is truncated)"))
+        }
+        _ => Ok(()),
+    }
 }
 
 /// True for file names the toolkit treats as images (by extension).
@@ -41,6 +64,39 @@ pub fn has_image_extension(path: &Path) -> bool {
         .and_then(|e| e.to_str())
         .map(|e| matches!(e.to_ascii_lowercase().as_str(), "jpg" | "jpeg" | "png" | "tif" | "tiff"))
         .unwrap_or(false)
+}
+
+/// The files of one folder (not its subfolders), in name order: images by extension, and
+/// the other files, which callers list as skipped.
+pub struct ImageFolder {
+    pub images: Vec<PathBuf>,
+    pub other_files: Vec<PathBuf>,
+}
+
+pub fn list_images(dir: &Path) -> Result<ImageFolder> {
+    if !dir.is_dir() {
+        return Err(Error::Invalid(format!("image folder {} does not exist or is not a folder", dir.display())));
+    }
+    let mut folder = ImageFolder { images: Vec::new(), other_files: Vec::new() };
+    for entry in std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))? {
+        let path = entry.map_err(|e| Error::io(dir, e))?.path();
+        if !path.is_file() {
+            continue;
+        }
+        if has_image_extension(&path) {
+            folder.images.push(path);
+        } else {
+            folder.other_files.push(path);
+        }
+    }
+    folder.images.sort();
+    folder.other_files.sort();
+    Ok(folder)
+}
+
+/// The file name of a path, as text (how images are named in bundles and reports).
+pub fn file_name(path: &Path) -> String {
+    path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default()
 }
 
 /// An image resized from an original, with the map back to original pixel coordinates.
@@ -243,12 +299,23 @@ mod tests {
 
     #[test]
     fn non_image_file_is_a_clear_error() {
-        let dir = std::env::temp_dir().join(format!("semloc-img-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let p = dir.join("notes.jpg");
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("notes.jpg");
         std::fs::write(&p, b"this is not a jpeg").unwrap();
         let err = load_rgb(&p).unwrap_err().to_string();
         assert!(err.contains("notes.jpg"), "{err}");
-        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn a_truncated_jpeg_is_refused_and_a_complete_one_is_not() {
+        let mut img = RgbImage::new(256, 192);
+        for (x, y, p) in img.enumerate_pixels_mut() {
+            *p = ::image::Rgb([(x * 7 % 256) as u8, (y * 3 % 256) as u8, ((x ^ y) % 256) as u8]);
+        }
+        let mut jpeg = Vec::new();
+        img.write_to(&mut std::io::Cursor::new(&mut jpeg), ImageFormat::Jpeg).unwrap();
+        assert_eq!(decode_rgb(&jpeg).unwrap().dimensions(), (256, 192));
+        let err = decode_rgb(&jpeg[..jpeg.len() / 2]).unwrap_err();
+        assert!(err.contains("truncated"), "{err}");
     }
 }

@@ -1,29 +1,42 @@
 //! The pipeline stages of the semantic visual localization toolkit, after Fan et al.,
 //! "Visual Localization Using Semantic Segmentation and Depth Prediction".
 //!
-//! Data flows one way: images ([`image`]) to networks ([`model_runtime`]) to local
-//! features ([`features`]), per-pixel labels ([`semantics`]), relative depth ([`depth`])
-//! and global descriptors ([`retrieval`]); features to matches ([`matching`]).
-//! The binaries `mapper` and `localizer` wire these stages together.
+//! Data flows one way. Images ([`image`], [`camera`]) go to networks ([`model_runtime`]):
+//! local features ([`features`]), per-pixel labels ([`semantics`]), relative depth
+//! ([`depth`]) and global descriptors ([`retrieval`]), whose outputs are kept in
+//! [`network_cache`]. Features go to matches ([`matching`]), matches to geometry
+//! ([`geometry`], [`estimators`], COLMAP through [`sfm`] and [`colmap`]).
+//!
+//! Two pipelines are built from these stages:
+//! - [`mapping`]: database images to one map bundle ([`bundle`]);
+//! - [`localization`]: a query image against a bundle to a pose, through retrieval,
+//!   SCW, SCC, pose clustering, weighted RANSAC and DCV.
+//!
+//! [`evaluation`] measures poses and matches; [`viz`] draws what the checks kept. The
+//! binaries `mapper` and `localizer` parse arguments and call these.
 
 pub mod error;
 pub mod files;
-pub mod camera;
-pub mod colmap;
-pub mod geometry;
-pub mod estimators;
+pub mod blob;
+#[cfg(feature = "cli")]
+pub mod cli;
 pub mod image;
-pub mod evaluation;
+pub mod camera;
+pub mod geometry;
 pub mod model_runtime;
 pub mod features;
-pub mod matching;
 pub mod semantics;
 pub mod depth;
 pub mod retrieval;
-pub mod bundle;
-pub mod localization;
-pub mod plot;
+pub mod network_cache;
+pub mod matching;
+pub mod estimators;
+pub mod colmap;
 pub mod sfm;
+pub mod bundle;
+pub mod mapping;
+pub mod localization;
+pub mod evaluation;
 pub mod viz;
 
 pub use error::{Error, Result};

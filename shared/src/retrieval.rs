@@ -4,66 +4,48 @@
 
 use ::image::RgbImage;
 
-use crate::image::{resize_exact, resize_to_longest_side, to_network_input};
-use crate::model_runtime::{ModelCatalog, ModelSpec, OnnxModel, Task};
+use crate::model_runtime::{ModelCatalog, Task, TaskNetwork};
 use crate::{Error, Result};
 
 pub struct GlobalDescriptorModel {
-    model: OnnxModel,
+    network: TaskNetwork,
     dim: usize,
-    max_image_size: u32,
 }
 
 impl GlobalDescriptorModel {
+    /// The global descriptor model named `name`, else the manifest's first one.
     pub fn from_catalog(catalog: &ModelCatalog, name: Option<&str>, max_image_size: u32) -> Result<Option<Self>> {
-        let spec = match name {
-            Some(n) => Some(catalog.get(n).filter(|m| m.task == Task::GlobalDescriptor).ok_or_else(|| {
-                Error::Invalid(format!("no global_descriptor model named '{n}' in {}", catalog.manifest_path.display()))
-            })?),
-            None => catalog.by_task(Task::GlobalDescriptor).next(),
-        };
-        spec.map(|s| Self::load(catalog, s, max_image_size)).transpose()
+        TaskNetwork::from_catalog(catalog, Task::GlobalDescriptor, name, max_image_size, 1)?.map(Self::new).transpose()
     }
 
-    pub fn load(catalog: &ModelCatalog, spec: &ModelSpec, max_image_size: u32) -> Result<Self> {
-        let model = OnnxModel::load(catalog, spec)?;
-        if model.outputs.len() != 1 {
-            return Err(model.contract(format!("a global descriptor model has one output, found {}", model.outputs.len())));
-        }
-        let s = &model.outputs[0].shape;
+    fn new(network: TaskNetwork) -> Result<Self> {
+        let s = &network.model.outputs[0].shape;
         if s.len() != 2 || s[1] <= 0 {
-            return Err(model.contract(format!("global descriptor output has shape {s:?}; expected [1, D] with D fixed")));
+            return Err(network.model.contract(format!("global descriptor output has shape {s:?}; expected [1, D] with D fixed")));
         }
-        Ok(GlobalDescriptorModel { dim: s[1] as usize, model, max_image_size })
+        Ok(GlobalDescriptorModel { dim: s[1] as usize, network })
     }
 
     pub fn dim(&self) -> usize {
         self.dim
     }
 
-    pub fn sha256(&self) -> &str {
-        &self.model.sha256
+    pub fn network(&self) -> &TaskNetwork {
+        &self.network
     }
 
     /// What the output depends on besides the image: the model and the input size.
     pub fn fingerprint(&self) -> String {
-        format!("global:{}:{}", self.model.sha256, self.max_image_size)
-    }
-
-    pub fn name(&self) -> &str {
-        self.model.name()
+        self.network.fingerprint("global")
     }
 
     /// The L2-normalised global descriptor of an image.
     pub fn describe(&self, image: &RgbImage) -> Result<Vec<f32>> {
-        let resized = match self.model.spec.fixed_size {
-            Some([h, w]) => resize_exact(image, w, h),
-            None => resize_to_longest_side(image, self.max_image_size),
-        };
-        let input = to_network_input(&resized.image, self.model.spec.size_multiple.unwrap_or(1));
-        let mut v: Vec<f32> = self.model.run(&input, |out| Ok(out.single()?.iter().copied().collect()))?;
+        let (_, input) = self.network.prepare(image);
+        let model = &self.network.model;
+        let mut v: Vec<f32> = model.run(&input, |out| Ok(out.single()?.iter().copied().collect()))?;
         if v.len() != self.dim || v.iter().any(|x| !x.is_finite()) {
-            return Err(self.model.contract(format!("descriptor has {} values (expected {}) or non-finite values", v.len(), self.dim)));
+            return Err(model.contract(format!("descriptor has {} values (expected {}) or non-finite values", v.len(), self.dim)));
         }
         crate::features::l2_normalize_rows(&mut v, self.dim);
         Ok(v)

@@ -4,9 +4,8 @@
 
 use ::image::RgbImage;
 
-use crate::image::{resize_to_longest_side, to_network_input, Resized};
-use crate::model_runtime::{ModelCatalog, ModelSpec, OnnxModel, Task};
-use crate::{Error, Result};
+use crate::model_runtime::{ModelCatalog, ModelSpec, Task, TaskNetwork};
+use crate::Result;
 
 /// Label value for "no label" (outside the image, or no segmentation model).
 pub const UNLABELED: u8 = u8::MAX;
@@ -84,17 +83,6 @@ impl LabelMap {
         self.labels[my * self.width + mx]
     }
 
-    /// The labels resampled to the original image size (nearest neighbour), row-major.
-    pub fn at_image_resolution(&self, width: u32, height: u32) -> Vec<u8> {
-        let mut out = Vec::with_capacity((width * height) as usize);
-        for y in 0..height {
-            for x in 0..width {
-                out.push(self.label_at(x as f32, y as f32));
-            }
-        }
-        out
-    }
-
     /// Fraction of the original-image rectangle [x0,x1) x [y0,y1) (fractions of width and
     /// height) that carries `label`.
     pub fn fraction_in(&self, label: u8, x0: f32, x1: f32, y0: f32, y1: f32) -> f32 {
@@ -117,28 +105,18 @@ impl LabelMap {
 }
 
 pub struct Segmenter {
-    model: OnnxModel,
+    network: TaskNetwork,
     pub labels: LabelSet,
-    max_image_size: u32,
 }
 
 impl Segmenter {
-    /// The first segmentation model of the catalog, or the one named.
+    /// The semantic segmentation model named `name`, else the manifest's first one.
     pub fn from_catalog(catalog: &ModelCatalog, name: Option<&str>, max_image_size: u32) -> Result<Option<Self>> {
-        let spec = match name {
-            Some(n) => Some(catalog.get(n).filter(|m| m.task == Task::SemanticSegmentation).ok_or_else(|| {
-                Error::Invalid(format!("no semantic_segmentation model named '{n}' in {}", catalog.manifest_path.display()))
-            })?),
-            None => catalog.by_task(Task::SemanticSegmentation).next(),
-        };
-        spec.map(|s| Self::load(catalog, s, max_image_size)).transpose()
+        TaskNetwork::from_catalog(catalog, Task::SemanticSegmentation, name, max_image_size, 1)?.map(Self::new).transpose()
     }
 
-    pub fn load(catalog: &ModelCatalog, spec: &ModelSpec, max_image_size: u32) -> Result<Self> {
-        let model = OnnxModel::load(catalog, spec)?;
-        if model.outputs.len() != 1 {
-            return Err(model.contract(format!("a segmentation model has one output (logits), found {}", model.outputs.len())));
-        }
+    fn new(network: TaskNetwork) -> Result<Self> {
+        let (model, spec) = (&network.model, &network.model.spec);
         let out = &model.outputs[0];
         if out.shape.len() != 4 {
             return Err(model.contract(format!("logits '{}' have shape {:?}; expected [1, classes, H, W]", out.name, out.shape)));
@@ -153,56 +131,52 @@ impl Segmenter {
         if spec.labels.len() >= UNLABELED as usize {
             return Err(model.contract("at most 254 labels are supported".into()));
         }
-        Ok(Segmenter { labels: LabelSet::from_spec(spec), model, max_image_size })
+        Ok(Segmenter { labels: LabelSet::from_spec(spec), network })
     }
 
-    pub fn sha256(&self) -> &str {
-        &self.model.sha256
-    }
-
-    pub fn name(&self) -> &str {
-        self.model.name()
+    pub fn network(&self) -> &TaskNetwork {
+        &self.network
     }
 
     /// Per-pixel labels (argmax over the class logits).
     pub fn segment(&self, image: &RgbImage) -> Result<LabelMap> {
-        let resized: Resized = match self.model.spec.fixed_size {
-            Some([h, w]) => crate::image::resize_exact(image, w, h),
-            None => resize_to_longest_side(image, self.max_image_size),
-        };
+        let (resized, input) = self.network.prepare(image);
         let (w, h) = (resized.image.width() as usize, resized.image.height() as usize);
-        let input = to_network_input(&resized.image, self.model.spec.size_multiple.unwrap_or(1));
-        let labels = self.model.run(&input, |out| {
+        let model = &self.network.model;
+        let labels = model.run(&input, |out| {
             let logits = out.single()?;
             let s = logits.shape();
             if s.len() != 4 || s[1] != self.labels.names.len() || s[2] < h || s[3] < w {
-                return Err(self.model.contract(format!("logits of shape {s:?} do not cover the {h}x{w} input")));
+                return Err(model.contract(format!("logits of shape {s:?} do not cover the {h}x{w} input")));
             }
-            let (c, mh, mw) = (s[1], s[2], s[3]);
-            let data = logits
-                .as_slice()
-                .ok_or_else(|| self.model.contract("logits are not a contiguous tensor".into()))?;
-            let plane = mh * mw;
-            let mut best_v = vec![f32::NEG_INFINITY; w * h];
-            let mut labels = vec![0u8; w * h];
-            // Channel-outer loop: each pass streams one contiguous logit plane.
-            for k in 0..c {
-                let channel = &data[k * plane..(k + 1) * plane];
-                for y in 0..h {
-                    let row = &channel[y * mw..y * mw + w];
-                    for (x, &v) in row.iter().enumerate() {
-                        let i = y * w + x;
-                        if v > best_v[i] {
-                            best_v[i] = v;
-                            labels[i] = k as u8;
-                        }
-                    }
-                }
-            }
-            Ok(labels)
+            let data = logits.as_slice().ok_or_else(|| model.contract("logits are not a contiguous tensor".into()))?;
+            Ok(argmax_labels(data, s[1], s[2], s[3], w, h))
         })?;
         Ok(LabelMap { width: w, height: h, labels, scale_x: resized.scale_x, scale_y: resized.scale_y })
     }
+}
+
+/// The argmax class of each pixel of the `w` x `h` top-left window of `c` logit planes of
+/// `mh` x `mw`.
+fn argmax_labels(data: &[f32], c: usize, mh: usize, mw: usize, w: usize, h: usize) -> Vec<u8> {
+    let plane = mh * mw;
+    let mut best_v = vec![f32::NEG_INFINITY; w * h];
+    let mut labels = vec![0u8; w * h];
+    // Channel-outer loop: each pass streams one contiguous logit plane.
+    for k in 0..c {
+        let channel = &data[k * plane..(k + 1) * plane];
+        for y in 0..h {
+            let row = &channel[y * mw..y * mw + w];
+            for (x, &v) in row.iter().enumerate() {
+                let i = y * w + x;
+                if v > best_v[i] {
+                    best_v[i] = v;
+                    labels[i] = k as u8;
+                }
+            }
+        }
+    }
+    labels
 }
 
 #[cfg(test)]

@@ -1,11 +1,12 @@
 //! Structure from motion through COLMAP: keypoints and matches go to
 //! `scripts/colmap_sfm.py` (pycolmap, in the project's virtual environment) in a small
-//! exchange format, and the reconstruction comes back as a COLMAP binary model.
-//! See the script's docstring for the format.
+//! exchange format ([`SfmInput`], typed here), and the reconstruction comes back as a
+//! COLMAP binary model with a summary ([`SfmSummary`]). See the script's docstring for
+//! the format. The script's progress lines reach the caller as it prints them.
 
-use std::io::Write;
+use std::io::BufRead;
 use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::process::{Command, Stdio};
 
 use serde::{Deserialize, Serialize};
 
@@ -13,6 +14,11 @@ use crate::camera::{Camera, COLMAP_PIXEL_OFFSET};
 use crate::colmap::{read_binary_model, ColmapModel};
 use crate::geometry::Pose;
 use crate::{Error, Result};
+
+/// The prefix of the helper's own progress lines (the rest of its output is pycolmap's).
+pub const HELPER_LINE_PREFIX: &str = "colmap_sfm: ";
+/// Lines of the helper's output quoted when it fails without a result.
+const FAILURE_TAIL_LINES: usize = 8;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -50,6 +56,14 @@ impl Default for SfmOptions {
     }
 }
 
+/// One camera of the SfM problem; with a prior focal length COLMAP trusts its focal.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SfmCamera {
+    pub camera_id: u32,
+    pub camera: Camera,
+    pub has_prior_focal_length: bool,
+}
+
 /// One image of the SfM problem: its keypoints (all extractors concatenated, toolkit
 /// pixel convention) and, for triangulation, its known pose.
 pub struct SfmImage<'a> {
@@ -67,9 +81,61 @@ pub struct SfmPair {
     pub matches: Vec<(u32, u32)>,
 }
 
+/// `sfm_input.json`.
+#[derive(Serialize)]
+struct SfmInput<'a> {
+    /// Echoed in the output, so that a result left by another run is never taken for this one's.
+    run_id: &'a str,
+    mode: SfmMode,
+    database_path: &'static str,
+    output_path: &'static str,
+    image_path: &'static str,
+    cameras: Vec<CameraEntry<'a>>,
+    images: Vec<ImageEntry<'a>>,
+    pairs: Vec<PairEntry>,
+    options: &'a SfmOptions,
+}
+
+#[derive(Serialize)]
+struct CameraEntry<'a> {
+    camera_id: u32,
+    model: &'static str,
+    width: u32,
+    height: u32,
+    params: &'a [f64],
+    has_prior_focal_length: bool,
+}
+
+#[derive(Serialize)]
+struct ImageEntry<'a> {
+    image_id: u32,
+    name: &'a str,
+    camera_id: u32,
+    keypoints: String,
+    num_keypoints: usize,
+    cam_from_world: Option<PoseEntry>,
+}
+
+#[derive(Serialize)]
+struct PoseEntry {
+    qvec: [f64; 4],
+    tvec: [f64; 3],
+}
+
+#[derive(Serialize)]
+struct PairEntry {
+    image_id1: u32,
+    image_id2: u32,
+    matches: String,
+    num_matches: usize,
+}
+
+/// `sfm_output.json`.
 #[derive(Clone, Debug, Deserialize)]
 pub struct SfmSummary {
     pub ok: bool,
+    #[serde(default)]
+    pub run_id: Option<String>,
     #[serde(default)]
     pub error: Option<String>,
     #[serde(default)]
@@ -80,6 +146,8 @@ pub struct SfmSummary {
     pub verified_pairs: usize,
     #[serde(default)]
     pub mean_reprojection_error: f64,
+    #[serde(default)]
+    pub pycolmap_version: Option<String>,
 }
 
 /// The Python interpreter of the project's virtual environment and the SfM script,
@@ -104,85 +172,119 @@ pub fn locate_python_helper() -> Result<(PathBuf, PathBuf)> {
     Ok((python, script))
 }
 
-fn write_file(path: &Path, bytes: &[u8]) -> Result<()> {
-    let mut f = std::fs::File::create(path).map_err(|e| Error::io(path, e))?;
-    f.write_all(bytes).map_err(|e| Error::io(path, e))
+/// An id no other run shares: the process and the time.
+fn new_run_id() -> String {
+    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0);
+    format!("{}-{nanos}", std::process::id())
 }
 
-/// Runs SfM in `work_dir` (created if needed) and returns the reconstruction and summary.
-pub fn run_colmap(
-    work_dir: &Path,
-    mode: SfmMode,
-    cameras: &[(u32, Camera, bool)],
-    images: &[SfmImage<'_>],
-    pairs: &[SfmPair],
-    options: &SfmOptions,
-) -> Result<(ColmapModel, SfmSummary)> {
+/// Writes the keypoint and match files and `sfm_input.json` into `work_dir`.
+fn write_input(work_dir: &Path, run_id: &str, mode: SfmMode, cameras: &[SfmCamera], images: &[SfmImage<'_>], pairs: &[SfmPair], options: &SfmOptions) -> Result<()> {
     for sub in ["keypoints", "matches", "images"] {
         let d = work_dir.join(sub);
         std::fs::create_dir_all(&d).map_err(|e| Error::io(&d, e))?;
     }
-    let mut json_images = Vec::new();
+    let mut image_entries = Vec::new();
     for im in images {
         let file = format!("keypoints/{}.bin", im.image_id);
-        let bytes: Vec<u8> = im
-            .keypoints
-            .iter()
-            .flat_map(|&(x, y)| [(x as f64 + COLMAP_PIXEL_OFFSET) as f32, (y as f64 + COLMAP_PIXEL_OFFSET) as f32])
-            .flat_map(f32::to_le_bytes)
-            .collect();
-        write_file(&work_dir.join(&file), &bytes)?;
-        let pose = im.pose.map(|p| serde_json::json!({"qvec": p.qvec(), "tvec": p.tvec()}));
-        json_images.push(serde_json::json!({
-            "image_id": im.image_id, "name": im.name, "camera_id": im.camera_id,
-            "keypoints": file, "num_keypoints": im.keypoints.len(), "cam_from_world": pose,
-        }));
+        let xy: Vec<f32> = im.keypoints.iter().flat_map(|&(x, y)| [(x as f64 + COLMAP_PIXEL_OFFSET) as f32, (y as f64 + COLMAP_PIXEL_OFFSET) as f32]).collect();
+        crate::files::write_atomically(&work_dir.join(&file), &crate::blob::to_bytes(&xy))?;
+        let cam_from_world = im.pose.map(|p| PoseEntry { qvec: p.qvec(), tvec: p.tvec() });
+        image_entries.push(ImageEntry { image_id: im.image_id, name: im.name, camera_id: im.camera_id, keypoints: file, num_keypoints: im.keypoints.len(), cam_from_world });
     }
-    let mut json_pairs = Vec::new();
-    for p in pairs {
-        if p.matches.is_empty() {
-            continue;
-        }
+    let mut pair_entries = Vec::new();
+    for p in pairs.iter().filter(|p| !p.matches.is_empty()) {
         let file = format!("matches/{}_{}.bin", p.image_id1, p.image_id2);
-        let bytes: Vec<u8> = p.matches.iter().flat_map(|&(a, b)| [a, b]).flat_map(u32::to_le_bytes).collect();
-        write_file(&work_dir.join(&file), &bytes)?;
-        json_pairs.push(serde_json::json!({"image_id1": p.image_id1, "image_id2": p.image_id2, "matches": file, "num_matches": p.matches.len()}));
+        let ids: Vec<u32> = p.matches.iter().flat_map(|&(a, b)| [a, b]).collect();
+        crate::files::write_atomically(&work_dir.join(&file), &crate::blob::to_bytes(&ids))?;
+        pair_entries.push(PairEntry { image_id1: p.image_id1, image_id2: p.image_id2, matches: file, num_matches: p.matches.len() });
     }
-    let json_cameras: Vec<_> = cameras
+    let camera_entries = cameras
         .iter()
-        .map(|(id, c, prior)| {
-            serde_json::json!({"camera_id": id, "model": c.model.name(), "width": c.width, "height": c.height, "params": c.params, "has_prior_focal_length": prior})
+        .map(|c| CameraEntry {
+            camera_id: c.camera_id,
+            model: c.camera.model.name(),
+            width: c.camera.width,
+            height: c.camera.height,
+            params: &c.camera.params,
+            has_prior_focal_length: c.has_prior_focal_length,
         })
         .collect();
-    let input = serde_json::json!({
-        "mode": mode, "database_path": "database.db", "output_path": "model", "image_path": "images",
-        "cameras": json_cameras, "images": json_images, "pairs": json_pairs, "options": options,
-    });
-    write_file(&work_dir.join("sfm_input.json"), input.to_string().as_bytes())?;
+    let input = SfmInput {
+        run_id,
+        mode,
+        database_path: "database.db",
+        output_path: "model",
+        image_path: "images",
+        cameras: camera_entries,
+        images: image_entries,
+        pairs: pair_entries,
+        options,
+    };
+    let json = serde_json::to_vec(&input).map_err(|e| Error::Invalid(format!("cannot encode the SfM input: {e}")))?;
+    crate::files::write_atomically(&work_dir.join("sfm_input.json"), &json)
+}
 
+/// Runs the helper on `work_dir`, handing each line it prints to `on_line` as it comes;
+/// returns its exit status and its last lines.
+fn run_helper(work_dir: &Path, on_line: &mut dyn FnMut(&str)) -> Result<(std::process::ExitStatus, Vec<String>)> {
     let (python, script) = locate_python_helper()?;
-    let output = Command::new(&python)
+    let cannot_run = |e: std::io::Error| Error::Invalid(format!("cannot run {} {}: {e}", python.display(), script.display()));
+    let mut child = Command::new(&python)
         .arg(&script)
         .arg(work_dir)
-        .output()
-        .map_err(|e| Error::Invalid(format!("cannot run {} {}: {e}", python.display(), script.display())))?;
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .map_err(cannot_run)?;
+    let mut tail: Vec<String> = Vec::new();
+    if let Some(stderr) = child.stderr.take() {
+        for line in std::io::BufReader::new(stderr).lines().map_while(std::result::Result::ok) {
+            on_line(&line);
+            tail.push(line);
+            if tail.len() > FAILURE_TAIL_LINES {
+                tail.remove(0);
+            }
+        }
+    }
+    let status = child.wait().map_err(cannot_run)?;
+    Ok((status, tail))
+}
+
+/// Runs SfM in `work_dir` (created if needed) and returns the reconstruction and summary.
+/// `on_line` receives the helper's output lines while it runs (its own progress lines
+/// start with [`HELPER_LINE_PREFIX`]).
+#[allow(clippy::too_many_arguments)]
+pub fn run_colmap(
+    work_dir: &Path,
+    mode: SfmMode,
+    cameras: &[SfmCamera],
+    images: &[SfmImage<'_>],
+    pairs: &[SfmPair],
+    options: &SfmOptions,
+    on_line: &mut dyn FnMut(&str),
+) -> Result<(ColmapModel, SfmSummary)> {
+    std::fs::create_dir_all(work_dir).map_err(|e| Error::io(work_dir, e))?;
+    // A result left in a reused work folder must never be read as this run's.
     let summary_path = work_dir.join("sfm_output.json");
-    let summary: Option<SfmSummary> = std::fs::read_to_string(&summary_path).ok().and_then(|t| serde_json::from_str(&t).ok());
+    match std::fs::remove_file(&summary_path) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => return Err(Error::io(&summary_path, e)),
+        _ => {}
+    }
+    let run_id = new_run_id();
+    write_input(work_dir, &run_id, mode, cameras, images, pairs, options)?;
+    let (status, tail) = run_helper(work_dir, on_line)?;
+    let summary: Option<SfmSummary> = std::fs::read_to_string(&summary_path)
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok())
+        .filter(|s: &SfmSummary| s.run_id.as_deref() == Some(run_id.as_str()));
     match summary {
-        Some(s) if s.ok && output.status.success() => {
-            let model = read_binary_model(&work_dir.join("model"))?;
-            Ok((model, s))
-        }
+        Some(s) if s.ok && status.success() => Ok((read_binary_model(&work_dir.join("model"))?, s)),
         Some(s) => Err(Error::Invalid(format!("COLMAP: {}", s.error.unwrap_or_else(|| "failed without a message".into())))),
-        None => {
-            let stderr = String::from_utf8_lossy(&output.stderr);
-            let tail: Vec<&str> = stderr.lines().rev().take(8).collect();
-            Err(Error::Invalid(format!(
-                "the SfM helper {} failed ({}) without a result; last lines:\n{}",
-                script.display(),
-                output.status,
-                tail.into_iter().rev().collect::<Vec<_>>().join("\n")
-            )))
-        }
+        None => Err(Error::Invalid(format!(
+            "the SfM helper failed ({status}) without a result of this run; last lines:\n{}",
+            tail.join("\n")
+        ))),
     }
 }

@@ -138,7 +138,7 @@ fn global_descriptor_slot_runs_a_test_built_graph() {
 #[test]
 fn model_with_wrong_hash_is_refused_by_name() {
     let bytes = onnx::global_descriptor_like(3, 8);
-    let dir = TempDir::new("hash");
+    let dir = temp_dir("hash");
     std::fs::write(dir.path().join("g.onnx"), &bytes).unwrap();
     std::fs::write(
         dir.path().join("models.toml"),
@@ -175,7 +175,7 @@ fn unknown_extractor_lists_the_available_ones() {
 
 #[test]
 fn missing_manifest_names_the_directory() {
-    let dir = TempDir::new("nomanifest");
+    let dir = temp_dir("nomanifest");
     let err = ModelCatalog::load(dir.path()).unwrap_err().to_string();
     assert!(err.contains("models.toml"), "{err}");
 }

@@ -1,1 +1,8 @@
-//! End-to-end tests live in tests/tests/; this crate has no library code.
+//! Support for the end-to-end tests (tests/tests/) and the benchmark report: the plots
+//! that `bench-report` and the MMA benchmark draw (the pipeline library does not link
+//! plotters; only this crate does), and where `../shared` is.
+
+pub mod plot;
+mod shared_dir;
+
+pub use shared_dir::shared_dir;

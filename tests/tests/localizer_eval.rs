@@ -5,9 +5,9 @@ use common::*;
 
 #[test]
 fn eval_reports_recall_medians_and_missing_queries() {
-    let dir = TempDir::new("eval");
-    let gt = dir.join("gt.txt");
-    let est = dir.join("est.txt");
+    let dir = temp_dir("eval");
+    let gt = dir.path().join("gt.txt");
+    let est = dir.path().join("est.txt");
     // Camera centre = -R^T t; identity rotation, so centre = -t.
     std::fs::write(&gt, "q1.png 1 0 0 0 0 0 0\nq2.png 1 0 0 0 1 0 0\nq3.png 1 0 0 0 0 0 5\nq4.png 1 0 0 0 0 0 0\n").unwrap();
     // q1 exact, q2 0.3 m off, q3 1 m off and rotated 12 deg about z, q4 missing.
@@ -24,6 +24,19 @@ fn eval_reports_recall_medians_and_missing_queries() {
     assert!(stdout(&text).contains("(1.00 m, 20.0 deg): 75.0%"), "{}", stdout(&text));
     let bad = run("localizer", &["eval", "--poses", s(&est), "--gt", s(&gt), "--thresholds", "1;2"]);
     assert!(!bad.status.success() && stderr(&bad).contains("--thresholds"));
-    let missing = run("localizer", &["eval", "--poses", s(&dir.join("nope.txt")), "--gt", s(&gt)]);
+    let missing = run("localizer", &["eval", "--poses", s(&dir.path().join("nope.txt")), "--gt", s(&gt)]);
     assert!(!missing.status.success() && stderr(&missing).contains("nope.txt"));
+}
+
+#[test]
+fn a_closed_pipe_ends_eval_quietly() {
+    let dir = temp_dir("pipe");
+    let gt = dir.path().join("gt.txt");
+    std::fs::write(&gt, "q1.png 1 0 0 0 0 0 0\n").unwrap();
+    // 5,000 threshold lines: far more than a pipe holds, so writing goes on after `head` is gone.
+    let thresholds: Vec<String> = (1..=5000).map(|k| format!("{k},{k}")).collect();
+    let script = format!("'{}' eval --poses '{}' --gt '{}' --thresholds '{}' | head -n 1 >/dev/null; exit ${{PIPESTATUS[0]}}", s(&binary("localizer")), s(&gt), s(&gt), thresholds.join(";"));
+    let o = std::process::Command::new("bash").arg("-c").arg(script).output().unwrap();
+    assert!(o.status.success(), "exit {:?}: {}", o.status, stderr(&o));
+    assert!(stderr(&o).is_empty(), "{}", stderr(&o));
 }

@@ -18,14 +18,14 @@ fn build_map(scene: &Path, out: &Path) {
 
 #[test]
 fn synthetic_queries_are_localized_within_a_quarter_metre_and_two_degrees() {
-    let dir = TempDir::new("loc");
-    let scene = dir.join("scene");
+    let dir = temp_dir("loc");
+    let scene = dir.path().join("scene");
     synthetic_scene(&scene, &["--seed", "11", "--mapping", "10", "--queries", "4", "--no-depth-preview"]);
-    let map = dir.join("map.db");
+    let map = dir.path().join("map.db");
     build_map(&scene, &map);
 
     // Queries: the four renders, a corrupt file, and one with intrinsics of another size.
-    let queries = dir.join("queries");
+    let queries = dir.path().join("queries");
     std::fs::create_dir_all(&queries).unwrap();
     for e in std::fs::read_dir(scene.join("queries")).unwrap() {
         let p = e.unwrap().path();
@@ -35,24 +35,26 @@ fn synthetic_queries_are_localized_within_a_quarter_metre_and_two_degrees() {
     let mut intr = std::fs::read_to_string(scene.join("queries_intrinsics.txt")).unwrap();
     std::fs::copy(scene.join("queries/query_000.png"), queries.join("zz_resized.png")).unwrap();
     intr += "zz_resized.png PINHOLE 1280 960 1152 1152 640 480\n";
-    let intr_path = dir.join("intrinsics.txt");
+    let intr_path = dir.path().join("intrinsics.txt");
     std::fs::write(&intr_path, intr).unwrap();
 
-    let poses = dir.join("poses.txt");
-    let report = dir.join("report.json");
+    let poses = dir.path().join("poses.txt");
+    let report = dir.path().join("report.json");
     let o = run(
         "localizer",
         &[
             "query", "--map", s(&map), "--images", s(&queries), "--out", s(&poses), "--intrinsics", s(&intr_path), "--models", s(&models()),
-            "--report", s(&report), "--viz", s(&dir.join("viz")), "--cache", s(&dir.join("query_cache.sqlite")),
+            "--report", s(&report), "--viz", s(&dir.path().join("viz")), "--cache", s(&dir.path().join("query_cache.sqlite")),
         ],
     );
-    assert!(o.status.success(), "{}", stderr(&o));
+    // The two queries that could not be tried fail the command, after the others are done.
+    assert!(!o.status.success(), "{}", stderr(&o));
     let e = stderr(&o);
     assert!(e.contains("zz_broken.png") && e.contains("zz_resized.png") && e.contains("1280x960"), "{e}");
+    assert!(e.contains("2 of 6 queries could not be tried") && !e.contains("panicked"), "{e}");
 
     for picture in ["query_000_scc.png", "query_000_dcv.png"] {
-        let img = image::open(dir.join("viz").join(picture)).unwrap_or_else(|e| panic!("{picture}: {e}")).to_rgb8();
+        let img = image::open(dir.path().join("viz").join(picture)).unwrap_or_else(|e| panic!("{picture}: {e}")).to_rgb8();
         assert_eq!(img.height(), 480);
         assert!(img.pixels().any(|p| p.0 == [0, 255, 255]), "{picture} shows no cyan match");
     }
@@ -72,7 +74,7 @@ fn synthetic_queries_are_localized_within_a_quarter_metre_and_two_degrees() {
     let mut all = shared::geometry::read_poses(&scene.join("mapping_poses.txt")).unwrap();
     all.extend(shared::geometry::read_poses(&scene.join("queries_poses.txt")).unwrap());
     let text: String = all.iter().map(|(n, p)| shared::geometry::format_pose_line(n, &moved.transform_pose(p)) + "\n").collect();
-    let moved_gt = dir.join("moved_gt.txt");
+    let moved_gt = dir.path().join("moved_gt.txt");
     std::fs::write(&moved_gt, text).unwrap();
     let ev = run("localizer", &["eval", "--poses", s(&poses), "--gt", s(&moved_gt), "--align-to-map", s(&map), "--json"]);
     assert!(ev.status.success(), "{}", stderr(&ev));
@@ -101,16 +103,17 @@ fn synthetic_queries_are_localized_within_a_quarter_metre_and_two_degrees() {
     assert!(entries.iter().all(|q| q["networks_cached"] == false), "the first run computes every output");
 
     // The same queries again through the cache: no network runs, and the same poses.
-    let cached_report = dir.join("report_cached.json");
-    let poses_cached = dir.join("poses_cached.txt");
+    let cached_report = dir.path().join("report_cached.json");
+    let poses_cached = dir.path().join("poses_cached.txt");
     let o = run(
         "localizer",
         &[
             "query", "--map", s(&map), "--images", s(&queries), "--out", s(&poses_cached), "--intrinsics", s(&intr_path), "--models",
-            s(&models()), "--report", s(&cached_report), "--cache", s(&dir.join("query_cache.sqlite")), "--quiet",
+            s(&models()), "--report", s(&cached_report), "--cache", s(&dir.path().join("query_cache.sqlite")), "--quiet",
         ],
     );
-    assert!(o.status.success(), "{}", stderr(&o));
+    // --quiet silences progress, not lost input.
+    assert!(!o.status.success() && stderr(&o).contains("zz_broken.png"), "{}", stderr(&o));
     assert_eq!(std::fs::read_to_string(&poses_cached).unwrap(), std::fs::read_to_string(&poses).unwrap());
     let rc: serde_json::Value = serde_json::from_slice(&std::fs::read(&cached_report).unwrap()).unwrap();
     let localized: Vec<_> = rc.as_array().unwrap().iter().filter(|q| q["localized"] == true).collect();
@@ -118,16 +121,16 @@ fn synthetic_queries_are_localized_within_a_quarter_metre_and_two_degrees() {
     assert!(localized.iter().all(|q| q["networks_cached"] == true), "{rc}");
 
     // A bundle of another schema version, and a truncated bundle, are refused by name.
-    let other = dir.join("other.db");
+    let other = dir.path().join("other.db");
     std::fs::copy(&map, &other).unwrap();
     let db = rusqlite::Connection::open(&other).unwrap();
     db.execute("UPDATE metadata SET value = '99' WHERE key = 'schema_version'", []).unwrap();
     drop(db);
-    let o = run("localizer", &["query", "--map", s(&other), "--images", s(&queries), "--out", s(&dir.join("p2.txt")), "--models", s(&models())]);
+    let o = run("localizer", &["query", "--map", s(&other), "--images", s(&queries), "--out", s(&dir.path().join("p2.txt")), "--models", s(&models())]);
     assert!(!o.status.success() && stderr(&o).contains("schema version 99") && stderr(&o).contains("other.db"), "{}", stderr(&o));
-    let truncated = dir.join("truncated.db");
+    let truncated = dir.path().join("truncated.db");
     let bytes = std::fs::read(&map).unwrap();
     std::fs::write(&truncated, &bytes[..bytes.len() / 3]).unwrap();
-    let o = run("localizer", &["query", "--map", s(&truncated), "--images", s(&queries), "--out", s(&dir.join("p3.txt")), "--models", s(&models())]);
+    let o = run("localizer", &["query", "--map", s(&truncated), "--images", s(&queries), "--out", s(&dir.path().join("p3.txt")), "--models", s(&models())]);
     assert!(!o.status.success() && stderr(&o).contains("truncated.db"), "{}", stderr(&o));
 }

@@ -17,9 +17,9 @@ fn noise_png(path: &Path, seed: u32) {
 
 #[test]
 fn missing_image_folder_is_one_clear_error_and_writes_nothing() {
-    let dir = TempDir::new("nofolder");
-    let out = dir.join("map.db");
-    let o = run("mapper", &["build", "--images", s(&dir.join("does-not-exist")), "--out", s(&out), "--quiet"]);
+    let dir = temp_dir("nofolder");
+    let out = dir.path().join("map.db");
+    let o = run("mapper", &["build", "--images", s(&dir.path().join("does-not-exist")), "--out", s(&out), "--quiet"]);
     assert!(!o.status.success());
     let e = stderr(&o);
     assert!(e.contains("does-not-exist") && e.contains("does not exist"), "{e}");
@@ -28,14 +28,14 @@ fn missing_image_folder_is_one_clear_error_and_writes_nothing() {
 
 #[test]
 fn missing_models_folder_is_one_clear_error() {
-    let dir = TempDir::new("nomodels");
-    let imgs = dir.join("images");
+    let dir = temp_dir("nomodels");
+    let imgs = dir.path().join("images");
     std::fs::create_dir_all(&imgs).unwrap();
     for k in 0..3 {
         noise_png(&imgs.join(format!("{k}.png")), k);
     }
-    let out = dir.join("map.db");
-    let o = run("mapper", &["build", "--images", s(&imgs), "--out", s(&out), "--models", s(&dir.join("nomodels")), "--quiet"]);
+    let out = dir.path().join("map.db");
+    let o = run("mapper", &["build", "--images", s(&imgs), "--out", s(&out), "--models", s(&dir.path().join("nomodels")), "--quiet"]);
     assert!(!o.status.success());
     assert!(stderr(&o).contains("models directory does not exist"), "{}", stderr(&o));
     assert!(!out.exists());
@@ -43,21 +43,21 @@ fn missing_models_folder_is_one_clear_error() {
 
 #[test]
 fn unknown_extractor_names_the_choices() {
-    let dir = TempDir::new("badfeat");
-    let o = run("mapper", &["build", "--images", s(&sacre_coeur()), "--out", s(&dir.join("m.db")), "--features", "sift", "--quiet"]);
+    let dir = temp_dir("badfeat");
+    let o = run("mapper", &["build", "--images", s(&sacre_coeur()), "--out", s(&dir.path().join("m.db")), "--features", "sift", "--quiet"]);
     assert!(!o.status.success());
     assert!(stderr(&o).contains("unknown extractor 'sift'") && stderr(&o).contains("classic"), "{}", stderr(&o));
 }
 
 #[test]
 fn images_that_do_not_overlap_end_with_a_clear_message_and_no_bundle() {
-    let dir = TempDir::new("noverlap");
-    let imgs = dir.join("images");
+    let dir = temp_dir("noverlap");
+    let imgs = dir.path().join("images");
     std::fs::create_dir_all(&imgs).unwrap();
     for k in 0..3 {
         noise_png(&imgs.join(format!("noise{k}.png")), 10 + k);
     }
-    let out = dir.join("map.db");
+    let out = dir.path().join("map.db");
     let o = run("mapper", &["build", "--images", s(&imgs), "--out", s(&out), "--features", "classic", "--quiet"]);
     assert!(!o.status.success(), "a map of pure noise must fail");
     let e = stderr(&o);
@@ -69,13 +69,13 @@ fn images_that_do_not_overlap_end_with_a_clear_message_and_no_bundle() {
 
 #[test]
 fn a_single_readable_image_is_not_a_map() {
-    let dir = TempDir::new("oneimage");
-    let imgs = dir.join("images");
+    let dir = temp_dir("oneimage");
+    let imgs = dir.path().join("images");
     std::fs::create_dir_all(&imgs).unwrap();
     noise_png(&imgs.join("a.png"), 1);
     std::fs::write(imgs.join("b.jpg"), b"not a jpeg at all").unwrap();
     std::fs::write(imgs.join("notes.txt"), b"hello").unwrap();
-    let o = run("mapper", &["build", "--images", s(&imgs), "--out", s(&dir.join("m.db")), "--features", "classic"]);
+    let o = run("mapper", &["build", "--images", s(&imgs), "--out", s(&dir.path().join("m.db")), "--features", "classic"]);
     assert!(!o.status.success());
     let e = stderr(&o);
     assert!(e.contains("notes.txt"), "non-image files are listed: {e}");
@@ -85,28 +85,54 @@ fn a_single_readable_image_is_not_a_map() {
 
 #[test]
 fn missing_onnx_runtime_library_says_which_command_to_run() {
-    let dir = TempDir::new("noort");
+    let dir = temp_dir("noort");
     let o = std::process::Command::new(binary("mapper"))
-        .args(["build", "--images", s(&sacre_coeur()), "--out", s(&dir.join("m.db")), "--models", s(&models()), "--features", "disk", "--quiet"])
-        .env("SEMLOC_ORT_LIB", dir.join("libonnxruntime.so.missing"))
+        .args(["build", "--images", s(&sacre_coeur()), "--out", s(&dir.path().join("m.db")), "--models", s(&models()), "--features", "disk", "--quiet"])
+        .env("SEMLOC_ORT_LIB", dir.path().join("libonnxruntime.so.missing"))
         .output()
         .unwrap();
     assert!(!o.status.success());
     let e = stderr(&o);
     assert!(e.contains("ONNX Runtime library not found") && e.contains("scripts/setup.sh"), "{e}");
-    assert!(!dir.join("m.db").exists());
+    assert!(!dir.path().join("m.db").exists());
 }
 
 #[test]
 fn model_file_that_does_not_match_its_hash_is_named() {
-    let dir = TempDir::new("badhash");
-    let models = dir.join("models");
+    let dir = temp_dir("badhash");
+    let models = dir.path().join("models");
     std::fs::create_dir_all(&models).unwrap();
     std::fs::write(models.join("disk_depth.onnx"), b"truncated").unwrap();
     let manifest = std::fs::read_to_string(common::models().join("models.toml")).unwrap();
     std::fs::write(models.join("models.toml"), manifest).unwrap();
-    let o = run("mapper", &["build", "--images", s(&sacre_coeur()), "--out", s(&dir.join("m.db")), "--models", s(&models), "--features", "disk", "--quiet"]);
+    let o = run("mapper", &["build", "--images", s(&sacre_coeur()), "--out", s(&dir.path().join("m.db")), "--models", s(&models), "--features", "disk", "--quiet"]);
     assert!(!o.status.success());
     let e = stderr(&o);
     assert!(e.contains("disk_depth.onnx") && e.contains("sha256"), "{e}");
+}
+
+#[test]
+fn an_empty_extractor_list_is_refused_with_a_message() {
+    let dir = temp_dir("nofeatures");
+    for list in ["", ",", "classic,,classic"] {
+        let o = run("mapper", &["build", "--images", s(&sacre_coeur()), "--out", s(&dir.path().join("m.db")), "--features", list, "--quiet"]);
+        let e = stderr(&o);
+        assert!(!o.status.success() && e.contains("--features") && !e.contains("panicked"), "--features '{list}': {e}");
+    }
+    assert!(!dir.path().join("m.db").exists());
+}
+
+#[test]
+fn an_onnx_runtime_library_that_does_not_load_is_named_as_found() {
+    let dir = temp_dir("badort");
+    let lib = dir.path().join("libonnxruntime.so.1.32.0");
+    std::fs::write(&lib, b"not a shared library").unwrap();
+    let o = std::process::Command::new(binary("mapper"))
+        .args(["build", "--images", s(&sacre_coeur()), "--out", s(&dir.path().join("m.db")), "--models", s(&models()), "--features", "disk", "--quiet"])
+        .env("SEMLOC_ORT_LIB", &lib)
+        .output()
+        .unwrap();
+    assert!(!o.status.success());
+    let e = stderr(&o);
+    assert!(e.contains("was found but cannot be loaded") && e.contains("libonnxruntime.so.1.32.0") && !e.contains("not found"), "{e}");
 }

@@ -11,22 +11,22 @@ use shared::evaluation::median;
 
 #[test]
 fn points_triangulated_at_known_poses_match_the_ground_truth() {
-    let dir = TempDir::new("synthetic");
-    let scene = dir.join("scene");
+    let dir = temp_dir("synthetic");
+    let scene = dir.path().join("scene");
     synthetic_scene(&scene, &["--seed", "7", "--no-depth-preview"]);
-    let out = dir.join("scene.db");
+    let out = dir.path().join("scene.db");
     let o = run(
         "mapper",
         &[
             "build", "--images", s(&scene.join("mapping")), "--out", s(&out), "--features", "classic",
             "--intrinsics", s(&scene.join("intrinsics.txt")), "--poses", s(&scene.join("mapping_poses.txt")), "--quiet",
-            "--report", s(&dir.join("build.json")),
+            "--report", s(&dir.path().join("build.json")),
         ],
     );
     assert!(o.status.success(), "{}", stderr(&o));
     let bundle = MapBundle::open(&out).unwrap();
     // The build report agrees with the bundle and times every stage.
-    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("build.json")).unwrap()).unwrap();
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.path().join("build.json")).unwrap()).unwrap();
     assert_eq!(report["points3d"].as_u64().unwrap() as usize, bundle.points.len(), "{report}");
     for stage in ["features", "matching", "COLMAP", "write bundle"] {
         assert!(report["stage_seconds"][stage].as_f64().is_some_and(|t| t >= 0.0), "stage {stage} missing: {report}");
@@ -72,19 +72,54 @@ fn points_triangulated_at_known_poses_match_the_ground_truth() {
 
 #[test]
 fn corrupt_images_and_other_files_are_listed_and_the_build_goes_on() {
-    let dir = TempDir::new("corrupt");
-    let scene = dir.join("scene");
+    let dir = temp_dir("corrupt");
+    let scene = dir.path().join("scene");
     synthetic_scene(&scene, &["--seed", "3", "--mapping", "6", "--queries", "1", "--no-depth-preview"]);
     let imgs = scene.join("mapping");
     std::fs::write(imgs.join("broken.png"), b"\x89PNG\r\n\x1a\n but then nothing").unwrap();
     std::fs::write(imgs.join("README.txt"), b"survey notes").unwrap();
-    let out = dir.join("m.db");
-    let o = run("mapper", &["build", "--images", s(&imgs), "--out", s(&out), "--features", "classic", "--intrinsics", s(&scene.join("intrinsics.txt"))]);
+    // The first 5,000 bytes of a real photo: a JPEG that decodes, but only in part.
+    let photo = std::fs::read_dir(sacre_coeur()).unwrap().map(|e| e.unwrap().path()).min().unwrap();
+    std::fs::write(imgs.join("truncated.jpg"), &std::fs::read(&photo).unwrap()[..5000]).unwrap();
+    let out = dir.path().join("m.db");
+    let intrinsics = scene.join("intrinsics.txt");
+    let build = |quiet: bool| {
+        let mut args = vec!["build", "--images", s(&imgs), "--out", s(&out), "--features", "classic", "--intrinsics", s(&intrinsics)];
+        if quiet {
+            args.push("--quiet");
+        }
+        run("mapper", &args)
+    };
+    let o = build(false);
     let e = stderr(&o);
     assert!(o.status.success(), "{e}");
     assert!(e.contains("not images: README.txt"), "{e}");
     assert!(e.contains("broken.png") && e.contains("corrupt"), "{e}");
+    assert!(e.contains("truncated.jpg") && e.contains("truncated)"), "{e}");
+    // The SfM helper's progress reaches the user (one line each, stderr not being a terminal).
+    assert!(e.contains("COLMAP: pycolmap") && e.contains("COLMAP: done in"), "{e}");
+    // --quiet silences progress, not lost input.
+    let quiet = stderr(&build(true));
+    assert!(quiet.contains("truncated.jpg") && quiet.contains("broken.png") && !quiet.contains("README.txt"), "{quiet}");
     let st = inspect(&out);
-    assert_eq!(st["images"], 6);
+    assert_eq!(st["images"], 6, "neither the corrupt nor the truncated image is in the map");
     assert!(st["registered_images"].as_u64().unwrap() >= 5, "{st}");
+}
+
+#[test]
+fn a_result_left_in_a_reused_work_folder_is_never_taken_for_a_new_one() {
+    let dir = temp_dir("stale");
+    let scene = dir.path().join("scene");
+    synthetic_scene(&scene, &["--seed", "4", "--mapping", "5", "--queries", "1", "--no-depth-preview"]);
+    let (work, out) = (dir.path().join("work"), dir.path().join("m.db"));
+    let (mapping, intrinsics, poses) = (scene.join("mapping"), scene.join("intrinsics.txt"), scene.join("mapping_poses.txt"));
+    let args = ["build", "--images", s(&mapping), "--out", s(&out), "--features", "classic", "--intrinsics", s(&intrinsics), "--poses", s(&poses), "--keep-work", s(&work), "--quiet"];
+    let o = run("mapper", &args);
+    assert!(o.status.success() && work.join("sfm_output.json").is_file(), "{}", stderr(&o));
+    std::fs::remove_file(&out).unwrap();
+    // The same folder again, with a helper that dies before writing anything.
+    let o = std::process::Command::new(binary("mapper")).args(args).env("SEMLOC_PYTHON", "/bin/false").output().unwrap();
+    let e = stderr(&o);
+    assert!(!o.status.success() && e.contains("without a result of this run") && e.contains("no bundle was written"), "{e}");
+    assert!(!out.exists(), "a bundle was written from the old result");
 }

@@ -15,13 +15,15 @@
 //!     samples with probability proportional to `mu_p` (the paper's "bias sampling");
 //! - [`pnp`]: absolute pose RANSAC from 2D-3D matches (P3P on bearings, reprojection error
 //!   in pixels through the camera model, LM local optimisation and final refinement);
-//! - [`refine`]: Levenberg-Marquardt pose refinement on pixel reprojection error.
+//! - [`refine`]: Levenberg-Marquardt pose refinement on pixel reprojection error;
+//! - [`focal`]: the focal length search around PnP, for queries whose focal is unknown.
 //!
 //! Everything is a pure function of its inputs (no I/O, deterministic for a seed).
 
 // Negated comparisons such as `!(x > 0.0)` are deliberate here: they also reject NaN.
 #![allow(clippy::neg_cmp_op_on_partial_ord)]
 
+pub mod focal;
 pub mod homography;
 pub mod p3p;
 pub mod pnp;
@@ -31,6 +33,7 @@ pub mod refine;
 #[cfg(test)]
 pub(crate) mod synthetic;
 
+pub use focal::{focal_search_ranges, search_focal};
 pub use homography::{estimate_homography, estimate_homography_scored, homography_dlt, transfer_error_sq, HomographyEstimator};
 pub use p3p::p3p;
 pub use pnp::{estimate_absolute_pose, AbsolutePoseEstimator, PoseHypothesis};

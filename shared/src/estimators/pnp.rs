@@ -198,21 +198,14 @@ mod tests {
 
     struct Trial {
         ok: bool,
-        ms: f64,
-        iterations: usize,
     }
 
     fn run_trial(seed: u64, cam_index: usize, n: usize, ratio: f64, noise: f64, opts: &RansacOptions) -> Trial {
         let cam = &cameras()[cam_index];
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let s = scene(&mut rng, cam, n, ratio, noise);
-        let t0 = std::time::Instant::now();
         let r = estimate_absolute_pose(cam, &s.pixels, &s.points, &RansacOptions { seed, ..*opts }, &Scoring::Inliers);
-        let ms = t0.elapsed().as_secs_f64() * 1e3;
-        match r {
-            Some(r) => Trial { ok: success(&r.model, &s), ms, iterations: r.iterations },
-            None => Trial { ok: false, ms, iterations: 0 },
-        }
+        Trial { ok: r.is_some_and(|r| success(&r.model, &s)) }
     }
 
     /// Success rate over every camera model, the given sizes and `reps` scenes each.
@@ -379,37 +372,5 @@ mod tests {
         assert!(success(&r.model, &s));
         let false_inliers = r.inliers.iter().zip(&s.is_inlier).filter(|(a, b)| **a && !**b).count();
         assert!(false_inliers <= 2, "{false_inliers}");
-    }
-
-    /// Timing and success rates per outlier ratio (1000 correspondences, single-threaded,
-    /// with and without local optimisation), then success rates over sizes 50 to 2000:
-    /// `cargo test --release -p shared --lib estimators::pnp::tests::benchmark -- --ignored --nocapture`.
-    #[test]
-    #[ignore]
-    fn benchmark() {
-        for lo in [true, false] {
-            let opts = RansacOptions { local_optimization: lo, ..Default::default() };
-            for ratio in [0.2, 0.5, 0.7, 0.8, 0.9] {
-                let trials = 100;
-                let mut results: Vec<Trial> = (0..trials).map(|k| run_trial(20_000 + k as u64, k % 5, 1000, ratio, 1.0, &opts)).collect();
-                let ok = results.iter().filter(|t| t.ok).count();
-                results.sort_by(|a, b| a.ms.total_cmp(&b.ms));
-                let ms_median = results[trials / 2].ms;
-                let ms_p90 = results[trials * 9 / 10].ms;
-                results.sort_by_key(|t| t.iterations);
-                println!(
-                    "lo {lo} ratio {ratio}: n 1000 success {ok}/{trials}, median {ms_median:.2} ms (p90 {ms_p90:.2} ms), median iterations {}",
-                    results[trials / 2].iterations
-                );
-            }
-        }
-        let opts = RansacOptions::default();
-        for ratio in [0.2, 0.5, 0.7, 0.8, 0.9] {
-            for n in [50, 200, 1000, 2000] {
-                let trials = 40;
-                let ok = (0..trials).into_par_iter().filter(|&k| run_trial(30_000 + k as u64, k % 5, n, ratio, 1.0, &opts).ok).count();
-                println!("ratio {ratio} n {n}: success {ok}/{trials}");
-            }
-        }
     }
 }

@@ -168,6 +168,14 @@ impl Plane {
         self.data[y * self.w + x]
     }
 
+    /// Central-difference gradient (dx, dy) and its magnitude at an interior pixel.
+    #[inline]
+    fn gradient(&self, x: usize, y: usize) -> (f32, f32, f32) {
+        let dx = self.at(x + 1, y) - self.at(x - 1, y);
+        let dy = self.at(x, y + 1) - self.at(x, y - 1);
+        (dx, dy, (dx * dx + dy * dy).sqrt())
+    }
+
     /// Every other pixel (pixel (x, y) of the result is pixel (2x, 2y) of `self`).
     fn decimate(&self) -> Plane {
         let (w, h) = (self.w / 2, self.h / 2);
@@ -577,10 +585,7 @@ fn orientations(g: &Plane, c: &Candidate) -> Vec<f32> {
             if x <= 0 || x >= w - 1 {
                 continue;
             }
-            let (xu, yu) = (x as usize, y as usize);
-            let dx = g.at(xu + 1, yu) - g.at(xu - 1, yu);
-            let dy = g.at(xu, yu + 1) - g.at(xu, yu - 1);
-            let mag = (dx * dx + dy * dy).sqrt();
+            let (dx, dy, mag) = g.gradient(x as usize, y as usize);
             if mag == 0.0 {
                 continue;
             }
@@ -672,10 +677,7 @@ fn descriptor(g: &Plane, c: &Candidate, angle: f32) -> Option<[f32; DIM]> {
             if rbin <= -1.0 || rbin >= D as f32 || cbin <= -1.0 || cbin >= D as f32 {
                 continue;
             }
-            let (xu, yu) = (x as usize, y as usize);
-            let dx = g.at(xu + 1, yu) - g.at(xu - 1, yu);
-            let dy = g.at(xu, yu + 1) - g.at(xu, yu - 1);
-            let mag = (dx * dx + dy * dy).sqrt();
+            let (dx, dy, mag) = g.gradient(x as usize, y as usize);
             if mag == 0.0 {
                 continue;
             }
@@ -731,7 +733,7 @@ fn descriptor(g: &Plane, c: &Candidate, angle: f32) -> Option<[f32; DIM]> {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     /// A simple seeded LCG (Numerical Recipes constants), uniform in [0, 1).
@@ -748,7 +750,7 @@ mod tests {
     }
 
     /// Random discs, ellipses and rotated rectangles over a smooth background.
-    fn synthetic_image(w: u32, h: u32, seed: u64) -> RgbImage {
+    pub(crate) fn synthetic_image(w: u32, h: u32, seed: u64) -> RgbImage {
         let mut rng = Lcg(seed);
         let mut buf = vec![0f32; (w * h * 3) as usize];
         for y in 0..h {

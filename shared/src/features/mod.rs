@@ -6,7 +6,6 @@
 //! extractor ([`classic`]) needs no model file so that the tools run anywhere.
 //! Keypoints are always returned in original-image pixel coordinates.
 
-pub mod cache;
 pub mod classic;
 pub mod dense;
 pub mod nms;

@@ -142,6 +142,18 @@ impl ModelCatalog {
         self.models.iter().find(|m| m.name == name)
     }
 
+    /// The model of `task` named `name` (an error when there is none), or without a name
+    /// the manifest's first model of that task (`None` when it has none).
+    pub fn select(&self, task: Task, name: Option<&str>) -> Result<Option<&ModelSpec>> {
+        match name {
+            Some(n) => self.get(n).filter(|m| m.task == task).map(Some).ok_or_else(|| Error::Manifest {
+                path: self.manifest_path.clone(),
+                reason: format!("no {} model named '{n}'", task.as_str()),
+            }),
+            None => Ok(self.by_task(task).next()),
+        }
+    }
+
     pub fn by_task(&self, task: Task) -> impl Iterator<Item = &ModelSpec> {
         self.models.iter().filter(move |m| m.task == task)
     }

@@ -17,7 +17,7 @@ pub const ORT_LIB_ENV: &str = "SEMLOC_ORT_LIB";
 /// Environment variable with the number of ORT intra-op threads (default: all cores).
 pub const ORT_THREADS_ENV: &str = "SEMLOC_ORT_THREADS";
 
-static ENVIRONMENT: OnceLock<std::result::Result<ort::environment::Environment, String>> = OnceLock::new();
+static ENVIRONMENT: OnceLock<std::result::Result<ort::environment::Environment, Error>> = OnceLock::new();
 
 /// Finds `libonnxruntime.so.*`: `SEMLOC_ORT_LIB`, else inside the project's `.venv`
 /// (searched upwards from the executable and from the working directory, then at the
@@ -63,14 +63,20 @@ fn library_in_venv(venv: &Path) -> Option<PathBuf> {
 
 fn environment() -> Result<&'static ort::environment::Environment> {
     let env = ENVIRONMENT.get_or_init(|| {
-        let lib = find_onnxruntime_library().map_err(|e| e.to_string())?;
+        let lib = find_onnxruntime_library()?;
+        let failed = |reason: String| Error::RuntimeLoad { path: lib.clone(), reason };
         ort::init_from(&lib)
-            .map_err(|e| format!("cannot load {}: {e}", lib.display()))?
+            .map_err(|e| failed(e.to_string()))?
             .with_name("semloc")
             .build()
-            .map_err(|e| format!("cannot start ONNX Runtime from {}: {e}", lib.display()))
+            .map_err(|e| failed(format!("cannot start ONNX Runtime: {e}")))
     });
-    env.as_ref().map_err(|reason| Error::RuntimeMissing { reason: reason.clone() })
+    // The failure is kept for the process's life; each caller gets its own copy.
+    env.as_ref().map_err(|e| match e {
+        Error::RuntimeMissing { reason } => Error::RuntimeMissing { reason: reason.clone() },
+        Error::RuntimeLoad { path, reason } => Error::RuntimeLoad { path: path.clone(), reason: reason.clone() },
+        other => Error::Invalid(other.to_string()),
+    })
 }
 
 /// Intra-op threads for each session. Networks run one at a time, so ORT may use every

@@ -4,17 +4,11 @@
 
 pub mod onnx;
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
-/// `../shared` beside the checkout (override with SEMLOC_SHARED_DIR).
-pub fn shared_dir() -> PathBuf {
-    if let Some(p) = std::env::var_os("SEMLOC_SHARED_DIR") {
-        return PathBuf::from(p);
-    }
-    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared");
-    assert!(p.join("models/models.toml").is_file(), "../shared/models/models.toml not found beside the checkout ({})", p.display());
-    p.canonicalize().unwrap()
-}
+#[path = "../../../tests/src/shared_dir.rs"]
+mod shared_dir;
+pub use shared_dir::shared_dir;
 
 pub fn models_dir() -> PathBuf {
     shared_dir().join("models")
@@ -39,31 +33,14 @@ pub fn cityscapes_images() -> Vec<PathBuf> {
     v
 }
 
-/// A fresh temporary directory, removed when dropped.
-pub struct TempDir(pub PathBuf);
-
-impl TempDir {
-    pub fn new(tag: &str) -> Self {
-        use std::sync::atomic::{AtomicUsize, Ordering};
-        static N: AtomicUsize = AtomicUsize::new(0);
-        let p = std::env::temp_dir().join(format!("semloc-{tag}-{}-{}", std::process::id(), N.fetch_add(1, Ordering::SeqCst)));
-        std::fs::create_dir_all(&p).unwrap();
-        TempDir(p)
-    }
-    pub fn path(&self) -> &Path {
-        &self.0
-    }
-}
-
-impl Drop for TempDir {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
+/// A fresh temporary folder, removed when dropped.
+pub fn temp_dir(tag: &str) -> tempfile::TempDir {
+    tempfile::Builder::new().prefix(&format!("semloc-{tag}-")).tempdir().expect("a temporary folder")
 }
 
 /// Writes a models directory holding `graph` as `file` with a one-entry manifest.
-pub fn model_dir_with(tag: &str, file: &str, bytes: &[u8], manifest_entry: &str) -> TempDir {
-    let dir = TempDir::new(tag);
+pub fn model_dir_with(tag: &str, file: &str, bytes: &[u8], manifest_entry: &str) -> tempfile::TempDir {
+    let dir = temp_dir(tag);
     std::fs::write(dir.path().join(file), bytes).unwrap();
     let sha = shared::model_runtime::sha256_hex(bytes);
     let manifest = format!("[[model]]\nfile = \"{file}\"\nsha256 = \"{sha}\"\n{manifest_entry}\n");

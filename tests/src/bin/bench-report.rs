@@ -11,7 +11,7 @@ use anyhow::{bail, Context, Result};
 use serde_json::Value;
 use shared::evaluation::{evaluate_poses, median};
 use shared::geometry::read_poses;
-use shared::plot::{line_panels, stacked_bars, Panel, Series};
+use integration_tests::plot::{line_panels, stacked_bars, Panel, Series};
 
 /// Query stages in pipeline order, as the report's `timings_ms` names them.
 const STAGES: [&str; 11] =

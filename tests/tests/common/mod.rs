@@ -1,6 +1,8 @@
 //! Helpers for the end-to-end tests: the built binaries, ../shared, temporary folders.
 #![allow(dead_code)]
 
+pub use integration_tests::shared_dir;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -25,12 +27,6 @@ pub fn stdout(o: &Output) -> String {
     String::from_utf8_lossy(&o.stdout).into_owned()
 }
 
-pub fn shared_dir() -> PathBuf {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared");
-    assert!(p.join("models/models.toml").is_file(), "../shared not found beside the checkout ({})", p.display());
-    p.canonicalize().unwrap()
-}
-
 pub fn sacre_coeur() -> PathBuf {
     shared_dir().join("data/sacre_coeur")
 }
@@ -39,29 +35,9 @@ pub fn models() -> PathBuf {
     shared_dir().join("models")
 }
 
-pub struct TempDir(pub PathBuf);
-
-impl TempDir {
-    pub fn new(tag: &str) -> Self {
-        use std::sync::atomic::{AtomicUsize, Ordering};
-        static N: AtomicUsize = AtomicUsize::new(0);
-        let p = std::env::temp_dir().join(format!("semloc-e2e-{tag}-{}-{}", std::process::id(), N.fetch_add(1, Ordering::SeqCst)));
-        let _ = std::fs::remove_dir_all(&p);
-        std::fs::create_dir_all(&p).unwrap();
-        TempDir(p)
-    }
-    pub fn path(&self) -> &Path {
-        &self.0
-    }
-    pub fn join(&self, p: &str) -> PathBuf {
-        self.0.join(p)
-    }
-}
-
-impl Drop for TempDir {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
+/// A fresh temporary folder, removed when dropped.
+pub fn temp_dir(tag: &str) -> tempfile::TempDir {
+    tempfile::Builder::new().prefix(&format!("semloc-e2e-{tag}-")).tempdir().expect("a temporary folder")
 }
 
 pub fn s(p: &Path) -> &str {

@@ -4,7 +4,7 @@ use std::path::Path;
 
 use plotters::prelude::*;
 
-use crate::{Error, Result};
+use anyhow::{anyhow, Result};
 
 /// One named curve: (x, y) points.
 pub struct Series {
@@ -42,7 +42,7 @@ fn draw_legend<'a, DB: DrawingBackend + 'a, CT: CoordTranslate>(chart: &mut Char
 
 /// Side-by-side line charts sharing axis labels and ranges, written as a PNG.
 pub fn line_panels(path: &Path, panels: &[Panel], x_label: &str, y_label: &str, x_range: (f64, f64), y_range: (f64, f64)) -> Result<()> {
-    let fail = |e: String| Error::Invalid(format!("cannot draw {}: {e}", path.display()));
+    let fail = |e: String| anyhow!("cannot draw {}: {e}", path.display());
     let width = 480 * panels.len().max(1) as u32;
     let root = BitMapBackend::new(path, (width, 420)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| fail(e.to_string()))?;
@@ -82,7 +82,7 @@ pub fn line_panels(path: &Path, panels: &[Panel], x_label: &str, y_label: &str, 
 /// Horizontal stacked bars: one bar per category, one segment per part (`values[part][category]`),
 /// written as a PNG. For time splits, e.g. the stages of a query.
 pub fn stacked_bars(path: &Path, title: &str, categories: &[String], parts: &[String], values: &[Vec<f64>], x_label: &str) -> Result<()> {
-    let fail = |e: String| Error::Invalid(format!("cannot draw {}: {e}", path.display()));
+    let fail = |e: String| anyhow!("cannot draw {}: {e}", path.display());
     if values.len() != parts.len() || values.iter().any(|v| v.len() != categories.len()) {
         return Err(fail(format!("{} parts x {} categories expected", parts.len(), categories.len())));
     }
@@ -137,9 +137,8 @@ mod tests {
 
     #[test]
     fn stacked_bars_draw_each_part_in_proportion() {
-        let dir = std::env::temp_dir().join(format!("semloc-plot-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let path = dir.join("bars.png");
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("bars.png");
         let categories = vec!["a".to_string(), "b".to_string()];
         let parts = vec!["first".to_string(), "second".to_string()];
         // Bar a: 3 + 1; bar b: 0 + 2.
@@ -151,6 +150,5 @@ mod tests {
         assert!(first > 1000.0 && second > 1000.0, "{first} {second}");
         assert!((first / second - 1.0).abs() < 0.15, "{first} {second}");
         assert!(stacked_bars(&path, "t", &categories, &parts, &[vec![1.0]], "s").is_err(), "mismatched values are refused");
-        std::fs::remove_dir_all(&dir).ok();
     }
 }

@@ -3,7 +3,7 @@
 //! photometric changes (gamma, gain, blur, noise: illumination); mean matching accuracy
 //! (MMA) of mutual nearest-neighbour matches at 1 to 10 px, as in the paper's Fig. 3.
 //!
-//! `cargo bench -p shared --bench mma` writes target/mma/{mma.csv, mma.md, mma.png}
+//! `cargo bench -p integration-tests --bench mma` writes target/mma/{mma.csv, mma.md, mma.png}
 //! (MMA_OUT=DIR to choose; MMA_SIZE=longest side, default 640).
 
 use std::collections::BTreeMap;
@@ -16,7 +16,7 @@ use shared::evaluation::{accuracy_at, covisible, match_errors};
 use shared::features::{build_extractors, enhance_descriptors, ExtractionConfig, FeatureSet};
 use shared::image::{apply_photometric, resize_to_longest_side, warp_homography, Photometric};
 use shared::model_runtime::ModelCatalog;
-use shared::plot::{line_panels, Panel, Series};
+use integration_tests::plot::{line_panels, Panel, Series};
 
 const THRESHOLDS: [f64; 10] = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, 10.0];
 

@@ -1,0 +1,177 @@
+//! The map bundle: one SQLite file holding everything the localizer needs.
+//!
+//! Schema (version [`SCHEMA_VERSION`]); blobs are little-endian arrays ([`crate::blob`]).
+//!
+//! | table | columns |
+//! |---|---|
+//! | `metadata` | `key` TEXT PRIMARY KEY, `value` TEXT: `schema_version`, `tool_version`, `created_at` (RFC 3339, UTC), `config` (JSON, [`BuildConfig`]), `models` (JSON list of {name, task, sha256}), `global_descriptor_kind`, `table_rows` (JSON: the row count of every table when written) |
+//! | `labels` | `label_id` INTEGER PRIMARY KEY, `name`, `dynamic` (0/1): the segmentation model's classes |
+//! | `cameras` | `camera_id` INTEGER PRIMARY KEY, `model` (COLMAP name), `width`, `height`, `params` (f64 blob, COLMAP order and pixel convention) |
+//! | `extractors` | `extractor_id` INTEGER PRIMARY KEY, `name`, `dim`, `fingerprint` (model sha256 and settings) |
+//! | `images` | `image_id` INTEGER PRIMARY KEY, `name` (relative to the image folder), `camera_id`, `registered` (0/1), `qw qx qy qz tx ty tz` (world-to-camera; NULL when not registered), `content_sha256`, `intrinsics_source` (file/exif/default) |
+//! | `keypoints` | (`image_id`, `extractor_id`) PRIMARY KEY, `count`, `xy` (f32 x,y pairs, toolkit pixel convention: centre of the top-left pixel at 0,0), `scale` (f32), `scores` (f32 triples: score, reliability, repeatability), `labels` (u8, 255 = none), `point_ids` (i64, -1 = not in a 3D point) |
+//! | `descriptors` | (`image_id`, `extractor_id`) PRIMARY KEY, `dim`, `data` (f16 rows) |
+//! | `points3d` | `point_id` INTEGER PRIMARY KEY, `x y z`, `r g b`, `reprojection_error` (px), `label` (majority over the track, 255 = none), `vote_share` (fraction of the track with that label), `num_observations` |
+//! | `observations` | `point_id`, `image_id`, `extractor_id`, `keypoint_index`: the 2D-3D relations of SfM |
+//! | `global_descriptors` | `image_id` INTEGER PRIMARY KEY, `data` (f32 blob, L2-normalised) |
+//! | `codebook` | `kind` TEXT PRIMARY KEY, `rows`, `dim`, `extractor` , `data` (f32 blob): the VLAD centroids |
+//!
+//! Bundles are written to a temporary file beside the target and renamed into place when
+//! complete, so an interrupted write never leaves a partial bundle or damages an old one.
+//! Reading checks every index and blob length (and each table's row count against
+//! `table_rows`), so that a damaged bundle is an error that names the table and row,
+//! never a panic or a wrong answer later.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use nalgebra::Vector3;
+use serde::{Deserialize, Serialize};
+
+use crate::camera::{Camera, IntrinsicsSource};
+use crate::features::FeatureSet;
+use crate::geometry::Pose;
+use crate::semantics::LabelSet;
+use crate::sfm::SfmMode;
+
+mod read;
+mod validate;
+mod write;
+
+pub const SCHEMA_VERSION: u32 = 2;
+
+/// How the map was built (the `config` metadata): what the localizer must do the same way.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct BuildConfig {
+    /// Local feature extractors, in bundle order.
+    pub extractors: Vec<String>,
+    /// Longest image side the networks saw.
+    pub max_image_size: u32,
+    pub max_keypoints: usize,
+    /// The pair selection (`auto`, `exhaustive`, `retrieval:K`) and the pairs it gave.
+    pub pairs: String,
+    pub num_pairs: usize,
+    pub sfm_mode: SfmMode,
+    pub vlad_words: usize,
+    /// The folder of the database images, absolute when it could be resolved.
+    pub images_folder: PathBuf,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ModelRecord {
+    pub name: String,
+    pub task: String,
+    pub sha256: String,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ExtractorRecord {
+    pub name: String,
+    pub dim: usize,
+    pub fingerprint: String,
+}
+
+/// One extractor's keypoints on one map image, with their labels and 3D points.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ImageFeatures {
+    pub features: FeatureSet,
+    pub labels: Vec<u8>,
+    /// Index into [`MapBundle::points`] per keypoint, -1 when none.
+    pub point_ids: Vec<i64>,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct MapImage {
+    pub name: String,
+    pub camera_id: u32,
+    pub pose: Option<Pose>,
+    pub content_sha256: String,
+    pub intrinsics_source: IntrinsicsSource,
+    /// One entry per extractor, in the order of [`MapBundle::extractors`].
+    pub features: Vec<ImageFeatures>,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct MapPoint {
+    pub xyz: Vector3<f64>,
+    pub rgb: [u8; 3],
+    pub reprojection_error: f64,
+    pub label: u8,
+    pub vote_share: f32,
+    pub num_observations: u32,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Observation {
+    pub point_id: u32,
+    pub image: u32,
+    pub extractor: u32,
+    pub keypoint: u32,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct Codebook {
+    pub kind: String,
+    pub extractor: String,
+    pub dim: usize,
+    pub centroids: Vec<f32>,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct MapBundle {
+    pub tool_version: String,
+    pub created_at: String,
+    pub config: BuildConfig,
+    pub models: Vec<ModelRecord>,
+    pub labels: LabelSet,
+    pub cameras: BTreeMap<u32, Camera>,
+    pub extractors: Vec<ExtractorRecord>,
+    /// Image ids are indices into this list.
+    pub images: Vec<MapImage>,
+    /// Point ids are indices into this list.
+    pub points: Vec<MapPoint>,
+    pub observations: Vec<Observation>,
+    pub global_descriptor_kind: String,
+    pub global_descriptor_dim: usize,
+    /// One row per image.
+    pub global_descriptors: Vec<Vec<f32>>,
+    pub codebook: Option<Codebook>,
+}
+
+impl MapBundle {
+    /// The scene scale: median distance from a registered camera to the 3D points it
+    /// observes (sampled over at most ~20,000 observations). 1 for an empty map.
+    pub fn scene_scale(&self) -> f64 {
+        let mut distances: Vec<f64> = self
+            .observations
+            .iter()
+            .step_by((self.observations.len() / 20_000).max(1))
+            .filter_map(|o| {
+                let pose = self.images.get(o.image as usize)?.pose?;
+                Some((self.points.get(o.point_id as usize)?.xyz - pose.center()).norm())
+            })
+            .collect();
+        distances.sort_by(f64::total_cmp);
+        distances.get(distances.len() / 2).copied().unwrap_or(1.0).max(1e-9)
+    }
+
+    /// The row count of each table this bundle writes (the `table_rows` metadata).
+    fn table_rows(&self) -> BTreeMap<String, usize> {
+        let per_image = self.images.len() * self.extractors.len();
+        [
+            ("labels", self.labels.names.len()),
+            ("cameras", self.cameras.len()),
+            ("extractors", self.extractors.len()),
+            ("images", self.images.len()),
+            ("keypoints", per_image),
+            ("descriptors", per_image),
+            ("points3d", self.points.len()),
+            ("observations", self.observations.len()),
+            ("global_descriptors", self.global_descriptors.iter().filter(|g| !g.is_empty()).count()),
+            ("codebook", self.codebook.is_some() as usize),
+        ]
+        .into_iter()
+        .map(|(t, n)| (t.to_string(), n))
+        .collect()
+    }
+}

@@ -1,0 +1,373 @@
+//! Reading a bundle, table by table. Every row is checked as it is read (ids in
+//! sequence, blob lengths, values in range); [`super::validate`] then checks what rows
+//! of different tables say about each other. Every failure names the table and the row.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use nalgebra::Vector3;
+use rusqlite::types::FromSql;
+use rusqlite::{Connection, OpenFlags, OptionalExtension, Row};
+
+use super::{BuildConfig, Codebook, ExtractorRecord, ImageFeatures, MapBundle, MapImage, MapPoint, ModelRecord, Observation, SCHEMA_VERSION};
+use crate::blob;
+use crate::camera::{Camera, CameraModel, IntrinsicsSource};
+use crate::features::{FeatureSet, Keypoint};
+use crate::geometry::Pose;
+use crate::semantics::{LabelSet, UNLABELED};
+use crate::{Error, Result};
+
+/// Metadata every bundle of this schema has.
+const METADATA_KEYS: [&str; 7] = ["schema_version", "tool_version", "created_at", "config", "models", "global_descriptor_kind", "table_rows"];
+
+/// One row of the keypoints table, read.
+struct KeypointRow {
+    n: usize,
+    keypoints: Vec<Keypoint>,
+    labels: Vec<u8>,
+    point_ids: Vec<i64>,
+}
+
+struct Reader<'a> {
+    db: &'a Connection,
+    path: &'a Path,
+}
+
+/// The row of a table being read, for error messages.
+type Place<'p> = &'p dyn Fn() -> String;
+
+impl Reader<'_> {
+    fn damaged(&self, place: impl Into<String>, reason: impl Into<String>) -> Error {
+        Error::Bundle { path: self.path.to_path_buf(), place: place.into(), reason: reason.into() }
+    }
+
+    /// Column `column` of `row`, or an error that names the row.
+    fn get<T: FromSql>(&self, row: &Row, column: usize, place: Place) -> Result<T> {
+        row.get(column).map_err(|e| self.damaged(place(), e.to_string()))
+    }
+
+    /// Runs `sql` and hands each row to `each`.
+    fn for_each_row(&self, table: &str, sql: &str, mut each: impl FnMut(&Row) -> Result<()>) -> Result<()> {
+        let sql_err = |e: rusqlite::Error| self.damaged(format!("table {table}"), e.to_string());
+        let mut stmt = self.db.prepare(sql).map_err(sql_err)?;
+        let mut rows = stmt.query([]).map_err(sql_err)?;
+        while let Some(row) = rows.next().map_err(sql_err)? {
+            each(row)?;
+        }
+        Ok(())
+    }
+
+    /// The id in column 0 of a row of `table`, which must be `expected` (ids run 0, 1, ...),
+    /// and the name of the row for messages.
+    fn sequential_id(&self, row: &Row, table: &str, what: &str, expected: usize) -> Result<(i64, String)> {
+        let id: i64 = self.get(row, 0, &|| format!("table {table}"))?;
+        let place = format!("table {table}, {what} {id}");
+        if id != expected as i64 {
+            return Err(self.damaged(place, format!("{what} ids must run 0, 1, ...; expected {expected}")));
+        }
+        Ok((id, place))
+    }
+
+    /// A blob of whole values of `T`, `expected` of them when given.
+    fn array<T: bytemuck::Pod>(&self, row: &Row, column: usize, expected: Option<usize>, place: Place) -> Result<Vec<T>> {
+        let bytes: Vec<u8> = self.get(row, column, place)?;
+        let values = blob::from_bytes::<T>(&bytes).ok_or_else(|| self.damaged(place(), format!("a blob of {} bytes is not a whole number of values", bytes.len())))?;
+        match expected {
+            Some(n) if values.len() != n => Err(self.damaged(place(), format!("a blob holds {} values where {n} are expected", values.len()))),
+            _ => Ok(values),
+        }
+    }
+
+    fn metadata(&self) -> Result<BTreeMap<String, String>> {
+        let mut meta = BTreeMap::new();
+        self.for_each_row("metadata", "SELECT key, value FROM metadata", |row| {
+            let key: String = self.get(row, 0, &|| "table metadata".into())?;
+            let value: String = self.get(row, 1, &|| format!("table metadata, key {key}"))?;
+            meta.insert(key, value);
+            Ok(())
+        })?;
+        if let Some(missing) = METADATA_KEYS.iter().find(|k| !meta.contains_key(**k)) {
+            return Err(self.damaged("table metadata", format!("no '{missing}'")));
+        }
+        Ok(meta)
+    }
+
+    /// Each table has the rows it was written with.
+    fn check_row_counts(&self, meta: &BTreeMap<String, String>) -> Result<()> {
+        let written: BTreeMap<String, usize> = serde_json::from_str(&meta["table_rows"]).map_err(|e| self.damaged("table metadata, key table_rows", e.to_string()))?;
+        for (table, n) in &written {
+            if !super::write::SCHEMA.contains(&format!("CREATE TABLE {table} (")) {
+                return Err(self.damaged("table metadata, key table_rows", format!("names an unknown table '{table}'")));
+            }
+            let count: i64 = self
+                .db
+                .query_row(&format!("SELECT COUNT(*) FROM {table}"), [], |r| r.get(0))
+                .map_err(|e| self.damaged(format!("table {table}"), e.to_string()))?;
+            if count != *n as i64 {
+                return Err(self.damaged(format!("table {table}"), format!("{count} rows, but the bundle was written with {n}")));
+            }
+        }
+        Ok(())
+    }
+
+    fn labels(&self) -> Result<LabelSet> {
+        let mut labels = LabelSet::default();
+        self.for_each_row("labels", "SELECT label_id, name, dynamic FROM labels ORDER BY label_id", |row| {
+            let (id, name) = self.sequential_id(row, "labels", "label", labels.names.len())?;
+            let place = || name.clone();
+            if id >= UNLABELED as i64 {
+                return Err(self.damaged(place(), format!("at most {UNLABELED} labels")));
+            }
+            labels.names.push(self.get(row, 1, &place)?);
+            labels.dynamic.push(match self.get::<i64>(row, 2, &place)? {
+                0 => false,
+                1 => true,
+                other => return Err(self.damaged(place(), format!("dynamic is {other}, not 0 or 1"))),
+            });
+            Ok(())
+        })?;
+        Ok(labels)
+    }
+
+    fn cameras(&self) -> Result<BTreeMap<u32, Camera>> {
+        let mut cameras = BTreeMap::new();
+        self.for_each_row("cameras", "SELECT camera_id, model, width, height, params FROM cameras", |row| {
+            let id: u32 = self.get(row, 0, &|| "table cameras".into())?;
+            let place = || format!("table cameras, camera {id}");
+            let model: String = self.get(row, 1, &place)?;
+            let model = CameraModel::from_name(&model).ok_or_else(|| self.damaged(place(), format!("unknown camera model '{model}'")))?;
+            let (width, height): (u32, u32) = (self.get(row, 2, &place)?, self.get(row, 3, &place)?);
+            let params = self.array::<f64>(row, 4, None, &place)?;
+            let camera = Camera::new(model, width, height, params).map_err(|e| self.damaged(place(), e.to_string()))?;
+            if width == 0 || height == 0 {
+                return Err(self.damaged(place(), format!("size {width}x{height}")));
+            }
+            cameras.insert(id, camera);
+            Ok(())
+        })?;
+        Ok(cameras)
+    }
+
+    fn extractors(&self) -> Result<Vec<ExtractorRecord>> {
+        let mut out: Vec<ExtractorRecord> = Vec::new();
+        self.for_each_row("extractors", "SELECT extractor_id, name, dim, fingerprint FROM extractors ORDER BY extractor_id", |row| {
+            let (_, name) = self.sequential_id(row, "extractors", "extractor", out.len())?;
+            let place = || name.clone();
+            let dim: i64 = self.get(row, 2, &place)?;
+            if !(1..=65_536).contains(&dim) {
+                return Err(self.damaged(place(), format!("descriptor dimension {dim}")));
+            }
+            out.push(ExtractorRecord { name: self.get(row, 1, &place)?, dim: dim as usize, fingerprint: self.get(row, 3, &place)? });
+            Ok(())
+        })?;
+        Ok(out)
+    }
+
+    fn images(&self) -> Result<Vec<MapImage>> {
+        let mut images: Vec<MapImage> = Vec::new();
+        let sql = "SELECT image_id, name, camera_id, registered, qw, qx, qy, qz, tx, ty, tz, content_sha256, intrinsics_source FROM images ORDER BY image_id";
+        self.for_each_row("images", sql, |row| {
+            let (_, name) = self.sequential_id(row, "images", "image", images.len())?;
+            let place = || name.clone();
+            let pose = match self.get::<i64>(row, 3, &place)? {
+                0 => None,
+                1 => {
+                    let mut v = [0f64; 7];
+                    for (k, slot) in v.iter_mut().enumerate() {
+                        *slot = self.get(row, 4 + k, &place)?;
+                    }
+                    let q_norm = v[..4].iter().map(|x| x * x).sum::<f64>().sqrt();
+                    if v.iter().any(|x| !x.is_finite()) || q_norm <= 1e-9 {
+                        return Err(self.damaged(place(), "the pose is not a finite rotation and translation"));
+                    }
+                    Some(Pose::from_qt([v[0], v[1], v[2], v[3]], [v[4], v[5], v[6]]))
+                }
+                other => return Err(self.damaged(place(), format!("registered is {other}, not 0 or 1"))),
+            };
+            let source: String = self.get(row, 12, &place)?;
+            let intrinsics_source = IntrinsicsSource::from_name(&source).ok_or_else(|| self.damaged(place(), format!("unknown intrinsics source '{source}'")))?;
+            images.push(MapImage {
+                name: self.get(row, 1, &place)?,
+                camera_id: self.get(row, 2, &place)?,
+                pose,
+                content_sha256: self.get(row, 11, &place)?,
+                intrinsics_source,
+                features: Vec::new(),
+            });
+            Ok(())
+        })?;
+        Ok(images)
+    }
+
+    /// The keypoints and descriptors of every image and extractor, one row each, in order.
+    fn features(&self, images: &mut [MapImage], extractors: &[ExtractorRecord]) -> Result<()> {
+        let (n_ext, n_images) = (extractors.len().max(1), images.len());
+        let mut k = 0usize;
+        let expect = |table: &str, k: usize, img: i64, ex: i64| -> Result<(usize, usize)> {
+            let (want_img, want_ex) = (k / n_ext, k % n_ext);
+            if (img, ex) != (want_img as i64, want_ex as i64) || want_img >= n_images || extractors.is_empty() {
+                return Err(self.damaged(format!("table {table}, image {img}, extractor {ex}"), format!("expected image {want_img}, extractor {want_ex} (one row per image and extractor)")));
+            }
+            Ok((want_img, want_ex))
+        };
+        let mut sets: Vec<KeypointRow> = Vec::new();
+        self.for_each_row("keypoints", "SELECT image_id, extractor_id, count, xy, scale, scores, labels, point_ids FROM keypoints ORDER BY image_id, extractor_id", |row| {
+            let (img, ex): (i64, i64) = (self.get(row, 0, &|| "table keypoints".into())?, self.get(row, 1, &|| "table keypoints".into())?);
+            let place = || format!("table keypoints, image {img}, extractor {ex}");
+            expect("keypoints", k, img, ex)?;
+            k += 1;
+            let n = usize::try_from(self.get::<i64>(row, 2, &place)?).map_err(|_| self.damaged(place(), "negative count"))?;
+            let xy = self.array::<f32>(row, 3, Some(2 * n), &place)?;
+            let scale = self.array::<f32>(row, 4, Some(n), &place)?;
+            let scores = self.array::<f32>(row, 5, Some(3 * n), &place)?;
+            let labels = self.array::<u8>(row, 6, Some(n), &place)?;
+            let point_ids = self.array::<i64>(row, 7, Some(n), &place)?;
+            if xy.iter().any(|v| !v.is_finite()) {
+                return Err(self.damaged(place(), "a keypoint position is not finite"));
+            }
+            let keypoints = (0..n)
+                .map(|j| Keypoint { x: xy[2 * j], y: xy[2 * j + 1], scale: scale[j], score: scores[3 * j], reliability: scores[3 * j + 1], repeatability: scores[3 * j + 2] })
+                .collect();
+            sets.push(KeypointRow { n, keypoints, labels, point_ids });
+            Ok(())
+        })?;
+        let mut sets = sets.into_iter();
+        k = 0;
+        self.for_each_row("descriptors", "SELECT image_id, extractor_id, dim, data FROM descriptors ORDER BY image_id, extractor_id", |row| {
+            let (img, ex): (i64, i64) = (self.get(row, 0, &|| "table descriptors".into())?, self.get(row, 1, &|| "table descriptors".into())?);
+            let place = || format!("table descriptors, image {img}, extractor {ex}");
+            let (i, x) = expect("descriptors", k, img, ex)?;
+            k += 1;
+            let KeypointRow { n, keypoints, labels, point_ids } = sets.next().ok_or_else(|| self.damaged(place(), "no keypoints row for it"))?;
+            let dim: i64 = self.get(row, 2, &place)?;
+            if dim != extractors[x].dim as i64 {
+                return Err(self.damaged(place(), format!("dimension {dim}, but extractor {x} has {}", extractors[x].dim)));
+            }
+            let bytes: Vec<u8> = self.get(row, 3, &place)?;
+            let descriptors = blob::from_f16_bytes(&bytes).filter(|d| d.len() == n * extractors[x].dim).ok_or_else(|| self.damaged(place(), format!("{} bytes of descriptors for {n} keypoints of dimension {dim}", bytes.len())))?;
+            let features = FeatureSet { extractor: extractors[x].name.clone(), dim: extractors[x].dim, keypoints, descriptors };
+            images[i].features.push(ImageFeatures { features, labels, point_ids });
+            Ok(())
+        })?;
+        Ok(())
+    }
+
+    fn points(&self) -> Result<Vec<MapPoint>> {
+        let mut points: Vec<MapPoint> = Vec::new();
+        let sql = "SELECT point_id, x, y, z, r, g, b, reprojection_error, label, vote_share, num_observations FROM points3d ORDER BY point_id";
+        self.for_each_row("points3d", sql, |row| {
+            let (_, name) = self.sequential_id(row, "points3d", "point", points.len())?;
+            let place = || name.clone();
+            let xyz = Vector3::new(self.get(row, 1, &place)?, self.get(row, 2, &place)?, self.get(row, 3, &place)?);
+            if !xyz.iter().all(|v: &f64| v.is_finite()) {
+                return Err(self.damaged(place(), "the position is not finite"));
+            }
+            points.push(MapPoint {
+                xyz,
+                rgb: [self.get(row, 4, &place)?, self.get(row, 5, &place)?, self.get(row, 6, &place)?],
+                reprojection_error: self.get(row, 7, &place)?,
+                label: self.get(row, 8, &place)?,
+                vote_share: self.get::<f64>(row, 9, &place)? as f32,
+                num_observations: self.get(row, 10, &place)?,
+            });
+            Ok(())
+        })?;
+        Ok(points)
+    }
+
+    fn observations(&self) -> Result<Vec<Observation>> {
+        let mut out = Vec::new();
+        self.for_each_row("observations", "SELECT rowid, point_id, image_id, extractor_id, keypoint_index FROM observations", |row| {
+            let rowid: i64 = self.get(row, 0, &|| "table observations".into())?;
+            let place = || format!("table observations, row {rowid}");
+            out.push(Observation { point_id: self.get(row, 1, &place)?, image: self.get(row, 2, &place)?, extractor: self.get(row, 3, &place)?, keypoint: self.get(row, 4, &place)? });
+            Ok(())
+        })?;
+        Ok(out)
+    }
+
+    /// One global descriptor per image, all of one dimension.
+    fn global_descriptors(&self, images: usize) -> Result<(Vec<Vec<f32>>, usize)> {
+        let mut out = vec![Vec::new(); images];
+        self.for_each_row("global_descriptors", "SELECT image_id, data FROM global_descriptors", |row| {
+            let id: i64 = self.get(row, 0, &|| "table global_descriptors".into())?;
+            let place = || format!("table global_descriptors, image {id}");
+            let slot = usize::try_from(id).ok().and_then(|i| out.get_mut(i)).ok_or_else(|| self.damaged(place(), format!("there is no image {id}")))?;
+            *slot = self.array::<f32>(row, 1, None, &place)?;
+            Ok(())
+        })?;
+        let dim = out.first().map(Vec::len).unwrap_or(0);
+        if let Some(i) = out.iter().position(|g| g.len() != dim || g.is_empty()) {
+            return Err(self.damaged(format!("table global_descriptors, image {i}"), format!("{} values where every image has {dim}", out[i].len())));
+        }
+        Ok((out, dim))
+    }
+
+    fn codebook(&self) -> Result<Option<Codebook>> {
+        let mut out = None;
+        self.for_each_row("codebook", "SELECT kind, extractor, rows, dim, data FROM codebook", |row| {
+            let kind: String = self.get(row, 0, &|| "table codebook".into())?;
+            let place = || format!("table codebook, kind {kind}");
+            let (rows, dim): (i64, i64) = (self.get(row, 2, &place)?, self.get(row, 3, &place)?);
+            if rows < 1 || !(1..=65_536).contains(&dim) {
+                return Err(self.damaged(place(), format!("{rows} rows of dimension {dim}")));
+            }
+            let centroids = self.array::<f32>(row, 4, Some((rows * dim) as usize), &place)?;
+            out = Some(Codebook { kind: kind.clone(), extractor: self.get(row, 1, &place)?, dim: dim as usize, centroids });
+            Ok(())
+        })?;
+        Ok(out)
+    }
+}
+
+impl MapBundle {
+    /// Opens a bundle, checking that it is one, of this schema version, and whole.
+    pub fn open(path: &Path) -> Result<Self> {
+        if !path.is_file() {
+            return Err(Error::Invalid(format!("map bundle {} does not exist (build one with `mapper build`)", path.display())));
+        }
+        let not_bundle = |why: String| Error::Invalid(format!("{} is not a readable map bundle: {why}", path.display()));
+        let db = Connection::open_with_flags(path, OpenFlags::SQLITE_OPEN_READ_ONLY).map_err(|e| not_bundle(e.to_string()))?;
+        let reader = Reader { db: &db, path };
+        let version: Option<String> =
+            db.query_row("SELECT value FROM metadata WHERE key = 'schema_version'", [], |r| r.get(0)).optional().map_err(|e| not_bundle(e.to_string()))?;
+        let version: u32 = version.as_deref().and_then(|v| v.parse().ok()).ok_or_else(|| not_bundle("table metadata has no schema_version".into()))?;
+        if version != SCHEMA_VERSION {
+            return Err(Error::Invalid(format!(
+                "map bundle {} has schema version {version}, but this tool reads version {SCHEMA_VERSION}; rebuild it with this version's `mapper build`",
+                path.display()
+            )));
+        }
+        let check: String = db.query_row("PRAGMA quick_check", [], |r| r.get(0)).map_err(|e| reader.damaged("the SQLite file", e.to_string()))?;
+        if check != "ok" {
+            return Err(reader.damaged("the SQLite file", format!("integrity check failed ({check}); the file is truncated or damaged")));
+        }
+        let meta = reader.metadata()?;
+        reader.check_row_counts(&meta)?;
+        let json = |key: &str| -> Result<serde_json::Value> { serde_json::from_str(&meta[key]).map_err(|e| reader.damaged(format!("table metadata, key {key}"), e.to_string())) };
+        let config: BuildConfig = serde_json::from_value(json("config")?).map_err(|e| reader.damaged("table metadata, key config", e.to_string()))?;
+        let models: Vec<ModelRecord> = serde_json::from_value(json("models")?).map_err(|e| reader.damaged("table metadata, key models", e.to_string()))?;
+        let extractors = reader.extractors()?;
+        let mut images = reader.images()?;
+        reader.features(&mut images, &extractors)?;
+        let (global_descriptors, global_descriptor_dim) = reader.global_descriptors(images.len())?;
+        let bundle = MapBundle {
+            tool_version: meta["tool_version"].clone(),
+            created_at: meta["created_at"].clone(),
+            config,
+            models,
+            labels: reader.labels()?,
+            cameras: reader.cameras()?,
+            extractors,
+            images,
+            points: reader.points()?,
+            observations: reader.observations()?,
+            global_descriptor_kind: meta["global_descriptor_kind"].clone(),
+            global_descriptor_dim,
+            global_descriptors,
+            codebook: reader.codebook()?,
+        };
+        bundle.validate().map_err(|(place, reason)| reader.damaged(place, reason))?;
+        Ok(bundle)
+    }
+}

@@ -1,0 +1,79 @@
+//! What the command-line tools share (the `cli` feature, which only they enable): one
+//! style of progress bars, hidden when asked to be quiet or when stderr is not a terminal
+//! (indicatif draws nothing there); stage timings; and how a command's result becomes
+//! its message and exit status.
+
+use std::process::ExitCode;
+use std::time::{Duration, Instant};
+
+use indicatif::{ProgressBar, ProgressStyle};
+
+/// A bar of `len` steps labelled `what`.
+pub fn bar(len: usize, what: &str, quiet: bool) -> ProgressBar {
+    if quiet {
+        return ProgressBar::hidden();
+    }
+    let pb = ProgressBar::new(len as u64);
+    pb.set_style(
+        ProgressStyle::with_template("{prefix:>12} [{bar:30}] {pos}/{len} {msg} (eta {eta})")
+            .unwrap_or_else(|_| ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    pb.set_prefix(what.to_string());
+    pb
+}
+
+/// A spinner labelled `what`, for work of unknown length.
+pub fn spinner(what: &str, quiet: bool) -> ProgressBar {
+    if quiet {
+        return ProgressBar::hidden();
+    }
+    let pb = ProgressBar::new_spinner();
+    pb.set_style(ProgressStyle::with_template("{prefix:>12} {spinner} {msg} {elapsed}").unwrap_or_else(|_| ProgressStyle::default_spinner()));
+    pb.set_prefix(what.to_string());
+    pb.enable_steady_tick(Duration::from_millis(200));
+    pb
+}
+
+/// Seconds per stage of a command, in the order the stages ran.
+pub struct StageClock {
+    started: Instant,
+    lap: Instant,
+    pub stages: Vec<(&'static str, f64)>,
+}
+
+impl Default for StageClock {
+    fn default() -> Self {
+        StageClock { started: Instant::now(), lap: Instant::now(), stages: Vec::new() }
+    }
+}
+
+impl StageClock {
+    /// Ends the stage `name` (it began when the previous one ended).
+    pub fn done(&mut self, name: &'static str) {
+        self.stages.push((name, std::mem::replace(&mut self.lap, Instant::now()).elapsed().as_secs_f64()));
+    }
+
+    pub fn total_seconds(&self) -> f64 {
+        self.started.elapsed().as_secs_f64()
+    }
+
+    /// `stage 1.2s, other 0.3s | total 1.5s`.
+    pub fn summary(&self) -> String {
+        let parts: Vec<String> = self.stages.iter().map(|(n, t)| format!("{n} {t:.1}s")).collect();
+        format!("{} | total {:.1}s", parts.join(", "), self.total_seconds())
+    }
+}
+
+/// The exit status of a command, printing its error (with every cause) as `TOOL: error:`.
+/// A closed output pipe (`TOOL ... | head`) is not an error of the tool's.
+pub fn exit_code(tool: &str, result: anyhow::Result<()>) -> ExitCode {
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) if e.chain().any(|c| c.downcast_ref::<std::io::Error>().is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("{tool}: error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,134 @@
+//! What the query pipeline can be told: the stages `--disable` switches off, and every
+//! threshold, with its default ([`LocalizerConfig`], read from TOML).
+
+use serde::{Deserialize, Serialize};
+
+use crate::{Error, Result};
+
+/// Stages that `--disable` can switch off (named in lower case: scw, scc, multi,
+/// cluster, wransac, dcv).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
+pub enum Stage {
+    Scw,
+    Scc,
+    Multi,
+    Cluster,
+    Wransac,
+    Dcv,
+}
+
+/// Thresholds of the pipeline (defaults tuned on the shared data and the synthetic scene).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct LocalizerConfig {
+    /// Database images retrieved by global descriptor.
+    pub top_k: usize,
+    /// Eq. 1 weights of homography inliers (S_c) and same-label matches (S_f).
+    pub scw_alpha1: f64,
+    pub scw_alpha2: f64,
+    /// Candidates kept after SCW: at most this many ...
+    pub scw_keep: usize,
+    /// ... with S_R at least this fraction of the best.
+    pub scw_min_ratio: f64,
+    /// Homography RANSAC threshold, pixels.
+    pub homography_threshold_px: f64,
+    /// PnP RANSAC threshold e_t, pixels (scaled by mu in weighted RANSAC, Eq. 6).
+    pub pnp_threshold_px: f64,
+    /// Pose clustering: centres within this fraction of the scene scale ...
+    pub cluster_distance_fraction: f64,
+    /// ... and orientations within this angle belong together.
+    pub cluster_angle_deg: f64,
+    /// A candidate's own pose needs this many inliers to take part in clustering.
+    pub cluster_min_inliers: usize,
+    /// DCV: matches whose normalised adaptive ordinal cost exceeds this are removed.
+    pub dcv_threshold: f64,
+    /// A pose needs at least this many inliers.
+    pub min_inliers: usize,
+    pub ransac_max_iterations: usize,
+    pub seed: u64,
+    /// For queries without known intrinsics (no file line, no EXIF): search the focal
+    /// length that minimises the inliers' reprojection error, from half to twice the guess,
+    /// then twice more within 15 % of the estimate.
+    pub estimate_unknown_focal: bool,
+    /// Intrinsics from a file: refine the focal length within this relative tolerance
+    /// (0: keep it fixed). A focal calibrated by another reconstruction is only
+    /// consistent with the map to a few percent; on the sacre_coeur leave-one-out the
+    /// fixed focal put the telephoto views 2-4% of the scene scale off along their
+    /// axes (6/10 localized), refined within 5% they all are (10/10). With an exactly
+    /// calibrated camera it costs a little: median 0.016 -> 0.021 m on the synthetic scene.
+    pub focal_tolerance: f64,
+    /// Weighted RANSAC also biases its sampling by mu (off: 5/10 against 6/10 on the
+    /// sacre_coeur leave-one-out).
+    pub weighted_sampling: bool,
+}
+
+impl Default for LocalizerConfig {
+    fn default() -> Self {
+        LocalizerConfig {
+            top_k: 10,
+            scw_alpha1: 1.0,
+            scw_alpha2: 1.0,
+            scw_keep: 5,
+            scw_min_ratio: 0.2,
+            homography_threshold_px: 12.0,
+            pnp_threshold_px: 8.0,
+            cluster_distance_fraction: 0.1,
+            cluster_angle_deg: 15.0,
+            cluster_min_inliers: 12,
+            dcv_threshold: 3.0,
+            min_inliers: 12,
+            ransac_max_iterations: 10_000,
+            seed: 0,
+            estimate_unknown_focal: true,
+            focal_tolerance: 0.05,
+            weighted_sampling: false,
+        }
+    }
+}
+
+
+impl LocalizerConfig {
+    /// A configuration file (TOML, the field names of [`LocalizerConfig`]; fields left out
+    /// keep their defaults).
+    pub fn from_toml(text: &str) -> Result<Self> {
+        toml::from_str(text).map_err(|e| Error::Invalid(e.to_string()))
+    }
+
+    /// Applies `NAME=VALUE` overrides (`--set`), the values in TOML syntax (a bare word is
+    /// taken as a string).
+    pub fn set(&mut self, overrides: &[String]) -> Result<()> {
+        if overrides.is_empty() {
+            return Ok(());
+        }
+        let bad = |why: String| Error::Invalid(format!("bad --set: {why} (names are those of LocalizerConfig)"));
+        let mut table = toml::Table::try_from(&*self).map_err(|e| bad(e.to_string()))?;
+        for o in overrides {
+            let (key, value) = o.split_once('=').ok_or_else(|| bad(format!("--set takes NAME=VALUE, not '{o}'")))?;
+            let value: toml::Value = toml::from_str::<toml::Table>(&format!("v = {value}"))
+                .ok()
+                .and_then(|mut t| t.remove("v"))
+                .unwrap_or_else(|| toml::Value::String(value.to_string()));
+            table.insert(key.trim().to_string(), value);
+        }
+        *self = table.try_into().map_err(|e: toml::de::Error| bad(e.to_string()))?;
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn overrides_change_one_field_and_refuse_unknown_names() {
+        let mut c = LocalizerConfig::from_toml("top_k = 7").unwrap();
+        assert_eq!((c.top_k, c.dcv_threshold), (7, LocalizerConfig::default().dcv_threshold));
+        c.set(&["dcv_threshold=2.5".into(), "weighted_sampling = true".into()]).unwrap();
+        assert_eq!((c.top_k, c.dcv_threshold, c.weighted_sampling), (7, 2.5, true));
+        assert!(c.set(&["no_such_threshold=1".into()]).is_err());
+        assert!(c.set(&["top_k".into()]).unwrap_err().to_string().contains("NAME=VALUE"));
+        assert!(LocalizerConfig::from_toml("top_k = \"ten\"").is_err());
+    }
+}

@@ -1,0 +1,228 @@
+//! The mapping pipeline (paper module i): database images to one map bundle. The stages,
+//! in the order data flows, each a function with typed inputs and outputs:
+//!
+//! 1. [`read_image`]: decode an image and hash its content;
+//! 2. [`describe_image`]: its camera, local features of every extractor, the label of
+//!    each keypoint and the colour under it, its global descriptor (network outputs
+//!    from the cache when it holds them); [`describe_images`] does both for a folder,
+//!    leaving out the files that are not whole images;
+//! 3. [`global_descriptors`]: the global descriptor model's, else VLAD with a codebook
+//!    learned from the map's own descriptors;
+//! 4. [`select_pairs`] and [`match_images`]: the image pairs to match, and their matches;
+//! 5. [`reconstruct`]: COLMAP through the pycolmap bridge, incremental SfM or
+//!    triangulation at known poses;
+//! 6. [`attach_points`]: the 3D points with their tracks, majority-vote labels and colours;
+//! 7. [`assemble_bundle`]: everything the localizer needs, in one [`MapBundle`].
+//!
+//! [`to_colmap`] turns a bundle back into a COLMAP model, with the same
+//! [`KeypointLayout`] as the build.
+
+mod images;
+mod keypoint_layout;
+mod pairs;
+mod points;
+mod reconstruct;
+
+pub use images::{describe_image, describe_images, read_image, DescribedImage, DescribedImages, ReadImage};
+pub use keypoint_layout::KeypointLayout;
+pub use pairs::{global_descriptors, match_images, select_pairs, GlobalDescriptors, PairSelection, DEFAULT_RETRIEVAL_PAIRS, EXHAUSTIVE_PAIRS_MAX_IMAGES};
+pub use points::{attach_points, MapPoints};
+pub use reconstruct::{group_cameras, reconstruct, KnownPoses, MapCameras, Reconstruction};
+
+use crate::bundle::{BuildConfig, ExtractorRecord, ImageFeatures, MapBundle, MapImage, ModelRecord};
+use crate::camera::COLMAP_PIXEL_OFFSET;
+use crate::colmap::{ColmapImage, ColmapModel, ColmapPoint, INVALID_POINT3D_ID};
+use crate::features::{build_extractors, ExtractionConfig, LocalFeatureExtractor, ENHANCED_SUFFIX};
+use crate::model_runtime::{ModelCatalog, Task};
+use crate::retrieval::GlobalDescriptorModel;
+use crate::semantics::Segmenter;
+use crate::{Error, Result};
+
+/// The networks of a map, loaded once: the local feature extractors, the segmentation
+/// model and the global descriptor model (each optional but the extractors).
+pub struct MappingModels {
+    pub extractors: Vec<Box<dyn LocalFeatureExtractor>>,
+    pub segmenter: Option<Segmenter>,
+    pub global: Option<GlobalDescriptorModel>,
+    /// The manifest records of the models in use, in manifest order (for the bundle).
+    pub records: Vec<ModelRecord>,
+}
+
+impl MappingModels {
+    /// The named extractors, and the catalog's first segmentation and global descriptor
+    /// models (none without a catalog).
+    pub fn load(catalog: Option<&ModelCatalog>, extractor_names: &[String], extraction: &ExtractionConfig) -> Result<Self> {
+        if extractor_names.is_empty() || extractor_names.iter().any(|n| n.trim().is_empty()) {
+            return Err(Error::Invalid("no local feature extractor named (an empty name in the list)".into()));
+        }
+        let extractors = build_extractors(extractor_names, catalog, extraction)?;
+        let segmenter = catalog.map(|c| Segmenter::from_catalog(c, None, extraction.max_image_size)).transpose()?.flatten();
+        let global = catalog.map(|c| GlobalDescriptorModel::from_catalog(c, None, extraction.max_image_size)).transpose()?.flatten();
+        let in_use = |name: &str, task: Task| match task {
+            Task::LocalFeatures => extractor_names.iter().any(|n| n.trim_end_matches(ENHANCED_SUFFIX) == name),
+            Task::SemanticSegmentation => segmenter.as_ref().is_some_and(|s| s.network().name() == name),
+            Task::GlobalDescriptor => global.as_ref().is_some_and(|g| g.network().name() == name),
+            Task::MonocularDepth => false,
+        };
+        let records = catalog
+            .map(|c| c.models.iter().filter(|m| in_use(&m.name, m.task)).map(|m| ModelRecord { name: m.name.clone(), task: m.task.as_str().into(), sha256: m.sha256.to_ascii_lowercase() }).collect())
+            .unwrap_or_default();
+        Ok(MappingModels { extractors, segmenter, global, records })
+    }
+}
+
+impl std::fmt::Display for MappingModels {
+    /// `r2d2+disk (segmentation espnet, global NAME)`.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let names: Vec<&str> = self.extractors.iter().map(|e| e.name()).collect();
+        write!(f, "{} (", names.join("+"))?;
+        match &self.segmenter {
+            Some(s) => write!(f, "segmentation {}", s.network().name())?,
+            None => write!(f, "no segmentation model")?,
+        }
+        if let Some(g) = &self.global {
+            write!(f, ", global {}", g.network().name())?;
+        }
+        write!(f, ")")
+    }
+}
+
+/// What a build made, for people (`Display`) and for tools (the JSON of `--report`).
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct BuildReport {
+    pub bundle: std::path::PathBuf,
+    pub images: usize,
+    pub registered_images: usize,
+    pub points3d: usize,
+    pub verified_pairs: usize,
+    pub mean_reprojection_error_px: f64,
+    /// Files left out because they are not whole images.
+    pub unreadable_images: Vec<String>,
+    pub stage_seconds: std::collections::BTreeMap<String, f64>,
+    pub total_seconds: f64,
+}
+
+impl BuildReport {
+    pub fn new(path: &std::path::Path, bundle: &MapBundle, reconstruction: &Reconstruction, unreadable_images: Vec<String>, stage_seconds: &[(&str, f64)], total_seconds: f64) -> Self {
+        BuildReport {
+            bundle: path.to_path_buf(),
+            images: bundle.images.len(),
+            registered_images: bundle.images.iter().filter(|i| i.pose.is_some()).count(),
+            points3d: bundle.points.len(),
+            verified_pairs: reconstruction.summary.verified_pairs,
+            mean_reprojection_error_px: reconstruction.summary.mean_reprojection_error,
+            unreadable_images,
+            stage_seconds: stage_seconds.iter().map(|(n, t)| (n.to_string(), *t)).collect(),
+            total_seconds,
+        }
+    }
+}
+
+impl std::fmt::Display for BuildReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "wrote {}: {}/{} images registered, {} 3D points, mean reprojection error {:.2} px ({} verified pairs)",
+            self.bundle.display(),
+            self.registered_images,
+            self.images,
+            self.points3d,
+            self.mean_reprojection_error_px,
+            self.verified_pairs
+        )
+    }
+}
+
+/// What the user chose for a map; the bundle records it with what the build found.
+#[derive(Clone, Debug)]
+pub struct MapSettings {
+    pub images_folder: std::path::PathBuf,
+    pub extraction: ExtractionConfig,
+    pub pairs: PairSelection,
+    /// Words of the VLAD codebook (when no global descriptor model is configured).
+    pub vlad_words: usize,
+}
+
+/// The bundle of a reconstructed map, built with `settings` from `pairs` image pairs.
+pub fn assemble_bundle(
+    images: Vec<DescribedImage>,
+    reconstruction: &Reconstruction,
+    points: MapPoints,
+    global: GlobalDescriptors,
+    models: &MappingModels,
+    settings: &MapSettings,
+    pairs: usize,
+) -> Result<MapBundle> {
+    let config = BuildConfig {
+        extractors: models.extractors.iter().map(|e| e.name().to_string()).collect(),
+        max_image_size: settings.extraction.max_image_size,
+        max_keypoints: settings.extraction.max_keypoints,
+        pairs: settings.pairs.to_string(),
+        num_pairs: pairs,
+        sfm_mode: reconstruction.mode,
+        vlad_words: settings.vlad_words,
+        images_folder: settings.images_folder.canonicalize().unwrap_or_else(|_| settings.images_folder.clone()),
+    };
+    let mut poses = vec![None; images.len()];
+    for (id, im) in &reconstruction.model.images {
+        let slot = (*id as usize).checked_sub(1).and_then(|i| poses.get_mut(i)).ok_or_else(|| Error::Invalid(format!("COLMAP returned an unknown image id {id}")))?;
+        *slot = Some(im.pose);
+    }
+    let global_descriptor_dim = images.first().map(|im| im.global.len()).unwrap_or(0);
+    let mut global_descriptors = Vec::with_capacity(images.len());
+    let mut map_images = Vec::with_capacity(images.len());
+    for ((i, im), point_ids) in images.into_iter().enumerate().zip(points.point_ids) {
+        let features = im.features.into_iter().zip(im.labels).zip(point_ids).map(|((features, labels), point_ids)| ImageFeatures { features, labels, point_ids }).collect();
+        map_images.push(MapImage {
+            name: im.name,
+            camera_id: reconstruction.cameras.of_image[i],
+            pose: poses[i],
+            content_sha256: im.sha256,
+            intrinsics_source: im.intrinsics_source,
+            features,
+        });
+        global_descriptors.push(im.global);
+    }
+    Ok(MapBundle {
+        tool_version: env!("CARGO_PKG_VERSION").to_string(),
+        created_at: chrono::Utc::now().to_rfc3339_opts(chrono::SecondsFormat::Secs, true),
+        config,
+        models: models.records.clone(),
+        labels: models.segmenter.as_ref().map(|s| s.labels.clone()).unwrap_or_default(),
+        cameras: reconstruction.refined_cameras(),
+        extractors: models.extractors.iter().map(|e| ExtractorRecord { name: e.name().into(), dim: e.descriptor_dim(), fingerprint: e.fingerprint() }).collect(),
+        images: map_images,
+        points: points.points,
+        observations: points.observations,
+        global_descriptor_kind: global.kind,
+        global_descriptor_dim,
+        global_descriptors,
+        codebook: global.codebook,
+    })
+}
+
+/// The bundle as a COLMAP model: every extractor's keypoints concatenated per image, as
+/// the build gave them to COLMAP (image ids are indices + 1).
+pub fn to_colmap(bundle: &MapBundle) -> ColmapModel {
+    let layout = KeypointLayout::new(bundle.images.iter().map(|im| im.features.iter().map(|f| f.features.len()).collect()).collect());
+    let mut model = ColmapModel { cameras: bundle.cameras.clone(), ..Default::default() };
+    for (i, im) in bundle.images.iter().enumerate() {
+        let Some(pose) = im.pose else { continue };
+        let points2d = im
+            .features
+            .iter()
+            .flat_map(|f| f.features.keypoints.iter().zip(&f.point_ids))
+            .map(|(k, &p)| (k.x as f64 + COLMAP_PIXEL_OFFSET, k.y as f64 + COLMAP_PIXEL_OFFSET, if p >= 0 { p as u64 } else { INVALID_POINT3D_ID }))
+            .collect();
+        model.images.insert(i as u32 + 1, ColmapImage { name: im.name.clone(), camera_id: im.camera_id, pose, points2d });
+    }
+    for (id, p) in bundle.points.iter().enumerate() {
+        model.points.insert(id as u64, ColmapPoint { xyz: p.xyz, rgb: p.rgb, error: p.reprojection_error, track: Vec::new() });
+    }
+    for o in &bundle.observations {
+        if let Some(p) = model.points.get_mut(&(o.point_id as u64)) {
+            p.track.push((o.image + 1, layout.index(o.image as usize, o.extractor as usize, o.keypoint as usize) as u32));
+        }
+    }
+    model
+}

@@ -1,0 +1,114 @@
+//! Reconstruction through the pycolmap bridge: incremental SfM, or triangulation at the
+//! surveyed poses of every image.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use super::{DescribedImage, KeypointLayout};
+use crate::camera::{Camera, IntrinsicsSource};
+use crate::colmap::ColmapModel;
+use crate::geometry::Pose;
+use crate::matching::Match;
+use crate::sfm::{run_colmap, SfmCamera, SfmImage, SfmMode, SfmOptions, SfmPair, SfmSummary};
+use crate::{Error, Result};
+
+/// Poses given by the user (world-to-camera), and the file they came from.
+pub struct KnownPoses {
+    pub file: PathBuf,
+    pub poses: BTreeMap<String, Pose>,
+}
+
+/// The cameras of the map: images with the same camera (model, size and parameters)
+/// share one, numbered from 1 in the order of the images.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MapCameras {
+    pub cameras: Vec<SfmCamera>,
+    /// The camera id of each image.
+    pub of_image: Vec<u32>,
+}
+
+pub fn group_cameras(images: &[DescribedImage]) -> MapCameras {
+    let mut cameras: Vec<SfmCamera> = Vec::new();
+    let mut of_image = Vec::with_capacity(images.len());
+    for im in images {
+        let id = match cameras.iter().find(|c| c.camera == im.camera) {
+            Some(c) => c.camera_id,
+            None => {
+                let camera_id = cameras.len() as u32 + 1;
+                // A focal from a file or EXIF is a prior COLMAP may trust; the default guess is not.
+                cameras.push(SfmCamera { camera_id, camera: im.camera.clone(), has_prior_focal_length: im.intrinsics_source != IntrinsicsSource::Default });
+                camera_id
+            }
+        };
+        of_image.push(id);
+    }
+    MapCameras { cameras, of_image }
+}
+
+/// What COLMAP made of the images.
+pub struct Reconstruction {
+    pub mode: SfmMode,
+    pub cameras: MapCameras,
+    pub model: ColmapModel,
+    pub summary: SfmSummary,
+}
+
+impl Reconstruction {
+    /// The map's cameras: as COLMAP refined them, the others as given.
+    pub fn refined_cameras(&self) -> BTreeMap<u32, Camera> {
+        let mut out: BTreeMap<u32, Camera> = self.cameras.cameras.iter().map(|c| (c.camera_id, c.camera.clone())).collect();
+        out.extend(self.model.cameras.iter().map(|(id, c)| (*id, c.clone())));
+        out
+    }
+}
+
+/// Runs COLMAP in `work_dir` on the images (image ids are indices + 1) and the matched
+/// pairs: triangulation at `known_poses` when given, else incremental SfM that refines
+/// the focal lengths and distortion. `on_line` gets the bridge's progress lines.
+pub fn reconstruct(
+    images: &[DescribedImage],
+    pairs: &[(usize, usize)],
+    matches: &[Vec<Vec<Match>>],
+    known_poses: Option<&KnownPoses>,
+    work_dir: &Path,
+    on_line: &mut dyn FnMut(&str),
+) -> Result<Reconstruction> {
+    let layout = KeypointLayout::new(images.iter().map(|im| im.features.iter().map(|f| f.len()).collect()).collect());
+    let cameras = group_cameras(images);
+    let mode = if known_poses.is_some() { SfmMode::Triangulate } else { SfmMode::Incremental };
+    let mut sfm_images = Vec::with_capacity(images.len());
+    for (i, im) in images.iter().enumerate() {
+        let pose = match known_poses {
+            Some(k) => Some(*k.poses.get(&im.name).ok_or_else(|| Error::Invalid(format!("{} has no line in the poses file {}", im.name, k.file.display())))?),
+            None => None,
+        };
+        sfm_images.push(SfmImage {
+            image_id: i as u32 + 1,
+            name: &im.name,
+            camera_id: cameras.of_image[i],
+            keypoints: im.features.iter().flat_map(|s| s.keypoints.iter().map(|k| (k.x, k.y))).collect(),
+            pose,
+        });
+    }
+    let sfm_pairs: Vec<SfmPair> = pairs
+        .iter()
+        .zip(matches)
+        .map(|(&(i, j), per_extractor)| SfmPair {
+            image_id1: i as u32 + 1,
+            image_id2: j as u32 + 1,
+            matches: per_extractor
+                .iter()
+                .enumerate()
+                .flat_map(|(x, ms)| ms.iter().map(move |m| (x, m)))
+                .map(|(x, m)| (layout.index(i, x, m.query as usize) as u32, layout.index(j, x, m.train as usize) as u32))
+                .collect(),
+        })
+        .collect();
+    let refine = mode == SfmMode::Incremental;
+    let options = SfmOptions { num_threads: rayon::current_num_threads() as i64, refine_focal_length: refine, refine_extra_params: refine, ..Default::default() };
+    let (model, summary) = run_colmap(work_dir, mode, &cameras.cameras, &sfm_images, &sfm_pairs, &options, on_line)?;
+    if model.images.is_empty() || model.points.is_empty() {
+        return Err(Error::Invalid("nothing was reconstructed (no registered image or no 3D point)".into()));
+    }
+    Ok(Reconstruction { mode, cameras, model, summary })
+}
