@@ -2,32 +2,58 @@
 # Ablation of the query pipeline on the synthetic scene of data_samples (cars moved,
 # lighting changed): the map is built with r2d2+disk and espnet at the scene's surveyed
 # poses, then the queries are localized with the full pipeline and with each stage
-# disabled alone (pydnet drives DCV). Prints a Markdown table. The queries' network
-# outputs are cached (`localizer query --cache`), so only the first configuration runs the
-# networks.
+# disabled alone (pydnet drives DCV). With --seeds N each configuration runs with RANSAC
+# seeds 0..N-1 and every figure is the median over the seeds with its range. Prints a
+# Markdown table. The queries' network outputs are cached (`localizer query --cache`), so
+# only the first configuration runs the networks.
 #
-#   scripts/ablation.sh [WORK_DIR] [extra make-scene args]     (default WORK_DIR: ./ablation)
+#   scripts/ablation.sh [WORK_DIR] [--seeds N] [--features r2d2,disk] [--mapper-args "..."]
+#       [--configs "full scw ..."] [-- extra make-scene args]
+#   (default WORK_DIR: ./ablation, 1 seed, r2d2,disk, every configuration)
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 work="${1:-$root/ablation}"
 shift || true
+seeds=1
+features="r2d2,disk"
+mapper_args=""
+configs="full scw scc multi cluster wransac dcv"
+scene_args=()
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --seeds) seeds="$2"; shift 2 ;;
+    --features) features="$2"; shift 2 ;;
+    --mapper-args) mapper_args="$2"; shift 2 ;;
+    --configs) configs="$2"; shift 2 ;;
+    --) shift; scene_args=("$@"); break ;;
+    *) scene_args+=("$1"); shift ;;
+  esac
+done
 models="${SEMLOC_MODELS:-$root/../shared/models}"
 bin="$root/target/release"
 mkdir -p "$work"
 [ -x "$bin/localizer" ] || (cd "$root" && cargo build --release --workspace --quiet)
 
-"$bin/make-scene" --out "$work/scene" --no-depth-preview "$@" >&2
-"$bin/mapper" build --images "$work/scene/mapping" --out "$work/map.db" --models "$models" \
-  --features r2d2,disk --max-image-size 640 --intrinsics "$work/scene/intrinsics.txt" \
-  --poses "$work/scene/mapping_poses.txt" --cache "$work/network_outputs.sqlite" --quiet
+"$bin/make-scene" --out "$work/scene" --no-depth-preview ${scene_args[@]+"${scene_args[@]}"} >&2
+tag="$(echo "$features $mapper_args" | tr -c 'A-Za-z0-9,\n' '_')"
+map="$work/map_$tag.db"
+# shellcheck disable=SC2086
+"$bin/mapper" build --images "$work/scene/mapping" --out "$map" --models "$models" \
+  --features "$features" --max-image-size 640 --intrinsics "$work/scene/intrinsics.txt" \
+  --poses "$work/scene/mapping_poses.txt" --cache "$work/network_outputs.sqlite" --quiet $mapper_args
 
-echo "| configuration | (0.25 m, 2 deg) % | (0.5 m, 5 deg) % | (5 m, 10 deg) % | median position error m | median rotation error deg | missing |"
+echo "| configuration | (0.05 m, 0.5 deg) % | (0.25 m, 2 deg) % | (0.5 m, 5 deg) % | median position error m | median rotation error deg | missing |"
 echo "|---|---|---|---|---|---|---|"
-for cfg in full scw scc multi cluster wransac dcv; do
+for cfg in $configs; do
   disable=(); label="full pipeline"
   if [ "$cfg" != full ]; then disable=(--disable "$cfg"); label="without $cfg"; fi
-  "$bin/localizer" query --map "$work/map.db" --images "$work/scene/queries" --out "$work/poses_$cfg.txt" \
-    --intrinsics "$work/scene/queries_intrinsics.txt" --models "$models" --report "$work/report_$cfg.json" \
-    ${disable[@]+"${disable[@]}"} --cache "$work/network_outputs.sqlite" --quiet
-  "$bin/localizer" eval --poses "$work/poses_$cfg.txt" --gt "$work/scene/queries_poses.txt" --row "$label"
+  runs=()
+  for seed in $(seq 0 $((seeds - 1))); do
+    suffix="${tag}_${cfg}_s$seed"
+    "$bin/localizer" query --map "$map" --images "$work/scene/queries" --out "$work/poses_$suffix.txt" \
+      --intrinsics "$work/scene/queries_intrinsics.txt" --models "$models" --report "$work/report_$suffix.json" \
+      ${disable[@]+"${disable[@]}"} --set "seed=$seed" --cache "$work/network_outputs.sqlite" --quiet
+    runs+=("$work/poses_$suffix.txt")
+  done
+  "$bin/localizer" eval --poses "${runs[@]}" --gt "$work/scene/queries_poses.txt" --thresholds "0.05,0.5;0.25,2;0.5,5" --row "$label"
 done

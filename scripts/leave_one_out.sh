@@ -6,16 +6,25 @@
 # <= 2 deg and position error <= 2% of the map's scene scale (median camera-to-point
 # distance). Features are cached, so only the first map pays for the networks.
 #
-# With --known-intrinsics, each query gets its camera as calibrated by the reconstruction
-# of all 10 (`mapper export-intrinsics`), its focal refined within the localizer's
-# focal_tolerance (5% by default; pass `--set focal_tolerance=0` through LOCALIZER_ARGS
-# to hold it fixed); without it the query's focal length is unknown and searched on the
-# inliers (no EXIF in these photos), with no lens distortion.
+# Without --known-intrinsics the query's camera is unknown (no EXIF in these photos): its
+# focal and radial distortion are searched on the inliers. With it, each query gets its
+# camera as calibrated by the reconstruction of all 10 (`mapper export-intrinsics`), used
+# as given unless LOCALIZER_ARGS asks otherwise (`--set focal_tolerance=0.05` refines its
+# focal within 5 %, for a camera calibrated by another reconstruction).
 #
-#   LOCALIZER_ARGS="--set focal_tolerance=0" scripts/leave_one_out.sh ... passes extra
+# With --configs "full -scc ..." (stages disabled one at a time) and --seeds N it prints
+# one row per configuration instead of one per image: the folds localized within the bar,
+# and the median relative position and rotation errors, each the median over RANSAC seeds
+# 0..N-1 with its range.
+#
+#   LOCALIZER_ARGS="--set focal_tolerance=0.05" scripts/leave_one_out.sh ... passes extra
 #   arguments to every `localizer query`.
 #
+# --reuse-maps keeps the maps of an earlier run in WORK_DIR (COLMAP's SfM differs a
+# little from run to run, so comparisons of localizer settings are fairer on one set).
+#
 #   scripts/leave_one_out.sh [WORK_DIR] [--max-image-size N] [--known-intrinsics]
+#       [--configs "full -scc ..."] [--seeds N] [--reuse-maps]
 #   (defaults: ./leave_one_out, 1024)
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -23,10 +32,16 @@ work="${1:-$root/leave_one_out}"
 shift || true
 size=1024
 known=0
+configs=""
+seeds=1
+reuse=0
 while [ $# -gt 0 ]; do
   case "$1" in
     --max-image-size) size="$2"; shift 2 ;;
     --known-intrinsics) known=1; shift ;;
+    --configs) configs="$2"; shift 2 ;;
+    --seeds) seeds="$2"; shift 2 ;;
+    --reuse-maps) reuse=1; shift ;;
     *) echo "unknown option $1" >&2; exit 2 ;;
   esac
 done
@@ -37,7 +52,7 @@ mkdir -p "$work"
 [ -x "$bin/localizer" ] || (cd "$root" && cargo build --release --workspace --quiet)
 common=(--models "$models" --features r2d2,disk --max-image-size "$size" --cache "$work/network_outputs.sqlite" --quiet)
 
-"$bin/mapper" build --images "$images" --out "$work/full.db" "${common[@]}"
+[ "$reuse" = 1 ] && [ -f "$work/full.db" ] || "$bin/mapper" build --images "$images" --out "$work/full.db" "${common[@]}"
 "$bin/mapper" export-poses "$work/full.db" --out "$work/full_poses.txt"
 query_intrinsics=()
 if [ "$known" = 1 ]; then
@@ -45,28 +60,71 @@ if [ "$known" = 1 ]; then
   query_intrinsics=(--intrinsics "$work/full_intrinsics.txt")
 fi
 
-echo "| held-out image | within (2% of scene, 2 deg) | position error / scene scale | rotation error deg | missing |"
-echo "|---|---|---|---|---|"
-ok=0; total=0
+# The maps of the folds, built once.
+folds=()
 for img in "$images"/*.jpg; do
   name="$(basename "$img")"
   fold="$work/fold_${name%.jpg}"
-  rm -rf "$fold" && mkdir -p "$fold/db" "$fold/query"
+  rm -rf "$fold/db" "$fold/query" && mkdir -p "$fold/db" "$fold/query"
   for other in "$images"/*.jpg; do
     [ "$other" = "$img" ] || ln -s "$other" "$fold/db/"
   done
   ln -s "$img" "$fold/query/"
-  "$bin/mapper" build --images "$fold/db" --out "$fold/map.db" "${common[@]}"
-  "$bin/localizer" query --map "$fold/map.db" --images "$fold/query" --out "$fold/poses.txt" \
-    --models "$models" --report "$fold/report.json" "${query_intrinsics[@]}" ${LOCALIZER_ARGS:-} --quiet
-  row="$("$bin/localizer" eval --poses "$fold/poses.txt" --gt "$work/full_poses.txt" \
-    --align-to-map "$fold/map.db" --relative --thresholds "0.02,2" --row "$name")"
-  # row: | name | recall% | median pos | median rot | missing |
-  pct="$(echo "$row" | awk -F'|' '{gsub(/ /,"",$3); print $3}')"
-  pos="$(echo "$row" | awk -F'|' '{print $4}')"; rot="$(echo "$row" | awk -F'|' '{print $5}')"; miss="$(echo "$row" | awk -F'|' '{print $6}')"
-  verdict=no; if [ "$pct" = "100.0" ]; then verdict=yes; ok=$((ok + 1)); fi
-  total=$((total + 1))
-  echo "| $name | $verdict |$pos|$rot|$miss|"
+  [ "$reuse" = 1 ] && [ -f "$fold/map.db" ] || "$bin/mapper" build --images "$fold/db" --out "$fold/map.db" "${common[@]}"
+  folds+=("$fold")
 done
-echo
-echo "localized within (2% of scene scale, 2 deg): $ok of $total"
+
+# One query of one fold with extra localizer arguments; prints `position rotation`
+# (relative position error, degrees; `nan nan` when not localized).
+localize_fold() {
+  local fold="$1" out="$2"; shift 2
+  "$bin/localizer" query --map "$fold/map.db" --images "$fold/query" --out "$out" --cache "$work/network_outputs.sqlite" \
+    --models "$models" --report "${out%.txt}.json" ${query_intrinsics[@]+"${query_intrinsics[@]}"} ${LOCALIZER_ARGS:-} --quiet "$@"
+  "$bin/localizer" eval --poses "$out" --gt "$work/full_poses.txt" --align-to-map "$fold/map.db" --relative --thresholds "0.02,2" --json \
+    | awk -F': ' '/"median_position_error_m"/ {gsub(/[ ,]/, "", $2); p = $2} /"median_rotation_error_deg"/ {gsub(/[ ,]/, "", $2); r = $2} END {print (p == "" || p == "null" ? "nan" : p), (r == "" || r == "null" ? "nan" : r)}'
+}
+
+if [ -z "$configs" ]; then
+  echo "| held-out image | within (2% of scene, 2 deg) | position error / scene scale | rotation error deg |"
+  echo "|---|---|---|---|"
+  ok=0
+  for fold in "${folds[@]}"; do
+    read -r pos rot < <(localize_fold "$fold" "$fold/poses.txt")
+    verdict="$(awk -v p="$pos" -v r="$rot" 'BEGIN {print (p != "nan" && p <= 0.02 && r <= 2) ? "yes" : "no"}')"
+    [ "$verdict" = yes ] && ok=$((ok + 1))
+    echo "| $(basename "${fold#*fold_}").jpg | $verdict | $pos | $rot |"
+  done
+  echo
+  echo "localized within (2% of scene scale, 2 deg): $ok of ${#folds[@]}"
+  exit 0
+fi
+
+echo "| configuration | folds within (2% of scene, 2 deg) of ${#folds[@]} | median position error / scene scale | median rotation error deg |"
+echo "|---|---|---|---|"
+for cfg in $configs; do
+  disable=()
+  [ "$cfg" = full ] || disable=(--disable "${cfg#-}")
+  per_seed=""
+  for seed in $(seq 0 $((seeds - 1))); do
+    errors=""
+    for fold in "${folds[@]}"; do
+      errors+="$(localize_fold "$fold" "$fold/poses_${cfg}_s$seed.txt" --set "seed=$seed" ${disable[@]+"${disable[@]}"})"$'\n'
+    done
+    # Per seed: folds within the bar, median position and rotation errors (a fold not
+    # localized counts as an infinite error).
+    per_seed+="$(printf '%s' "$errors" | awk '
+      { p = ($1 == "nan") ? 1e9 : $1; r = ($2 == "nan") ? 1e9 : $2; n++; P[n] = p; R[n] = r; if (p <= 0.02 && r <= 2) ok++ }
+      function med(A, n,   i, j, t) { for (i = 2; i <= n; i++) for (j = i; j > 1 && A[j-1] > A[j]; j--) { t = A[j]; A[j] = A[j-1]; A[j-1] = t }
+                                     return (n % 2) ? A[(n+1)/2] : (A[n/2] + A[n/2+1]) / 2 }
+      END { printf "%d %.4f %.3f\n", ok, med(P, n), med(R, n) }')"$'\n'
+  done
+  # Over the seeds: median [min-max] of each figure.
+  printf '%s' "$per_seed" | awk -v name="$cfg" '
+    { n++; for (c = 1; c <= 3; c++) V[c, n] = $c }
+    function cell(c, digits,   i, j, t, A, lo, hi, m) {
+      for (i = 1; i <= n; i++) A[i] = V[c, i]
+      for (i = 2; i <= n; i++) for (j = i; j > 1 && A[j-1] > A[j]; j--) { t = A[j]; A[j] = A[j-1]; A[j-1] = t }
+      m = (n % 2) ? A[(n+1)/2] : (A[n/2] + A[n/2+1]) / 2; lo = sprintf("%." digits "f", A[1]); hi = sprintf("%." digits "f", A[n])
+      return (lo == hi) ? sprintf("%." digits "f", m) : sprintf("%." digits "f [%s-%s]", m, lo, hi) }
+    END { printf "| %s | %s | %s | %s |\n", name, cell(1, 0), cell(2, 4), cell(3, 3) }'
+done

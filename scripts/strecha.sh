@@ -2,23 +2,41 @@
 # Localization against surveyed ground truth on ../shared/data/strecha (real photos,
 # LIDAR-registered cameras in metres). For each scene: a map at the known poses of the
 # images whose index (in name order, from 0) % 3 != 1, and the others as queries with
-# their calibrated intrinsics; errors in metres and degrees. Prints one Markdown row per
-# scene. Network outputs are cached in WORK_DIR, so a second run with other localizer
-# settings runs no network.
+# their calibrated intrinsics; errors in metres and degrees against the survey.
 #
-#   scripts/strecha.sh [WORK_DIR] [--max-image-size N] [--scene NAME]... [-- localizer query args...]
-#   (defaults: ./strecha, 1024, both scenes)
+# Prints one Markdown row per scene and configuration: `full` (the defaults) or
+# `-STAGE` (the defaults with that stage disabled); with --seeds N each configuration runs
+# with RANSAC seeds 0..N-1 and every figure is the median over the seeds with its range.
+# Network outputs are cached in WORK_DIR, so only the first run of a scene runs networks.
+# With --peer, a row per scene for the peer on the same split: plain COLMAP SIFT through
+# pycolmap at full resolution, exhaustive matching, estimate_and_refine_absolute_pose
+# (scripts/colmap_sift_peer.py), with the same seeds.
+#
+#   scripts/strecha.sh [WORK_DIR] [--max-image-size N] [--scene NAME]... [--seeds N]
+#       [--configs "full -scc ..."] [--features r2d2,disk] [--mapper-args "..."] [--peer]
+#       [-- localizer query args...]
+#   (defaults: ./strecha, 1024, both scenes, 1 seed, full, r2d2,disk)
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 work="${1:-$root/strecha}"
 shift || true
 size=1024
 scenes=()
+seeds=1
+configs="full"
+features="r2d2,disk"
+mapper_args=""
+peer=0
 extra=()
 while [ $# -gt 0 ]; do
   case "$1" in
     --max-image-size) size="$2"; shift 2 ;;
     --scene) scenes+=("$2"); shift 2 ;;
+    --seeds) seeds="$2"; shift 2 ;;
+    --configs) configs="$2"; shift 2 ;;
+    --features) features="$2"; shift 2 ;;
+    --mapper-args) mapper_args="$2"; shift 2 ;;
+    --peer) peer=1; shift ;;
     --) shift; extra=("$@"); break ;;
     *) echo "strecha.sh: unknown option $1" >&2; exit 2 ;;
   esac
@@ -29,8 +47,9 @@ models="${SEMLOC_MODELS:-$root/../shared/models}"
 bin="$root/target/release"
 [ -x "$bin/localizer" ] || (cd "$root" && cargo build --release --workspace --quiet)
 mkdir -p "$work"
+tag="$(echo "$features $mapper_args" | tr -c 'A-Za-z0-9,\n' '_')"
 
-echo "| scene | (0.05 m, 0.5 deg) % | (0.25 m, 2 deg) % | (0.5 m, 5 deg) % | median position error m | median rotation error deg | missing |"
+echo "| scene, configuration | (0.05 m, 0.5 deg) % | (0.25 m, 2 deg) % | (0.5 m, 5 deg) % | median position error m | median rotation error deg | missing |"
 echo "|---|---|---|---|---|---|---|"
 for scene in "${scenes[@]}"; do
   src="$data/$scene"
@@ -48,11 +67,29 @@ for scene in "${scenes[@]}"; do
     fi
     i=$((i + 1))
   done
-  "$bin/mapper" build --images "$dir/db" --out "$dir/map.db" --models "$models" --features r2d2,disk \
+  # shellcheck disable=SC2086
+  "$bin/mapper" build --images "$dir/db" --out "$dir/map_$tag.db" --models "$models" --features "$features" \
     --max-image-size "$size" --intrinsics "$src/intrinsics.txt" --poses "$src/poses.txt" \
-    --cache "$work/network_outputs.sqlite" --quiet
-  "$bin/localizer" query --map "$dir/map.db" --images "$dir/query" --out "$dir/poses.txt" \
-    --intrinsics "$src/intrinsics.txt" --models "$models" --report "$dir/report.json" \
-    --cache "$work/network_outputs.sqlite" --quiet ${extra[@]+"${extra[@]}"}
-  "$bin/localizer" eval --poses "$dir/poses.txt" --gt "$dir/query_poses.txt" --thresholds "0.05,0.5;0.25,2;0.5,5" --row "$scene"
+    --cache "$work/network_outputs.sqlite" --quiet $mapper_args
+  for cfg in $configs; do
+    disable=()
+    [ "$cfg" = full ] || disable=(--disable "${cfg#-}")
+    runs=()
+    for seed in $(seq 0 $((seeds - 1))); do
+      out="$dir/poses_${tag}_${cfg}_s$seed.txt"
+      "$bin/localizer" query --map "$dir/map_$tag.db" --images "$dir/query" --out "$out" \
+        --intrinsics "$src/intrinsics.txt" --models "$models" --report "${out%.txt}.json" \
+        --cache "$work/network_outputs.sqlite" --set "seed=$seed" --quiet ${disable[@]+"${disable[@]}"} ${extra[@]+"${extra[@]}"}
+      runs+=("$out")
+    done
+    "$bin/localizer" eval --poses "${runs[@]}" --gt "$dir/query_poses.txt" --thresholds "0.05,0.5;0.25,2;0.5,5" --row "$scene, $cfg"
+  done
+  if [ "$peer" = 1 ]; then
+    runs=()
+    for seed in $(seq 0 $((seeds - 1))); do
+      "$root/.venv/bin/python" "$root/scripts/colmap_sift_peer.py" --scene "$src" --work "$dir/peer_s$seed" --seed "$seed" 2> "$dir/peer_s$seed.log"
+      runs+=("$dir/peer_s$seed/poses.txt")
+    done
+    "$bin/localizer" eval --poses "${runs[@]}" --gt "$dir/query_poses.txt" --thresholds "0.05,0.5;0.25,2;0.5,5" --row "$scene, COLMAP SIFT peer"
+  fi
 done

@@ -7,10 +7,10 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 
 use shared::bundle::MapBundle;
-use shared::camera::{camera_for_image, read_intrinsics, IntrinsicsSource};
+use shared::camera::{read_intrinsics, IntrinsicsSource};
 use shared::geometry::format_pose_line;
 use shared::localization::stages::SccVerdict;
-use shared::localization::{localize, LocalizerConfig, MapIndex, QueryDetails, QueryImage, QueryModels, QueryReport, Stage};
+use shared::localization::{localize, query_camera, LocalizerConfig, MapIndex, QueryDetails, QueryImage, QueryModels, QueryReport, Stage};
 use shared::model_runtime::{sha256_hex, ModelCatalog};
 use shared::network_cache::NetworkOutputCache;
 
@@ -151,14 +151,14 @@ impl QueryRun<'_> {
             Ok(read) => read,
             Err(why) => return Ok(Err(BadInput(format!("cannot read image {}: {why}", path.display())))),
         };
-        let (camera, source) = match camera_for_image(name, path, image.width(), image.height(), self.intrinsics) {
+        let (camera, source) = match query_camera(&self.map.bundle, name, path, image.width(), image.height(), self.intrinsics) {
             Ok(c) => c,
             Err(e) => return Ok(Err(BadInput(e.to_string()))),
         };
         // The cache key is the file's content, as the mapper's.
         let sha256 = self.models.cache.is_some().then(|| sha256_hex(&bytes));
         let query = QueryImage { name, image: &image, sha256 };
-        let (mut report, pose, details) = localize(self.map, self.models, self.config, self.disabled, &query, &camera, source == IntrinsicsSource::File)
+        let (mut report, pose, details) = localize(self.map, self.models, self.config, self.disabled, &query, &camera, matches!(source, IntrinsicsSource::File | IntrinsicsSource::Map))
             .with_context(|| format!("cannot localize {}", path.display()))?;
         report.timings_ms.insert("decode".into(), decode_ms);
         // Decode to pose, without the pictures of --viz.

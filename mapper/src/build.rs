@@ -7,7 +7,7 @@ use clap::builder::NonEmptyStringValueParser;
 use clap::Args;
 
 use shared::camera::read_intrinsics;
-use shared::features::{default_extractor_names, ExtractionConfig};
+use shared::features::default_extractor_names;
 use shared::image::file_name;
 use shared::mapping::{self, KnownPoses, MapSettings, MappingModels, PairSelection};
 use shared::model_runtime::ModelCatalog;
@@ -38,12 +38,8 @@ pub struct BuildArgs {
     /// `exhaustive`, `retrieval:K` or `auto` (exhaustive up to 40 images).
     #[arg(long, default_value = "auto")]
     pairs: PairSelection,
-    /// Longest image side the networks see.
-    #[arg(long, default_value_t = 1024)]
-    max_image_size: u32,
-    /// Keypoints per extractor and image.
-    #[arg(long, default_value_t = 4096)]
-    max_keypoints: usize,
+    #[command(flatten)]
+    extraction: cli::ExtractionArgs,
     /// Words of the VLAD codebook (when no global descriptor model is configured).
     #[arg(long, default_value_t = 64)]
     vlad_words: usize,
@@ -74,8 +70,7 @@ pub fn run(args: BuildArgs) -> Result<()> {
     }
     let catalog = ModelCatalog::resolve_dir(args.models.as_deref()).map(|d| ModelCatalog::load(&d)).transpose()?;
     let names = if args.features.is_empty() { default_extractor_names(catalog.as_ref()) } else { args.features.clone() };
-    let extraction = ExtractionConfig { max_image_size: args.max_image_size, max_keypoints: args.max_keypoints, ..Default::default() };
-    let settings = MapSettings { images_folder: args.images.clone(), extraction, pairs: args.pairs, vlad_words: args.vlad_words };
+    let settings = MapSettings { images_folder: args.images.clone(), extraction: (&args.extraction).into(), pairs: args.pairs, vlad_words: args.vlad_words };
     let models = MappingModels::load(catalog.as_ref(), &names, &settings.extraction)?;
     let intrinsics = args.intrinsics.as_deref().map(read_intrinsics).transpose()?.unwrap_or_default();
     let known_poses = args.poses.as_ref().map(|p| shared::geometry::read_poses(p).map(|poses| KnownPoses { file: p.clone(), poses })).transpose()?;

@@ -218,6 +218,24 @@ impl Camera {
         c
     }
 
+    /// The same camera with its first radial coefficient set to `k1` (SIMPLE_RADIAL,
+    /// RADIAL, OPENCV); `None` for the pinhole models, which have none.
+    pub fn with_radial_k1(&self, k1: f64) -> Option<Camera> {
+        let index = match self.model {
+            CameraModel::SimplePinhole | CameraModel::Pinhole => return None,
+            CameraModel::SimpleRadial | CameraModel::Radial => 3,
+            CameraModel::OpenCv => 4,
+        };
+        let mut c = self.clone();
+        c.params[index] = k1;
+        Some(c)
+    }
+
+    /// The first radial coefficient (0 for the pinhole models).
+    pub fn radial_k1(&self) -> f64 {
+        self.projection().k1
+    }
+
     /// True when the camera is for an image of exactly this size.
     pub fn fits_image(&self, width: u32, height: u32) -> bool {
         self.width == width && self.height == height
@@ -228,13 +246,18 @@ impl Camera {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum IntrinsicsSource {
+    /// A line of the intrinsics file given by the user, used as given.
     File,
+    /// The EXIF 35 mm focal length, a guess that SfM or the localizer refines.
     Exif,
+    /// 1.2 x the longest side, a guess that SfM or the localizer refines.
     Default,
+    /// (Queries only) the map's calibration of the camera the EXIF names.
+    Map,
 }
 
 impl IntrinsicsSource {
-    pub const ALL: [IntrinsicsSource; 3] = [IntrinsicsSource::File, IntrinsicsSource::Exif, IntrinsicsSource::Default];
+    pub const ALL: [IntrinsicsSource; 4] = [IntrinsicsSource::File, IntrinsicsSource::Exif, IntrinsicsSource::Default, IntrinsicsSource::Map];
 
     /// The name in reports and bundles (as serialised).
     pub fn name(self) -> &'static str {
@@ -242,6 +265,7 @@ impl IntrinsicsSource {
             IntrinsicsSource::File => "file",
             IntrinsicsSource::Exif => "exif",
             IntrinsicsSource::Default => "default",
+            IntrinsicsSource::Map => "map",
         }
     }
 
@@ -280,15 +304,29 @@ pub fn format_intrinsics_line(name: &str, c: &Camera) -> String {
     format!("{name} {} {} {} {}", c.model.name(), c.width, c.height, params.join(" "))
 }
 
+fn read_exif(path: &Path) -> Option<exif::Exif> {
+    let file = std::fs::File::open(path).ok()?;
+    exif::Reader::new().read_from_container(&mut std::io::BufReader::new(file)).ok()
+}
+
 /// Focal length in pixels from EXIF (35 mm equivalent focal length), for an image whose
 /// oriented size is `width` x `height`.
 pub fn exif_focal_px(path: &Path, width: u32, height: u32) -> Option<f64> {
-    let file = std::fs::File::open(path).ok()?;
-    let mut reader = std::io::BufReader::new(file);
-    let exif = exif::Reader::new().read_from_container(&mut reader).ok()?;
+    let exif = read_exif(path)?;
     let f35 = exif.get_field(exif::Tag::FocalLengthIn35mmFilm, exif::In::PRIMARY)?.value.get_uint(0)? as f64;
     // A 35 mm frame is 36 mm wide: the longest side spans 36 mm at this focal.
     (f35 > 0.0).then(|| f35 / 36.0 * width.max(height) as f64)
+}
+
+/// The camera an image was taken with, as its EXIF names it: make, model, focal length
+/// and image size (`Canon|Canon EOS 5D|24/1|1536x1024`). Two images with the same key
+/// share a calibration. `None` without a make and model.
+pub fn exif_camera_key(path: &Path, width: u32, height: u32) -> Option<String> {
+    let exif = read_exif(path)?;
+    let text = |tag| exif.get_field(tag, exif::In::PRIMARY).map(|f| f.display_value().to_string().trim_matches('"').trim().to_string());
+    let (make, model) = (text(exif::Tag::Make)?, text(exif::Tag::Model)?);
+    let focal = text(exif::Tag::FocalLength).unwrap_or_default();
+    (!make.is_empty() || !model.is_empty()).then(|| format!("{make}|{model}|{focal}|{width}x{height}"))
 }
 
 /// The camera for an image: from the intrinsics file when it has a line (checked against
@@ -318,7 +356,7 @@ pub fn camera_for_image(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     #[test]
@@ -360,5 +398,45 @@ mod tests {
         let m: BTreeMap<String, Camera> = [("x.jpg".to_string(), Camera::simple_radial(100, 50, 80.0))].into();
         let e = camera_for_image("x.jpg", Path::new("x.jpg"), 200, 100, &m).unwrap_err().to_string();
         assert!(e.contains("100x50") && e.contains("200x100"), "{e}");
+    }
+
+    /// A `width` x `height` JPEG whose EXIF names a camera (make, model, focal length), as
+    /// a phone or a survey camera writes it.
+    pub(crate) fn jpeg_with_exif(path: &Path, width: u32, height: u32, make: &str, model: &str, focal_mm: u32) {
+        use exif::experimental::Writer;
+        use exif::{Field, In, Rational, Tag, Value};
+        let fields = [
+            Field { tag: Tag::Make, ifd_num: In::PRIMARY, value: Value::Ascii(vec![make.as_bytes().to_vec()]) },
+            Field { tag: Tag::Model, ifd_num: In::PRIMARY, value: Value::Ascii(vec![model.as_bytes().to_vec()]) },
+            Field { tag: Tag::FocalLength, ifd_num: In::PRIMARY, value: Value::Rational(vec![Rational { num: focal_mm, denom: 1 }]) },
+        ];
+        let mut writer = Writer::new();
+        fields.iter().for_each(|f| writer.push_field(f));
+        let mut tiff = std::io::Cursor::new(Vec::new());
+        writer.write(&mut tiff, false).unwrap();
+        let mut jpeg = Vec::new();
+        ::image::RgbImage::from_pixel(width, height, ::image::Rgb([90, 120, 150])).write_to(&mut std::io::Cursor::new(&mut jpeg), ::image::ImageFormat::Jpeg).unwrap();
+        // An APP1 segment with the EXIF, right after the start-of-image marker.
+        let payload: Vec<u8> = b"Exif\0\0".iter().copied().chain(tiff.into_inner()).collect();
+        let mut out = jpeg[..2].to_vec();
+        out.extend([0xFF, 0xE1]);
+        out.extend(((payload.len() + 2) as u16).to_be_bytes());
+        out.extend(payload);
+        out.extend(&jpeg[2..]);
+        std::fs::write(path, out).unwrap();
+    }
+
+    #[test]
+    fn the_exif_names_the_camera_with_its_size() {
+        let dir = tempfile::tempdir().unwrap();
+        let (a, b, c) = (dir.path().join("a.jpg"), dir.path().join("b.jpg"), dir.path().join("c.jpg"));
+        jpeg_with_exif(&a, 64, 48, "Survey", "S1", 24);
+        jpeg_with_exif(&b, 64, 48, "Survey", "S1", 35);
+        let key = exif_camera_key(&a, 64, 48).expect("a key");
+        assert!(key.contains("Survey") && key.contains("S1") && key.ends_with("64x48"), "{key}");
+        assert_ne!(exif_camera_key(&b, 64, 48), Some(key.clone()), "another focal is another calibration");
+        assert_ne!(exif_camera_key(&a, 48, 64), Some(key), "another size too");
+        std::fs::write(&c, b"no exif").unwrap();
+        assert_eq!(exif_camera_key(&c, 64, 48), None);
     }
 }

@@ -8,6 +8,37 @@ use std::time::{Duration, Instant};
 
 use indicatif::{ProgressBar, ProgressStyle};
 
+use crate::features::{DescriptorScore, ExtractionConfig};
+
+/// The feature extraction settings a map is built with (the rest keep their defaults).
+#[derive(clap::Args, Debug, Clone)]
+pub struct ExtractionArgs {
+    /// Longest image side the networks see.
+    #[arg(long, default_value_t = 1024)]
+    pub max_image_size: u32,
+    /// Keypoints per extractor and image.
+    #[arg(long, default_value_t = 4096)]
+    pub max_keypoints: usize,
+    /// The score s of the enhanced R2D2 descriptor d' = d x s (Eq. 2), for `-enhanced` extractors.
+    #[arg(long, value_enum, default_value = "reliability")]
+    pub descriptor_score: DescriptorScore,
+    /// Use s as it is, in [detection threshold, 1], instead of rescaled to [0, 1].
+    #[arg(long)]
+    pub descriptor_score_raw: bool,
+}
+
+impl From<&ExtractionArgs> for ExtractionConfig {
+    fn from(a: &ExtractionArgs) -> Self {
+        ExtractionConfig {
+            max_image_size: a.max_image_size,
+            max_keypoints: a.max_keypoints,
+            descriptor_score: a.descriptor_score,
+            descriptor_score_rescaled: !a.descriptor_score_raw,
+            ..Default::default()
+        }
+    }
+}
+
 /// A bar of `len` steps labelled `what`.
 pub fn bar(len: usize, what: &str, quiet: bool) -> ProgressBar {
     if quiet {

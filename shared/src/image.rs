@@ -139,6 +139,14 @@ pub fn fit_longest_side(width: u32, height: u32, max_side: u32) -> (u32, u32) {
     (((width as f64 * s).round() as u32).max(1), ((height as f64 * s).round() as u32).max(1))
 }
 
+/// Original pixels per pixel of the image resized to a longest side of `max_side` (1 when
+/// it is not resized): the factor from the resolution features were found at to the
+/// original one.
+pub fn resize_factor(width: u32, height: u32, max_side: u32) -> f64 {
+    let (w, h) = fit_longest_side(width, height, max_side);
+    width.max(height) as f64 / w.max(h).max(1) as f64
+}
+
 /// Resizes to exactly `width` x `height` (aspect ratio not kept), e.g. for fixed-size networks.
 pub fn resize_exact(image: &RgbImage, width: u32, height: u32) -> Resized {
     let (w, h) = image.dimensions();

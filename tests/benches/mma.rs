@@ -13,7 +13,7 @@ use std::time::Instant;
 use nalgebra::Matrix3;
 use rand::{Rng, SeedableRng};
 use shared::evaluation::{accuracy_at, covisible, match_errors};
-use shared::features::{build_extractors, enhance_descriptors, ExtractionConfig, FeatureSet};
+use shared::features::{build_extractors, enhance_descriptors, DescriptorScore, ExtractionConfig, FeatureSet};
 use shared::image::{apply_photometric, resize_to_longest_side, warp_homography, Photometric};
 use shared::model_runtime::ModelCatalog;
 use integration_tests::plot::{line_panels, Panel, Series};
@@ -90,23 +90,30 @@ fn main() {
             f
         })
         .collect();
-    // The enhanced descriptor on the same keypoints (exactly what `r2d2-enhanced` extracts).
-    let enhanced: Vec<FeatureSet> = features[0]
-        .iter()
-        .map(|f| {
-            let mut e = f.clone();
-            enhance_descriptors(&mut e, config.descriptor_score);
-            e
+    // The enhanced descriptor (Eq. 2) on the same keypoints, exactly what `r2d2-enhanced`
+    // extracts, in each reading of s: reliability, repeatability or their product, as they
+    // are (in [floor, 1], the floor being the detection threshold) or rescaled to [0, 1].
+    let readings: Vec<(String, Vec<FeatureSet>)> = [DescriptorScore::Reliability, DescriptorScore::Repeatability, DescriptorScore::Product]
+        .into_iter()
+        .flat_map(|score| [false, true].map(|rescaled| (score, rescaled)))
+        .map(|(score, rescaled)| {
+            let reading = ExtractionConfig { descriptor_score: score, descriptor_score_rescaled: rescaled, ..config.clone() };
+            let name = format!("r2d2-enhanced ({score:?}{})", if rescaled { ", rescaled" } else { "" }).to_lowercase();
+            let sets = features[0]
+                .iter()
+                .map(|f| {
+                    let mut e = f.clone();
+                    enhance_descriptors(&mut e, &reading);
+                    e
+                })
+                .collect();
+            (name, sets)
         })
         .collect();
 
-    let methods: Vec<(&str, Vec<&Vec<FeatureSet>>)> = vec![
-        ("r2d2", vec![&features[0]]),
-        ("r2d2-enhanced", vec![&enhanced]),
-        ("disk", vec![&features[1]]),
-        ("r2d2+disk", vec![&features[0], &features[1]]),
-        ("classic", vec![&features[2]]),
-    ];
+    let mut methods: Vec<(&str, Vec<&Vec<FeatureSet>>)> = vec![("r2d2", vec![&features[0]])];
+    methods.extend(readings.iter().map(|(name, sets)| (name.as_str(), vec![sets])));
+    methods.extend([("disk", vec![&features[1]]), ("r2d2+disk", vec![&features[0], &features[1]]), ("classic", vec![&features[2]])]);
     // mma[method][category] = (sum of per-pair accuracies per threshold, pairs, matches)
     let mut mma: BTreeMap<(String, String), (Vec<f64>, usize, usize)> = BTreeMap::new();
     for (name, sets) in &methods {

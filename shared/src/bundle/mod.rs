@@ -8,7 +8,7 @@
 //! | `labels` | `label_id` INTEGER PRIMARY KEY, `name`, `dynamic` (0/1): the segmentation model's classes |
 //! | `cameras` | `camera_id` INTEGER PRIMARY KEY, `model` (COLMAP name), `width`, `height`, `params` (f64 blob, COLMAP order and pixel convention) |
 //! | `extractors` | `extractor_id` INTEGER PRIMARY KEY, `name`, `dim`, `fingerprint` (model sha256 and settings) |
-//! | `images` | `image_id` INTEGER PRIMARY KEY, `name` (relative to the image folder), `camera_id`, `registered` (0/1), `qw qx qy qz tx ty tz` (world-to-camera; NULL when not registered), `content_sha256`, `intrinsics_source` (file/exif/default) |
+//! | `images` | `image_id` INTEGER PRIMARY KEY, `name` (relative to the image folder), `camera_id`, `registered` (0/1), `qw qx qy qz tx ty tz` (world-to-camera; NULL when not registered), `content_sha256`, `intrinsics_source` (file/exif/default), `exif_camera` (make, model, focal and size from EXIF; NULL without) |
 //! | `keypoints` | (`image_id`, `extractor_id`) PRIMARY KEY, `count`, `xy` (f32 x,y pairs, toolkit pixel convention: centre of the top-left pixel at 0,0), `scale` (f32), `scores` (f32 triples: score, reliability, repeatability), `labels` (u8, 255 = none), `point_ids` (i64, -1 = not in a 3D point) |
 //! | `descriptors` | (`image_id`, `extractor_id`) PRIMARY KEY, `dim`, `data` (f16 rows) |
 //! | `points3d` | `point_id` INTEGER PRIMARY KEY, `x y z`, `r g b`, `reprojection_error` (px), `label` (majority over the track, 255 = none), `vote_share` (fraction of the track with that label), `num_observations` |
@@ -48,6 +48,9 @@ pub struct BuildConfig {
     /// Longest image side the networks saw.
     pub max_image_size: u32,
     pub max_keypoints: usize,
+    /// The reading of s in the enhanced R2D2 descriptor (Eq. 2), for `-enhanced` extractors.
+    pub descriptor_score: crate::features::DescriptorScore,
+    pub descriptor_score_rescaled: bool,
     /// The pair selection (`auto`, `exhaustive`, `retrieval:K`) and the pairs it gave.
     pub pairs: String,
     pub num_pairs: usize,
@@ -87,6 +90,9 @@ pub struct MapImage {
     pub pose: Option<Pose>,
     pub content_sha256: String,
     pub intrinsics_source: IntrinsicsSource,
+    /// The camera as its EXIF names it ([`crate::camera::exif_camera_key`]), so that a
+    /// query from the same camera can use the map's calibration of it.
+    pub exif_camera: Option<String>,
     /// One entry per extractor, in the order of [`MapBundle::extractors`].
     pub features: Vec<ImageFeatures>,
 }

@@ -165,7 +165,7 @@ impl Reader<'_> {
 
     fn images(&self) -> Result<Vec<MapImage>> {
         let mut images: Vec<MapImage> = Vec::new();
-        let sql = "SELECT image_id, name, camera_id, registered, qw, qx, qy, qz, tx, ty, tz, content_sha256, intrinsics_source FROM images ORDER BY image_id";
+        let sql = "SELECT image_id, name, camera_id, registered, qw, qx, qy, qz, tx, ty, tz, content_sha256, intrinsics_source, exif_camera FROM images ORDER BY image_id";
         self.for_each_row("images", sql, |row| {
             let (_, name) = self.sequential_id(row, "images", "image", images.len())?;
             let place = || name.clone();
@@ -192,6 +192,7 @@ impl Reader<'_> {
                 pose,
                 content_sha256: self.get(row, 11, &place)?,
                 intrinsics_source,
+                exif_camera: self.get(row, 13, &place)?,
                 features: Vec::new(),
             });
             Ok(())

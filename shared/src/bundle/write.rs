@@ -15,7 +15,7 @@ CREATE TABLE cameras (camera_id INTEGER PRIMARY KEY, model TEXT NOT NULL, width 
 CREATE TABLE extractors (extractor_id INTEGER PRIMARY KEY, name TEXT NOT NULL UNIQUE, dim INTEGER NOT NULL, fingerprint TEXT NOT NULL);
 CREATE TABLE images (image_id INTEGER PRIMARY KEY, name TEXT NOT NULL UNIQUE, camera_id INTEGER NOT NULL REFERENCES cameras,
     registered INTEGER NOT NULL, qw REAL, qx REAL, qy REAL, qz REAL, tx REAL, ty REAL, tz REAL,
-    content_sha256 TEXT NOT NULL, intrinsics_source TEXT NOT NULL);
+    content_sha256 TEXT NOT NULL, intrinsics_source TEXT NOT NULL, exif_camera TEXT);
 CREATE TABLE keypoints (image_id INTEGER NOT NULL REFERENCES images, extractor_id INTEGER NOT NULL REFERENCES extractors,
     count INTEGER NOT NULL, xy BLOB NOT NULL, scale BLOB NOT NULL, scores BLOB NOT NULL, labels BLOB NOT NULL, point_ids BLOB NOT NULL,
     PRIMARY KEY (image_id, extractor_id));
@@ -74,7 +74,7 @@ impl MapBundle {
 
     /// Images with their keypoints, descriptors and global descriptors.
     fn write_images(&self, tx: &Transaction) -> rusqlite::Result<()> {
-        let mut ins_img = tx.prepare("INSERT INTO images VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13)")?;
+        let mut ins_img = tx.prepare("INSERT INTO images VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14)")?;
         let mut ins_kp = tx.prepare("INSERT INTO keypoints VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8)")?;
         let mut ins_desc = tx.prepare("INSERT INTO descriptors VALUES (?1, ?2, ?3, ?4)")?;
         let mut ins_g = tx.prepare("INSERT INTO global_descriptors VALUES (?1, ?2)")?;
@@ -83,7 +83,8 @@ impl MapBundle {
                 Some(p) => (p.qvec().map(Some), p.tvec().map(Some)),
                 None => ([None; 4], [None; 3]),
             };
-            ins_img.execute(params![id as i64, im.name, im.camera_id, im.pose.is_some() as i64, q[0], q[1], q[2], q[3], t[0], t[1], t[2], im.content_sha256, im.intrinsics_source.name()])?;
+            let source = im.intrinsics_source.name();
+            ins_img.execute(params![id as i64, im.name, im.camera_id, im.pose.is_some() as i64, q[0], q[1], q[2], q[3], t[0], t[1], t[2], im.content_sha256, source, im.exif_camera])?;
             for (x, f) in im.features.iter().enumerate() {
                 let k = &f.features.keypoints;
                 let xy: Vec<f32> = k.iter().flat_map(|p| [p.x, p.y]).collect();

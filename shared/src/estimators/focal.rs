@@ -1,7 +1,7 @@
-//! Focal length search for PnP: the focal scale whose pose, refined on the inliers,
-//! reprojects them best, then RANSAC again with that camera, in rounds. Queries without
-//! known intrinsics get their focal found this way; a focal known only approximately may
-//! be refined within a tolerance.
+//! Intrinsics search for PnP: the focal scale (then the radial distortion) whose pose,
+//! refined on the inliers, reprojects them best, then RANSAC again with that camera, in
+//! rounds. Queries without known intrinsics get their focal and one radial coefficient
+//! found this way; a focal known only approximately may be refined within a tolerance.
 
 use nalgebra::Vector3;
 
@@ -99,6 +99,82 @@ pub fn focal_search_ranges(focal_known: bool, estimate_unknown: bool, tolerance:
     }
 }
 
+/// The range of the first radial coefficient searched for an unknown camera (SIMPLE_RADIAL
+/// k, in normalised image coordinates): wide-angle lenses have about -0.2, phone cameras
+/// about -0.05 to 0.05.
+pub const UNKNOWN_RADIAL_RANGE: (f64, f64) = (-0.3, 0.3);
+/// The focal is searched with the distortion within this factor either way of the focal
+/// found without it.
+pub const RADIAL_FOCAL_RANGE: f64 = 1.2;
+
+/// The first radial coefficient and focal factor (of `camera`) that score best together:
+/// the pose refined on the inliers with that camera, every correspondence scored by its
+/// squared reprojection error capped at `max_error_px` squared (MSAC). All
+/// correspondences count, not only the inliers: the inliers found without distortion are
+/// the central ones, where k matters least, and the peripheral ones rejoin as k comes
+/// right. Focal and distortion trade against each other, so they are searched together:
+/// a 13 x 13 grid over k in [`UNKNOWN_RADIAL_RANGE`] and the focal within
+/// [`RADIAL_FOCAL_RANGE`], then a 7 x 7 grid around the best at a sixth of the steps.
+pub fn search_radial_and_focal(camera: &Camera, pixels: &[(f64, f64)], points: &[Vector3<f64>], inliers: &[bool], pose: &Pose, max_error_px: f64) -> Option<(f64, f64)> {
+    let (ip, ipts): (Vec<(f64, f64)>, Vec<Vector3<f64>>) = inliers.iter().zip(pixels.iter().zip(points)).filter(|(&inlier, _)| inlier).map(|(_, (&px, &pt))| (px, pt)).unzip();
+    let cap = max_error_px * max_error_px;
+    let score = |k1: f64, log_focal: f64| {
+        let cam = camera.with_focal_scale(log_focal.exp()).with_radial_k1(k1)?;
+        let p = refine_pose(&cam, &ip, &ipts, pose, 30);
+        let sum: f64 = pixels
+            .iter()
+            .zip(points)
+            .map(|(&(u, v), x)| cam.project(&p.transform(x)).map(|q| ((q.x - u).powi(2) + (q.y - v).powi(2)).min(cap)).unwrap_or(cap))
+            .sum();
+        Some(sum)
+    };
+    let (k_range, f_range) = (UNKNOWN_RADIAL_RANGE, (1.0 / RADIAL_FOCAL_RANGE).ln()..=RADIAL_FOCAL_RANGE.ln());
+    let (k_step, f_step) = ((k_range.1 - k_range.0) / 12.0, (f_range.end() - f_range.start()) / 12.0);
+    let grid = |k0: f64, f0: f64, ks: f64, fs: f64, half: i32| -> Option<(f64, f64, f64)> {
+        let mut best: Option<(f64, f64, f64)> = None;
+        for i in -half..=half {
+            for j in -half..=half {
+                let k = (k0 + ks * i as f64).clamp(k_range.0, k_range.1);
+                let f = (f0 + fs * j as f64).clamp(*f_range.start(), *f_range.end());
+                let e = score(k, f)?;
+                if best.is_none_or(|b| e < b.0) {
+                    best = Some((e, k, f));
+                }
+            }
+        }
+        best
+    };
+    let (_, k, f) = grid(0.5 * (k_range.0 + k_range.1), 0.0, k_step, f_step, 6)?;
+    let (_, k, f) = grid(k, f, k_step / 6.0, f_step / 6.0, 3)?;
+    Some((k, f.exp()))
+}
+
+/// The radial distortion of an unknown camera, searched with its focal on the inliers of
+/// `result` (found with `camera`), kept when RANSAC with the new camera keeps its inliers
+/// (within [`FOCAL_SEARCH_MAX_INLIER_LOSS`]). Returns the camera found (none if it was not
+/// kept) and the RANSAC result that goes with it.
+pub fn search_distortion(
+    camera: &Camera,
+    pixels: &[(f64, f64)],
+    points: &[Vector3<f64>],
+    result: RansacReport<Pose>,
+    opts: &RansacOptions,
+    scoring: &Scoring,
+    min_inliers: usize,
+) -> (Option<Camera>, RansacReport<Pose>) {
+    if result.num_inliers < min_inliers {
+        return (None, result);
+    }
+    let found = search_radial_and_focal(camera, pixels, points, &result.inliers, &result.model, opts.max_error_px);
+    let Some(cam) = found.and_then(|(k1, factor)| camera.with_focal_scale(factor).with_radial_k1(k1)) else {
+        return (None, result);
+    };
+    match estimate_absolute_pose(&cam, pixels, points, opts, scoring) {
+        Some(r) if r.num_inliers as f64 >= (1.0 - FOCAL_SEARCH_MAX_INLIER_LOSS) * result.num_inliers as f64 => (Some(cam), r),
+        _ => (None, result),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -153,5 +229,39 @@ mod tests {
         let depth = 32.5;
         assert!(result.model.position_error(&pose) < 0.02 * depth, "position error {}", result.model.position_error(&pose));
         assert!(result.model.rotation_error_deg(&pose) < 0.5, "rotation error {}", result.model.rotation_error_deg(&pose));
+    }
+
+    /// A wide-angle camera (k = -0.18) whose focal and distortion are unknown: the pose,
+    /// the focal and k come back.
+    #[test]
+    fn an_unknown_radial_distortion_is_found_after_the_focal() {
+        use rand::Rng;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(33);
+        let guess = Camera::simple_radial(1200, 800, crate::camera::DEFAULT_FOCAL_FACTOR * 1200.0);
+        let truth = guess.with_focal_scale(0.62).with_radial_k1(-0.18).unwrap();
+        let pose = synthetic::random_pose(&mut rng);
+        let noise = rand_distr::Normal::new(0.0, 0.5).unwrap();
+        let (mut pixels, mut points) = (Vec::new(), Vec::new());
+        for k in 0..500 {
+            let px = (rng.random_range(0.0..1199.0), rng.random_range(0.0..799.0));
+            let n = truth.unproject(px.0, px.1);
+            points.push(pose.inverse().transform(&(Vector3::new(n.x, n.y, 1.0) * rng.random_range(4.0..15.0))));
+            pixels.push(if k % 5 == 0 {
+                (rng.random_range(0.0..1199.0), rng.random_range(0.0..799.0))
+            } else {
+                use rand_distr::Distribution;
+                (px.0 + noise.sample(&mut rng), px.1 + noise.sample(&mut rng))
+            });
+        }
+        let opts = RansacOptions::default();
+        let first = estimate_absolute_pose(&guess, &pixels, &points, &opts, &Scoring::Inliers).expect("a pose with the guess");
+        let (focal_camera, result) = search_focal(&guess, &pixels, &points, first, &focal_search_ranges(false, true, 0.0), &opts, &Scoring::Inliers, 12);
+        let focal_camera = focal_camera.unwrap_or(guess);
+        let (camera, result) = search_distortion(&focal_camera, &pixels, &points, result, &opts, &Scoring::Inliers, 12);
+        let camera = camera.expect("the distortion search keeps a camera");
+        assert!((camera.radial_k1() + 0.18).abs() < 0.02, "k1 {}", camera.radial_k1());
+        assert!((camera.mean_focal() / truth.mean_focal() - 1.0).abs() < 0.01, "focal {} against {}", camera.mean_focal(), truth.mean_focal());
+        assert!(result.model.position_error(&pose) < 0.01 * 9.5, "position error {}", result.model.position_error(&pose));
+        assert!(result.num_inliers >= 390, "{} inliers", result.num_inliers);
     }
 }

@@ -33,7 +33,7 @@ pub mod refine;
 #[cfg(test)]
 pub(crate) mod synthetic;
 
-pub use focal::{focal_search_ranges, search_focal};
+pub use focal::{focal_search_ranges, search_distortion, search_focal};
 pub use homography::{estimate_homography, estimate_homography_scored, homography_dlt, transfer_error_sq, HomographyEstimator};
 pub use p3p::p3p;
 pub use pnp::{estimate_absolute_pose, AbsolutePoseEstimator, PoseHypothesis};

@@ -373,4 +373,39 @@ mod tests {
         let false_inliers = r.inliers.iter().zip(&s.is_inlier).filter(|(a, b)| **a && !**b).count();
         assert!(false_inliers <= 2, "{false_inliers}");
     }
+
+    /// Two groups of matches, each consistent with its own pose: 120 with small weights
+    /// (mu = 0.05, a poorly ranked retrieval), 80 with mu = 1, and 50 outliers. Counting
+    /// inliers (Eq. 5) picks the larger group's pose; the weighted indicator (Eq. 6), which
+    /// shrinks the small-weight matches' threshold to 0.4 px, picks the other one.
+    #[test]
+    fn weights_change_which_pose_wins() {
+        use crate::estimators::synthetic::{random_pose, visible_point};
+        use rand::Rng;
+        let cam = &cameras()[1];
+        let mut rng = ChaCha8Rng::seed_from_u64(61);
+        let (pose_a, pose_b) = (random_pose(&mut rng), random_pose(&mut rng));
+        let noise = rand_distr::Normal::new(0.0, 0.3).unwrap();
+        let (mut pixels, mut points, mut mu) = (Vec::new(), Vec::new(), Vec::new());
+        for (pose, n, weight) in [(&pose_a, 120, 0.05), (&pose_b, 80, 1.0)] {
+            for _ in 0..n {
+                use rand_distr::Distribution;
+                let (x, px, _) = visible_point(&mut rng, cam, pose);
+                pixels.push((px.0 + noise.sample(&mut rng), px.1 + noise.sample(&mut rng)));
+                points.push(x);
+                mu.push(weight);
+            }
+        }
+        for _ in 0..50 {
+            let (x, _, _) = visible_point(&mut rng, cam, &pose_a);
+            pixels.push((rng.random_range(0.0..799.0), rng.random_range(0.0..599.0)));
+            points.push(x);
+            mu.push(0.5);
+        }
+        let opts = RansacOptions::default();
+        let plain = estimate_absolute_pose(cam, &pixels, &points, &opts, &Scoring::Inliers).unwrap();
+        let weighted = estimate_absolute_pose(cam, &pixels, &points, &opts, &Scoring::Weighted(mu)).unwrap();
+        assert!(plain.model.position_error(&pose_a) < 0.05 && plain.model.rotation_error_deg(&pose_a) < 0.2, "plain: {:?}", plain.model);
+        assert!(weighted.model.position_error(&pose_b) < 0.05 && weighted.model.rotation_error_deg(&pose_b) < 0.2, "weighted: {:?}", weighted.model);
+    }
 }

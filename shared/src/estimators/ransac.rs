@@ -38,8 +38,8 @@ pub struct RansacOptions {
     pub seed: u64,
     pub local_optimization: bool,
     /// With [`Scoring::Weighted`], draw minimal samples with probability proportional to
-    /// mu (the paper's "bias sampling"). Off by default: on the sacre_coeur leave-one-out
-    /// with known intrinsics it localized 5/10 against 6/10 without it.
+    /// mu (the paper's "bias sampling"). Off by default for the estimator; the localizer
+    /// sets it from `LocalizerConfig::weighted_sampling`.
     #[serde(default)]
     pub weighted_sampling: bool,
 }

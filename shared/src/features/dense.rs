@@ -281,7 +281,7 @@ impl DenseExtractor {
         }
         l2_normalize_rows(&mut set.descriptors, self.dim);
         if self.enhanced {
-            super::enhance_descriptors(&mut set, self.config.descriptor_score);
+            super::enhance_descriptors(&mut set, &self.config);
         }
         set
     }
@@ -326,6 +326,9 @@ impl LocalFeatureExtractor for DenseExtractor {
         }
         if self.enhanced {
             f += &format!(":{:?}", c.descriptor_score);
+            if c.descriptor_score_rescaled {
+                f += ":rescaled";
+            }
         }
         f
     }

@@ -77,6 +77,7 @@ impl FeatureSet {
 /// Which keypoint score `s` multiplies the R2D2 descriptor in the enhanced descriptor d' = d x s (Eq. 2).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
+#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
 pub enum DescriptorScore {
     #[default]
     Reliability,
@@ -91,6 +92,27 @@ impl DescriptorScore {
             DescriptorScore::Repeatability => k.repeatability,
             DescriptorScore::Product => k.reliability * k.repeatability,
         }
+    }
+
+    /// The smallest score a kept keypoint can have: the detection thresholds of `config`.
+    pub fn floor(self, config: &ExtractionConfig) -> f32 {
+        match self {
+            DescriptorScore::Reliability => config.reliability_threshold,
+            DescriptorScore::Repeatability => config.repeatability_threshold,
+            DescriptorScore::Product => config.reliability_threshold * config.repeatability_threshold,
+        }
+    }
+
+    /// The weight s of Eq. 2 for keypoint `k`: the score itself, or with `rescaled` the
+    /// score above its floor as a fraction of what lies above it, (s - floor) / (1 - floor),
+    /// so that the weights span [0, 1] instead of [floor, 1].
+    pub fn weight(self, k: &Keypoint, config: &ExtractionConfig) -> f32 {
+        let s = self.of(k);
+        if !config.descriptor_score_rescaled {
+            return s;
+        }
+        let floor = self.floor(config);
+        ((s - floor) / (1.0 - floor).max(f32::EPSILON)).clamp(0.0, 1.0)
     }
 }
 
@@ -108,8 +130,15 @@ pub struct ExtractionConfig {
     pub repeatability_threshold: f32,
     /// R2D2: smallest pyramid level, as a fraction of the largest.
     pub min_pyramid_scale: f32,
-    /// R2D2-enhanced: which score multiplies the descriptor.
+    /// R2D2-enhanced: which score multiplies the descriptor ...
     pub descriptor_score: DescriptorScore,
+    /// ... and whether it is rescaled from [floor, 1] to [0, 1] ([`DescriptorScore::weight`]).
+    /// The default reading, reliability rescaled, matched best of the six (MMA@3 0.951
+    /// against 0.950 raw and 0.949 for plain R2D2; repeatability and the product 0.941 to
+    /// 0.943); raw, the reliability of kept keypoints is so close to 1 that d' = d x s
+    /// changed no pose on strecha. Localization with it equals plain R2D2's within the
+    /// seeds' spread on strecha and the synthetic scene.
+    pub descriptor_score_rescaled: bool,
 }
 
 impl Default for ExtractionConfig {
@@ -121,6 +150,7 @@ impl Default for ExtractionConfig {
             repeatability_threshold: 0.7,
             min_pyramid_scale: 0.3,
             descriptor_score: DescriptorScore::Reliability,
+            descriptor_score_rescaled: true,
         }
     }
 }
@@ -202,11 +232,12 @@ pub fn extract_all(extractors: &[Box<dyn LocalFeatureExtractor>], image: &RgbIma
 }
 
 /// The paper's enhanced R2D2 descriptor (Eq. 2): d' = d x s, with s the keypoint's
-/// descriptor score, applied in place to unit descriptors.
-pub fn enhance_descriptors(set: &mut FeatureSet, score: DescriptorScore) {
+/// descriptor score as `config` reads it ([`DescriptorScore::weight`]), applied in place
+/// to unit descriptors.
+pub fn enhance_descriptors(set: &mut FeatureSet, config: &ExtractionConfig) {
     let dim = set.dim;
     for (k, row) in set.keypoints.iter().zip(set.descriptors.chunks_mut(dim)) {
-        let s = score.of(k);
+        let s = config.descriptor_score.weight(k, config);
         row.iter_mut().for_each(|v| *v *= s);
     }
     set.extractor = format!("{}{ENHANCED_SUFFIX}", set.extractor.trim_end_matches(ENHANCED_SUFFIX));

@@ -6,6 +6,7 @@ use super::networks::NetworkOutputs;
 use super::stages::{select_candidates, semantic_consistency_weight};
 use super::{LocalizerConfig, MapIndex};
 use crate::estimators::{estimate_homography, RansacOptions};
+use crate::features::FeatureSet;
 use crate::matching::{match_feature_sets, Match, MatchOptions};
 use crate::retrieval::top_k_cosine;
 use crate::semantics::UNLABELED;
@@ -40,32 +41,56 @@ pub struct CandidateMatches {
     pub s_r: f64,
 }
 
+/// The SCW terms of one query-database pair (Eq. 1).
+#[derive(Clone, Debug, PartialEq)]
+pub struct PairScores {
+    /// Mutual nearest-neighbour matches per extractor (query keypoint, database keypoint).
+    pub per_extractor: Vec<Vec<Match>>,
+    pub matches: usize,
+    /// Homography inliers S_c (transfer error within `homography_threshold_px`, in the
+    /// database image's pixels), matches with one semantic label on both sides S_f, S_R.
+    pub s_c: usize,
+    pub s_f: usize,
+    pub s_r: f64,
+}
+
+/// Matches the query's feature sets to a database image's (one pair of sets per
+/// extractor, with the label of every keypoint) and scores the pair by SCW (Eq. 1).
+pub fn score_pair(query: &[(&FeatureSet, &[u8])], database: &[(&FeatureSet, &[u8])], homography_threshold_px: f64, config: &LocalizerConfig) -> PairScores {
+    let (mut src, mut dst, mut same_label) = (Vec::new(), Vec::new(), 0);
+    let mut per_extractor = Vec::with_capacity(query.len());
+    for (&(qf, ql), &(df, dl)) in query.iter().zip(database) {
+        let m = match_feature_sets(qf, df, &MatchOptions::default());
+        for mm in &m {
+            let (q, d) = (qf.keypoints[mm.query as usize], df.keypoints[mm.train as usize]);
+            src.push((q.x as f64, q.y as f64));
+            dst.push((d.x as f64, d.y as f64));
+            let (lq, ld) = (ql[mm.query as usize], dl[mm.train as usize]);
+            same_label += (lq != UNLABELED && lq == ld) as usize;
+        }
+        per_extractor.push(m);
+    }
+    let opts = RansacOptions { max_error_px: homography_threshold_px, seed: config.seed, max_iterations: HOMOGRAPHY_MAX_ITERATIONS, ..Default::default() };
+    let s_c = estimate_homography(&src, &dst, &opts).map(|r| r.num_inliers).unwrap_or(0);
+    let s_r = semantic_consistency_weight(s_c, same_label, config.scw_alpha1, config.scw_alpha2);
+    PairScores { per_extractor, matches: src.len(), s_c, s_f: same_label, s_r }
+}
+
 /// Matches the query to each retrieved image with the first `extractors` extractors, and
 /// scores each candidate by SCW (Eq. 1).
 pub fn match_candidates(map: &MapIndex, outputs: &NetworkOutputs, retrieved: &[(usize, f32)], extractors: usize, config: &LocalizerConfig) -> Vec<CandidateMatches> {
-    let (features, labels) = (&outputs.features, &outputs.labels);
+    let query: Vec<(&FeatureSet, &[u8])> = outputs.features.iter().zip(&outputs.labels).take(extractors).map(|(f, l)| (f, l.as_slice())).collect();
     retrieved
         .iter()
         .map(|&(image, global_score)| {
             let db = &map.bundle.images[image];
-            let (mut src, mut dst, mut same_label) = (Vec::new(), Vec::new(), 0);
-            let mut per_extractor = Vec::with_capacity(extractors);
-            for x in 0..extractors {
-                let m = match_feature_sets(&features[x], &db.features[x].features, &MatchOptions::default());
-                for mm in &m {
-                    let q = features[x].keypoints[mm.query as usize];
-                    let d = db.features[x].features.keypoints[mm.train as usize];
-                    src.push((q.x as f64, q.y as f64));
-                    dst.push((d.x as f64, d.y as f64));
-                    let (lq, ld) = (labels[x][mm.query as usize], db.features[x].labels[mm.train as usize]);
-                    same_label += (lq != UNLABELED && lq == ld) as usize;
-                }
-                per_extractor.push(m);
-            }
-            let opts = RansacOptions { max_error_px: config.homography_threshold_px, seed: config.seed, max_iterations: HOMOGRAPHY_MAX_ITERATIONS, ..Default::default() };
-            let s_c = estimate_homography(&src, &dst, &opts).map(|r| r.num_inliers).unwrap_or(0);
-            let s_r = semantic_consistency_weight(s_c, same_label, config.scw_alpha1, config.scw_alpha2);
-            CandidateMatches { image, global_score, per_extractor, matches: src.len(), s_c, s_f: same_label, s_r }
+            let database: Vec<(&FeatureSet, &[u8])> = db.features.iter().take(extractors).map(|f| (&f.features, f.labels.as_slice())).collect();
+            // The transfer error is in the database image's pixels; the threshold is given
+            // at the resolution its features were found at.
+            let db_camera = &map.bundle.cameras[&db.camera_id];
+            let scale = crate::image::resize_factor(db_camera.width, db_camera.height, map.bundle.config.max_image_size);
+            let scores = score_pair(&query, &database, config.homography_threshold_px * scale, config);
+            CandidateMatches { image, global_score, per_extractor: scores.per_extractor, matches: scores.matches, s_c: scores.s_c, s_f: scores.s_f, s_r: scores.s_r }
         })
         .collect()
 }
@@ -78,5 +103,46 @@ pub fn rank_candidates(candidates: &[CandidateMatches], with_scw: bool, config: 
         select_candidates(&weights, config.scw_keep, config.scw_min_ratio)
     } else {
         (0..candidates.len()).take(config.scw_keep).collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::features::Keypoint;
+    use rand::{Rng, SeedableRng};
+
+    /// A database image and a query related by a known homography: 60 keypoints seen in
+    /// both (the same descriptor, the query's at the homography's image of the
+    /// database's), 40 query keypoints matched to the wrong place, labels that agree on
+    /// 25 of the right and 10 of the wrong matches.
+    #[test]
+    fn s_c_counts_the_homography_inliers_and_s_f_the_matches_with_one_label() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(12);
+        let h = crate::geometry::similarity_about(320.0, 240.0, 10.0, 0.9);
+        let dim = 16;
+        let (mut query, mut database) = (FeatureSet::new("x", dim), FeatureSet::new("x", dim));
+        let (mut query_labels, mut database_labels) = (Vec::new(), Vec::new());
+        let at = |x: f64, y: f64| Keypoint { x: x as f32, y: y as f32, scale: 1.0, score: 1.0, reliability: 1.0, repeatability: 1.0 };
+        for k in 0..100 {
+            let d = (rng.random_range(20.0..620.0), rng.random_range(20.0..460.0));
+            let right = k < 60;
+            let q = if right { crate::geometry::apply_homography(&h, d.0, d.1).unwrap() } else { (rng.random_range(20.0..620.0), rng.random_range(20.0..460.0)) };
+            let descriptor: Vec<f32> = (0..dim).map(|_| rng.random_range(-1.0..1.0)).collect();
+            database.keypoints.push(at(d.0, d.1));
+            database.descriptors.extend(&descriptor);
+            query.keypoints.push(at(q.0, q.1));
+            query.descriptors.extend(&descriptor);
+            database_labels.push(1u8);
+            query_labels.push(if (right && k < 25) || (!right && k < 70) { 1 } else { 2 });
+        }
+        crate::features::l2_normalize_rows(&mut query.descriptors, dim);
+        crate::features::l2_normalize_rows(&mut database.descriptors, dim);
+        let config = LocalizerConfig::default();
+        let scores = score_pair(&[(&query, &query_labels)], &[(&database, &database_labels)], 3.0, &config);
+        assert_eq!(scores.matches, 100, "every keypoint finds its twin");
+        assert_eq!(scores.s_c, 60);
+        assert_eq!(scores.s_f, 35);
+        assert_eq!(scores.s_r, semantic_consistency_weight(60, 35, config.scw_alpha1, config.scw_alpha2));
     }
 }

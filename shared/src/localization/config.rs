@@ -3,6 +3,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::estimators::RansacOptions;
 use crate::{Error, Result};
 
 /// Stages that `--disable` can switch off (named in lower case: scw, scc, multi,
@@ -32,9 +33,13 @@ pub struct LocalizerConfig {
     pub scw_keep: usize,
     /// ... with S_R at least this fraction of the best.
     pub scw_min_ratio: f64,
-    /// Homography RANSAC threshold, pixels.
+    /// Homography RANSAC threshold, pixels at the resolution the features were found at
+    /// (the map's `max_image_size`).
     pub homography_threshold_px: f64,
-    /// PnP RANSAC threshold e_t, pixels (scaled by mu in weighted RANSAC, Eq. 6).
+    /// PnP RANSAC threshold e_t, pixels at the resolution the features were found at
+    /// (scaled by mu in weighted RANSAC, Eq. 6). Chosen over 4, 5.33 and 8 on strecha,
+    /// the synthetic scene and the sacre_coeur leave-one-out together (5.33 is 8 px of
+    /// the 1536 px strecha photos when features are found at 1024 px).
     pub pnp_threshold_px: f64,
     /// Pose clustering: centres within this fraction of the scene scale ...
     pub cluster_distance_fraction: f64,
@@ -42,7 +47,8 @@ pub struct LocalizerConfig {
     pub cluster_angle_deg: f64,
     /// A candidate's own pose needs this many inliers to take part in clustering.
     pub cluster_min_inliers: usize,
-    /// DCV: matches whose normalised adaptive ordinal cost exceeds this are removed.
+    /// DCV: matches whose normalised adaptive ordinal cost exceeds this are flagged (and
+    /// removed unless the pose found without them reprojects them within e_t).
     pub dcv_threshold: f64,
     /// A pose needs at least this many inliers.
     pub min_inliers: usize,
@@ -52,15 +58,21 @@ pub struct LocalizerConfig {
     /// length that minimises the inliers' reprojection error, from half to twice the guess,
     /// then twice more within 15 % of the estimate.
     pub estimate_unknown_focal: bool,
-    /// Intrinsics from a file: refine the focal length within this relative tolerance
-    /// (0: keep it fixed). A focal calibrated by another reconstruction is only
-    /// consistent with the map to a few percent; on the sacre_coeur leave-one-out the
-    /// fixed focal put the telephoto views 2-4% of the scene scale off along their
-    /// axes (6/10 localized), refined within 5% they all are (10/10). With an exactly
-    /// calibrated camera it costs a little: median 0.016 -> 0.021 m on the synthetic scene.
+    /// For the same queries, after the focal: search the first radial coefficient too
+    /// (SIMPLE_RADIAL k within +-0.3), then the focal once more within 5 %.
+    pub estimate_unknown_distortion: bool,
+    /// A camera given by the user (or the map's calibration of the query's camera) is used
+    /// as given; with a tolerance above 0 its focal is refined within it. That is for a
+    /// focal calibrated by another reconstruction, which agrees with the map only to a
+    /// few percent (the sacre_coeur leave-one-out with the 10-image reconstruction's
+    /// cameras: 6/10 held fixed, 10/10 refined within 5 %). With a camera calibrated for
+    /// this map it costs accuracy (strecha Herz-Jesus-P25: median 0.005 m held fixed,
+    /// 0.009 m refined within 5 %).
     pub focal_tolerance: f64,
-    /// Weighted RANSAC also biases its sampling by mu (off: 5/10 against 6/10 on the
-    /// sacre_coeur leave-one-out).
+    /// Weighted RANSAC also draws its samples with probability proportional to mu (the
+    /// paper's "bias sampling"). Neutral on every data set measured (strecha, the
+    /// synthetic scene, the sacre_coeur leave-one-out: the same figures within the seeds'
+    /// spread), and on as the paper has it.
     pub weighted_sampling: bool,
 }
 
@@ -73,7 +85,7 @@ impl Default for LocalizerConfig {
             scw_keep: 5,
             scw_min_ratio: 0.2,
             homography_threshold_px: 12.0,
-            pnp_threshold_px: 8.0,
+            pnp_threshold_px: 5.33,
             cluster_distance_fraction: 0.1,
             cluster_angle_deg: 15.0,
             cluster_min_inliers: 12,
@@ -82,14 +94,26 @@ impl Default for LocalizerConfig {
             ransac_max_iterations: 10_000,
             seed: 0,
             estimate_unknown_focal: true,
-            focal_tolerance: 0.05,
-            weighted_sampling: false,
+            estimate_unknown_distortion: true,
+            focal_tolerance: 0.0,
+            weighted_sampling: true,
         }
     }
 }
 
-
 impl LocalizerConfig {
+    /// The options of the PnP RANSACs for a query whose features were found at 1 /
+    /// `feature_scale` of its resolution (the threshold is given at the features').
+    pub fn pnp_ransac(&self, feature_scale: f64) -> RansacOptions {
+        RansacOptions {
+            max_error_px: self.pnp_threshold_px * feature_scale,
+            seed: self.seed,
+            max_iterations: self.ransac_max_iterations,
+            weighted_sampling: self.weighted_sampling,
+            ..Default::default()
+        }
+    }
+
     /// A configuration file (TOML, the field names of [`LocalizerConfig`]; fields left out
     /// keep their defaults).
     pub fn from_toml(text: &str) -> Result<Self> {

@@ -3,11 +3,19 @@
 //!
 //! 1. networks ([`networks`]): local features, keypoint labels, depth, global descriptor;
 //! 2. retrieval, candidate matching and SCW re-ranking with a homography check ([`candidates`]);
-//! 3. 2D-3D correspondences and the semantic consistency check ([`correspondences`]);
-//! 4. pose clustering against wrong retrievals ([`verification`]);
-//! 5. pooling of the candidates that agree ([`correspondences::pool_correspondences`]);
-//! 6. weighted RANSAC PnP (Eq. 6) and the focal search ([`pose::estimate_pose`]);
-//! 7. final checks: depth consistency verification (DCV) and the inlier count ([`pose::final_checks`]).
+//! 3. per kept candidate, its 2D-3D correspondences and the semantic consistency check
+//!    ([`correspondences`]);
+//! 4. per candidate, a pose from its own correspondences, and pose clustering against
+//!    wrong retrievals ([`verification`]);
+//! 5. per candidate that goes on, depth consistency verification (DCV) with its own pose
+//!    ([`depth_check`]);
+//! 6. pooling of what those candidates kept ([`correspondences::pool_correspondences`]);
+//! 7. weighted RANSAC PnP (Eq. 6, mu from SCW normalised over the pooled candidates) and
+//!    the focal search ([`pose::estimate_pose`]), then the final pose ([`pose::final_pose`]).
+//!
+//! This is the paper's order (Sec. 2.5): "after incorrect matches are removed by SCC and
+//! DCV in per query-retrieval pair, an overall set of matches are taken ... allowing the
+//! final PnP pose computation".
 //!
 //! The formulas themselves (Eqs. 1 and 4, SCC, the clustering) are pure functions in
 //! [`stages`]. Every stage can be switched off for ablations ([`Stage`]); the thresholds
@@ -16,6 +24,8 @@
 pub mod candidates;
 pub mod config;
 pub mod correspondences;
+pub mod depth_check;
+pub mod intrinsics;
 pub mod networks;
 pub mod pose;
 pub mod report;
@@ -27,13 +37,13 @@ use std::time::Instant;
 
 use crate::bundle::MapBundle;
 use crate::camera::Camera;
-use crate::estimators::RansacOptions;
 use crate::geometry::Pose;
 use crate::retrieval::VladCodebook;
 use crate::Result;
 
 pub use config::{LocalizerConfig, Stage};
 pub use correspondences::Correspondence;
+pub use intrinsics::query_camera;
 pub use networks::{QueryImage, QueryModels};
 pub use report::{CandidateReport, MatchCounts, QueryDetails, QueryReport};
 
@@ -70,7 +80,7 @@ pub fn localize(
     disabled: &BTreeSet<Stage>,
     query: &QueryImage,
     camera: &Camera,
-    focal_known: bool,
+    camera_known: bool,
 ) -> Result<(QueryReport, Option<Pose>, QueryDetails)> {
     let on = |s: Stage| !disabled.contains(&s);
     let mut report = QueryReport { name: query.name.to_string(), focal_px: camera.mean_focal(), ..Default::default() };
@@ -85,17 +95,7 @@ pub fn localize(
     let matched = candidates::match_candidates(map, &outputs, &retrieved, extractors, config);
     let kept = candidates::rank_candidates(&matched, on(Stage::Scw), config);
     let weights: Vec<f64> = matched.iter().map(|c| c.s_r).collect();
-    let best_weight = kept.iter().map(|&i| weights[i]).fold(0.0, f64::max).max(1e-9);
-    report.candidates = matched
-        .iter()
-        .enumerate()
-        .map(|(i, c)| {
-            let kept = kept.contains(&i);
-            let rejected_by = (!kept).then(|| "scw".to_string());
-            let image = map.bundle.images[c.image].name.clone();
-            CandidateReport { image, global_score: c.global_score, matches: c.matches, s_c: c.s_c, s_f: c.s_f, s_r: c.s_r, kept, rejected_by, ..Default::default() }
-        })
-        .collect();
+    report.candidates = report::candidate_reports(&map.bundle, &matched, &kept);
     report.timings_ms.insert("matching_scw".into(), ms(t));
 
     let t = Instant::now();
@@ -103,39 +103,53 @@ pub fn localize(
     for &c in &kept {
         report.candidates[c].matches_2d3d = found.per_candidate[c].len();
     }
-    let counts = &mut report.counts;
-    (counts.per_extractor, counts.before_scc, counts.scc_dynamic, counts.scc_label_mismatch) = (found.per_extractor.clone(), found.before_scc, found.scc_dynamic, found.scc_label_mismatch);
-    counts.after_scc = found.per_candidate.iter().map(Vec::len).sum();
+    report.counts.record_scc(&found);
     report.timings_ms.insert("matching_2d3d_scc".into(), ms(t));
     let mut details = QueryDetails { best_candidate: kept.first().map(|&c| matched[c].image), best_matches: found.best_matches, ..Default::default() };
 
     let t = Instant::now();
-    let ransac = RansacOptions {
-        max_error_px: config.pnp_threshold_px,
-        seed: config.seed,
-        max_iterations: config.ransac_max_iterations,
-        weighted_sampling: config.weighted_sampling,
-        ..Default::default()
-    };
-    let clustering = verification::cluster_candidates(camera, &found.per_candidate, &kept, on(Stage::Cluster), &ransac, map.scene_scale, config);
-    for (&c, why) in clustering.without_matches.iter().map(|c| (c, "no 3D matches")).chain(clustering.outside_cluster.iter().map(|c| (c, "cluster"))) {
+    // Pixel thresholds are given at the resolution the query's features were found at.
+    let ransac = config.pnp_ransac(crate::image::resize_factor(camera.width, camera.height, map.bundle.config.max_image_size));
+    let (with_matches, without_matches): (Vec<usize>, Vec<usize>) = kept.iter().partition(|&&c| !found.per_candidate[c].is_empty());
+    let need_poses = on(Stage::Cluster) || (on(Stage::Dcv) && outputs.depth.is_some());
+    let poses = if need_poses { verification::candidate_poses(camera, &found.per_candidate, &with_matches, &ransac) } else { vec![None; matched.len()] };
+    let clustering = verification::cluster_candidates(&with_matches, &poses, on(Stage::Cluster), map.scene_scale, config);
+    for (&c, why) in without_matches.iter().map(|c| (c, "no 3D matches")).chain(clustering.outside_cluster.iter().map(|c| (c, "cluster"))) {
         report.candidates[c].rejected_by = Some(why.into());
     }
-    for &(c, n) in &clustering.pose_inliers {
-        report.candidates[c].pose_inliers = Some(n);
+    for (c, pose) in poses.iter().enumerate() {
+        report.candidates[c].pose_inliers = pose.as_ref().map(|p| p.num_inliers);
     }
     report.timings_ms.insert("cluster".into(), ms(t));
 
     let t = Instant::now();
-    let pool = correspondences::pool_correspondences(&found.per_candidate, &clustering.used);
+    let mut per_candidate = found.per_candidate;
+    if let (Some(depth), true) = (&outputs.depth, on(Stage::Dcv)) {
+        for (c, check, checked) in depth_check::verify_candidates(camera, &mut per_candidate, &clustering.used, &poses, depth, &ransac, config) {
+            (report.candidates[c].dcv_flagged, report.candidates[c].dcv_removed) = (check.flagged.len(), check.removed());
+            (report.counts.dcv_flagged, report.counts.dcv_removed) = (report.counts.dcv_flagged + check.flagged.len(), report.counts.dcv_removed + check.removed());
+            details.dcv.extend(checked.into_iter().zip(&check.costs).zip(&check.kept).map(|((m, &cost), &kept)| (m, cost, kept)));
+        }
+    }
+    report.timings_ms.insert("dcv".into(), ms(t));
+
+    let t = Instant::now();
+    let pool = correspondences::pool_correspondences(&per_candidate, &clustering.used);
     report.counts.pooled = pool.len();
     details.features = outputs.features;
+    details.depth = outputs.depth;
     if pool.len() < config.min_inliers.max(4) {
         report.failure = Some(format!("only {} 2D-3D matches after the filters (need {})", pool.len(), config.min_inliers.max(4)));
         return Ok((report, None, details));
     }
-    let mu = on(Stage::Wransac).then(|| pose::reduction_ratios(&pool, &weights, best_weight));
-    let Some(estimate) = pose::estimate_pose(camera, &pool, mu, focal_known, &ransac, config) else {
+    // mu (Eq. 6): S_R normalised over the candidates that reach the pooled RANSAC; without
+    // SCW there is no S_R, and every mu is 1.
+    let mu = match (on(Stage::Wransac), on(Stage::Scw)) {
+        (false, _) => None,
+        (true, true) => Some(pose::reduction_ratios(&pool, &weights, &clustering.used)),
+        (true, false) => Some(vec![1.0; pool.len()]),
+    };
+    let Some(estimate) = pose::estimate_pose(camera, &pool, mu, camera_known, &ransac, config) else {
         report.failure = Some("RANSAC found no pose".into());
         return Ok((report, None, details));
     };
@@ -143,19 +157,13 @@ pub fn localize(
     report.focal_px = camera.mean_focal();
     if estimate.estimated_camera.is_some() {
         // "refined": a known focal moved within focal_tolerance; "estimated": searched from a guess.
-        report.focal_source = if focal_known { "refined" } else { "estimated" }.into();
+        report.focal_source = if camera_known { "refined" } else { "estimated" }.into();
     }
+    report.camera = crate::camera::format_intrinsics_line(query.name, camera);
     report.timings_ms.insert("ransac".into(), ms(t));
     report.counts.ransac_inliers = estimate.result.inliers.iter().filter(|&&inlier| inlier).count();
 
-    let t = Instant::now();
-    let checked = pose::final_checks(camera, &pool, &estimate.result, outputs.depth.as_ref(), config);
-    if let Some(dcv) = &checked.depth_check {
-        (report.counts.dcv_removed, report.counts.dcv_kept_removal) = (dcv.removed, dcv.accepted);
-        details.dcv = dcv.costs.iter().map(|&(i, c, ok)| (pool[i], c, ok)).collect();
-    }
-    report.timings_ms.insert("dcv".into(), ms(t));
-    details.depth = outputs.depth;
+    let checked = pose::final_pose(camera, &pool, &estimate.result, &ransac);
     report.counts.final_inliers = checked.inliers.len();
     report.mean_reprojection_error_px = Some(checked.mean_reprojection_error);
     if checked.inliers.len() < config.min_inliers {

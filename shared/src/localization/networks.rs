@@ -32,7 +32,14 @@ impl QueryModels {
     /// extractors (same fingerprints), its segmentation and global descriptor models, and
     /// with `with_depth` the catalog's first depth model.
     pub fn for_map(bundle: &MapBundle, catalog: Option<&ModelCatalog>, with_depth: bool, cache: Option<NetworkOutputCache>) -> Result<Self> {
-        let extraction = ExtractionConfig { max_image_size: bundle.config.max_image_size, max_keypoints: bundle.config.max_keypoints, ..Default::default() };
+        let c = &bundle.config;
+        let extraction = ExtractionConfig {
+            max_image_size: c.max_image_size,
+            max_keypoints: c.max_keypoints,
+            descriptor_score: c.descriptor_score,
+            descriptor_score_rescaled: c.descriptor_score_rescaled,
+            ..Default::default()
+        };
         let names: Vec<String> = bundle.extractors.iter().map(|e| e.name.clone()).collect();
         let extractors = build_extractors(&names, catalog, &extraction)?;
         for (e, rec) in extractors.iter().zip(&bundle.extractors) {

@@ -5,7 +5,10 @@ use std::collections::BTreeMap;
 
 use serde::Serialize;
 
+use super::candidates::CandidateMatches;
+use super::correspondences::Correspondences;
 use super::Correspondence;
+use crate::bundle::MapBundle;
 use crate::depth::DepthMap;
 use crate::features::FeatureSet;
 use crate::localization::stages::SccVerdict;
@@ -22,7 +25,12 @@ pub struct CandidateReport {
     /// Why a candidate was not used ("scw", "cluster", "no 3D matches", ...).
     pub rejected_by: Option<String>,
     pub matches_2d3d: usize,
+    /// Inliers of the candidate's own pose (for clustering and DCV).
     pub pose_inliers: Option<usize>,
+    /// DCV with that pose: matches flagged, and removed (flagged less those the
+    /// geometry kept).
+    pub dcv_flagged: usize,
+    pub dcv_removed: usize,
 }
 
 #[derive(Clone, Debug, Default, Serialize)]
@@ -33,11 +41,13 @@ pub struct MatchCounts {
     pub scc_dynamic: usize,
     pub scc_label_mismatch: usize,
     pub after_scc: usize,
-    /// Unique (extractor, query keypoint, 3D point) matches of the candidates left after clustering.
+    /// DCV over the candidates that go on: matches flagged, and removed.
+    pub dcv_flagged: usize,
+    pub dcv_removed: usize,
+    /// Unique (extractor, query keypoint, 3D point) matches of the candidates left after
+    /// clustering and DCV.
     pub pooled: usize,
     pub ransac_inliers: usize,
-    pub dcv_removed: usize,
-    pub dcv_kept_removal: bool,
     pub final_inliers: usize,
 }
 
@@ -48,7 +58,13 @@ pub struct QueryReport {
     pub failure: Option<String>,
     pub pose: Option<[f64; 7]>,
     pub focal_px: f64,
+    /// Where the camera came from: `file` (as given), `map` (the map's calibration of the
+    /// camera the EXIF names), `exif` or `default` (a guess, used as is when the search is
+    /// off), `estimated` (focal and distortion searched from that guess), `refined` (a
+    /// given focal moved within `focal_tolerance`).
     pub focal_source: String,
+    /// The camera the pose was found with, as an intrinsics line.
+    pub camera: String,
     pub candidates: Vec<CandidateReport>,
     pub counts: MatchCounts,
     pub mean_reprojection_error_px: Option<f64>,
@@ -65,8 +81,32 @@ pub struct QueryDetails {
     /// Best kept candidate's image index, and (query keypoint, db keypoint, extractor, SCC verdict).
     pub best_candidate: Option<usize>,
     pub best_matches: Vec<(usize, usize, usize, SccVerdict)>,
-    /// Final inliers with DCV cost (normalised), when DCV ran.
+    /// The correspondences DCV checked, with their normalised cost and whether they were kept.
     pub dcv: Vec<(Correspondence, f64, bool)>,
     pub depth: Option<DepthMap>,
 }
 
+
+/// The report of each retrieved candidate after SCW: `kept` went on, the others were
+/// left out by SCW.
+pub fn candidate_reports(bundle: &MapBundle, matched: &[CandidateMatches], kept: &[usize]) -> Vec<CandidateReport> {
+    matched
+        .iter()
+        .enumerate()
+        .map(|(i, c)| {
+            let kept = kept.contains(&i);
+            let rejected_by = (!kept).then(|| "scw".to_string());
+            let image = bundle.images[c.image].name.clone();
+            CandidateReport { image, global_score: c.global_score, matches: c.matches, s_c: c.s_c, s_f: c.s_f, s_r: c.s_r, kept, rejected_by, ..Default::default() }
+        })
+        .collect()
+}
+
+impl MatchCounts {
+    /// The 2D-3D matches before and after SCC, and what SCC removed.
+    pub fn record_scc(&mut self, found: &Correspondences) {
+        self.per_extractor = found.per_extractor.clone();
+        (self.before_scc, self.scc_dynamic, self.scc_label_mismatch) = (found.before_scc, found.scc_dynamic, found.scc_label_mismatch);
+        self.after_scc = found.per_candidate.iter().map(Vec::len).sum();
+    }
+}

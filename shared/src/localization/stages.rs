@@ -131,6 +131,14 @@ mod tests {
         let poses = vec![at(0.0, 0.0), at(10.0, 90.0), at(0.1, 2.0), None, at(0.05, -1.0), at(0.0, 60.0)];
         assert_eq!(largest_pose_cluster(&poses, 0.5, 10.0), vec![0, 2, 4]);
         assert!(largest_pose_cluster(&[None, None], 1.0, 1.0).is_empty());
+        // By distance alone: one orientation, two places 3 m apart (2 poses against 3).
+        let by_distance = vec![at(0.0, 5.0), at(3.0, 5.0), at(3.1, 5.0), at(0.2, 5.0), at(2.9, 5.0)];
+        assert_eq!(largest_pose_cluster(&by_distance, 0.5, 10.0), vec![1, 2, 4]);
+        assert_eq!(largest_pose_cluster(&by_distance, 5.0, 10.0).len(), 5, "within 5 m they all agree");
+        // By angle alone: one place, orientations 40 degrees apart.
+        let by_angle = vec![at(1.0, 0.0), at(1.0, 40.0), at(1.0, 2.0), at(1.0, 42.0), at(1.0, 41.0)];
+        assert_eq!(largest_pose_cluster(&by_angle, 0.5, 10.0), vec![1, 3, 4]);
+        assert_eq!(largest_pose_cluster(&by_angle, 0.5, 50.0).len(), 5, "within 50 degrees they all agree");
     }
 
     #[test]
@@ -140,10 +148,29 @@ mod tests {
         let edv = [1.0, 2.0, 3.0, 40.0, 5.0, 6.0, 7.0, 8.0];
         let pdv = [0.10, 0.18, 0.25, 0.05, 0.36, 0.40, 0.43, 0.45];
         let c = adaptive_ordinal_cost(&edv, &pdv);
-        let worst = (0..c.len()).max_by(|&a, &b| c[a].total_cmp(&c[b])).unwrap();
-        assert_eq!(worst, 3);
-        assert!(c[3] > 2.0, "{c:?}");
+        // By hand: D = sorted PDVs = [.05 .10 .18 .25 .36 .40 .43 .45]; EDV ranks
+        // [0 1 2 7 3 4 5 6], PDV ranks [1 2 3 0 4 5 6 7]; |D[i] - D[j]| =
+        // [.05 .08 .07 .40 .11 .04 .03 .02], mean 0.1.
+        let by_hand = [0.5, 0.8, 0.7, 4.0, 1.1, 0.4, 0.3, 0.2];
+        assert!(c.iter().zip(by_hand).all(|(a, b)| (a - b).abs() < 1e-9), "{c:?}");
         // A consistent ordering costs nothing, whatever the scale of the prediction.
         assert!(adaptive_ordinal_cost(&[1.0, 2.0, 3.0], &[10.0, 200.0, 3000.0]).iter().all(|&x| x == 0.0));
+    }
+
+    /// Two swaps of neighbouring ranks: the ordinary ordinal cost |i - j| cannot tell them
+    /// apart; the adaptive one measures each in the predicted depth's own spacing, so the
+    /// swap of two nearly equal depths costs little and the one across a gap costs much.
+    #[test]
+    fn the_adaptive_cost_differs_from_the_ordinary_one_where_depths_are_unevenly_spaced() {
+        let pdv = [1.0, 1.01, 1.02, 5.0, 9.0];
+        let edv = [2.0, 1.0, 3.0, 5.0, 4.0];
+        let c = adaptive_ordinal_cost(&edv, &pdv);
+        // D[i] - D[j]: 0.01, 0.01, 0, 4, 4 (mean 1.604).
+        let mean = 8.02 / 5.0;
+        let by_hand = [0.01 / mean, 0.01 / mean, 0.0, 4.0 / mean, 4.0 / mean];
+        assert!(c.iter().zip(by_hand).all(|(a, b)| (a - b).abs() < 1e-9), "{c:?}");
+        // The ordinary cost: ranks differ by one for all four swapped matches.
+        let ordinary = [1.0, 1.0, 0.0, 1.0, 1.0];
+        assert!(c[0] < 0.01 && c[3] > 2.4, "the two swaps cost differently: {c:?}, ordinary {ordinary:?}");
     }
 }

@@ -38,6 +38,8 @@ pub struct DescribedImage {
     pub sha256: String,
     pub camera: Camera,
     pub intrinsics_source: IntrinsicsSource,
+    /// The camera as its EXIF names it, if it does.
+    pub exif_camera: Option<String>,
     /// Per extractor (in the order of [`MappingModels::extractors`]): keypoints and
     /// descriptors, the label of each keypoint, and the colour under it.
     pub features: Vec<FeatureSet>,
@@ -75,6 +77,7 @@ pub fn describe_image(models: &MappingModels, cache: &NetworkOutputCache, read: 
         sha256: read.sha256.clone(),
         camera,
         intrinsics_source,
+        exif_camera: crate::camera::exif_camera_key(&read.path, image.width(), image.height()),
         features,
         labels,
         colours,

@@ -157,6 +157,8 @@ pub fn assemble_bundle(
         extractors: models.extractors.iter().map(|e| e.name().to_string()).collect(),
         max_image_size: settings.extraction.max_image_size,
         max_keypoints: settings.extraction.max_keypoints,
+        descriptor_score: settings.extraction.descriptor_score,
+        descriptor_score_rescaled: settings.extraction.descriptor_score_rescaled,
         pairs: settings.pairs.to_string(),
         num_pairs: pairs,
         sfm_mode: reconstruction.mode,
@@ -179,6 +181,7 @@ pub fn assemble_bundle(
             pose: poses[i],
             content_sha256: im.sha256,
             intrinsics_source: im.intrinsics_source,
+            exif_camera: im.exif_camera,
             features,
         });
         global_descriptors.push(im.global);
