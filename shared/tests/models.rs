@@ -50,16 +50,24 @@ fn r2d2_and_disk_give_sane_keypoints_and_unit_descriptors() {
 fn enhanced_r2d2_scales_descriptors_by_reliability() {
     let cat = catalog();
     let img = shared::image::load_rgb(&sacre_coeur_images()[1]).unwrap();
-    let ex = build_extractors(&["r2d2".into(), "r2d2-enhanced".into()], Some(&cat), &small(384)).unwrap();
+    let config = small(384);
+    let ex = build_extractors(&["r2d2".into(), "r2d2-enhanced".into()], Some(&cat), &config).unwrap();
     let plain = ex[0].extract(&img).unwrap();
     let enhanced = ex[1].extract(&img).unwrap();
     assert_eq!(plain.keypoints, enhanced.keypoints);
+    // The default reading: reliability rescaled from [floor, 1] to [0, 1].
+    assert!(config.descriptor_score_rescaled);
+    assert_eq!(config.descriptor_score, shared::features::DescriptorScore::Reliability);
+    let floor = config.reliability_threshold;
+    let mut spread = (f32::MAX, f32::MIN);
     for i in 0..plain.len() {
-        let s = plain.keypoints[i].reliability;
+        let s = ((plain.keypoints[i].reliability - floor) / (1.0 - floor)).clamp(0.0, 1.0);
+        spread = (spread.0.min(s), spread.1.max(s));
         for (a, b) in plain.descriptor(i).iter().zip(enhanced.descriptor(i)) {
             assert!((a * s - b).abs() < 1e-5);
         }
     }
+    assert!(spread.1 - spread.0 > 0.5, "the weights span most of [0, 1]: {spread:?}");
 }
 
 #[test]
