@@ -8,10 +8,13 @@
 # only the first configuration runs the networks.
 #
 #   scripts/ablation.sh [WORK_DIR] [--seeds N] [--features r2d2,disk] [--mapper-args "..."]
-#       [--configs "full scw ..."] [-- extra make-scene args]
+#       [--configs "full scw ... plain"] [-- extra make-scene args]
+#   (configuration names: scripts/configs.sh)
 #   (default WORK_DIR: ./ablation, 1 seed, r2d2,disk, every configuration)
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+# shellcheck source=configs.sh
+source "$root/scripts/configs.sh"
 work="${1:-$root/ablation}"
 shift || true
 seeds=1
@@ -45,15 +48,16 @@ map="$work/map_$tag.db"
 echo "| configuration | (0.05 m, 0.5 deg) % | (0.25 m, 2 deg) % | (0.5 m, 5 deg) % | median position error m | median rotation error deg | missing |"
 echo "|---|---|---|---|---|---|---|"
 for cfg in $configs; do
-  disable=(); label="full pipeline"
-  if [ "$cfg" != full ]; then disable=(--disable "$cfg"); label="without $cfg"; fi
+  config_to_args "$cfg"
+  label="$cfg"
+  case "$cfg" in full) label="full pipeline" ;; scw|scc|multi|cluster|wransac|dcv) label="without $cfg" ;; esac
   runs=()
   for seed in $(seq 0 $((seeds - 1))); do
     suffix="${tag}_${cfg}_s$seed"
     "$bin/localizer" query --map "$map" --images "$work/scene/queries" --out "$work/poses_$suffix.txt" \
       --intrinsics "$work/scene/queries_intrinsics.txt" --models "$models" --report "$work/report_$suffix.json" \
-      ${disable[@]+"${disable[@]}"} --set "seed=$seed" --cache "$work/network_outputs.sqlite" --quiet
+      ${config_args[@]+"${config_args[@]}"} --set "seed=$seed" --cache "$work/network_outputs.sqlite" --quiet
     runs+=("$work/poses_$suffix.txt")
   done
-  "$bin/localizer" eval --poses "${runs[@]}" --gt "$work/scene/queries_poses.txt" --thresholds "0.05,0.5;0.25,2;0.5,5" --row "$label"
+  "$bin/localizer" eval --poses "${runs[@]}" --gt "$work/scene/queries_poses.txt" --thresholds "0.05,0.5;0.25,2;0.5,5" --row="$label"
 done

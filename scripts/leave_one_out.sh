@@ -28,6 +28,8 @@
 #   (defaults: ./leave_one_out, 1024)
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+# shellcheck source=configs.sh
+source "$root/scripts/configs.sh"
 work="${1:-$root/leave_one_out}"
 shift || true
 size=1024
@@ -102,13 +104,12 @@ fi
 echo "| configuration | folds within (2% of scene, 2 deg) of ${#folds[@]} | median position error / scene scale | median rotation error deg |"
 echo "|---|---|---|---|"
 for cfg in $configs; do
-  disable=()
-  [ "$cfg" = full ] || disable=(--disable "${cfg#-}")
+  config_to_args "$cfg"
   per_seed=""
   for seed in $(seq 0 $((seeds - 1))); do
     errors=""
     for fold in "${folds[@]}"; do
-      errors+="$(localize_fold "$fold" "$fold/poses_${cfg}_s$seed.txt" --set "seed=$seed" ${disable[@]+"${disable[@]}"})"$'\n'
+      errors+="$(localize_fold "$fold" "$fold/poses_${cfg}_s$seed.txt" --set "seed=$seed" ${config_args[@]+"${config_args[@]}"})"$'\n'
     done
     # Per seed: folds within the bar, median position and rotation errors (a fold not
     # localized counts as an infinite error).

@@ -5,7 +5,8 @@
 # their calibrated intrinsics; errors in metres and degrees against the survey.
 #
 # Prints one Markdown row per scene and configuration: `full` (the defaults) or
-# `-STAGE` (the defaults with that stage disabled); with --seeds N each configuration runs
+# `-STAGE` (the defaults with that stage disabled), `plain` (the paper's plain SCC and DCV
+# rules) and their combinations (scripts/configs.sh); with --seeds N each configuration runs
 # with RANSAC seeds 0..N-1 and every figure is the median over the seeds with its range.
 # Network outputs are cached in WORK_DIR, so only the first run of a scene runs networks.
 # With --peer, a row per scene for the peer on the same split: plain COLMAP SIFT through
@@ -18,6 +19,8 @@
 #   (defaults: ./strecha, 1024, both scenes, 1 seed, full, r2d2,disk)
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+# shellcheck source=configs.sh
+source "$root/scripts/configs.sh"
 work="${1:-$root/strecha}"
 shift || true
 size=1024
@@ -72,14 +75,13 @@ for scene in "${scenes[@]}"; do
     --max-image-size "$size" --intrinsics "$src/intrinsics.txt" --poses "$src/poses.txt" \
     --cache "$work/network_outputs.sqlite" --quiet $mapper_args
   for cfg in $configs; do
-    disable=()
-    [ "$cfg" = full ] || disable=(--disable "${cfg#-}")
+    config_to_args "$cfg"
     runs=()
     for seed in $(seq 0 $((seeds - 1))); do
       out="$dir/poses_${tag}_${cfg}_s$seed.txt"
       "$bin/localizer" query --map "$dir/map_$tag.db" --images "$dir/query" --out "$out" \
         --intrinsics "$src/intrinsics.txt" --models "$models" --report "${out%.txt}.json" \
-        --cache "$work/network_outputs.sqlite" --set "seed=$seed" --quiet ${disable[@]+"${disable[@]}"} ${extra[@]+"${extra[@]}"}
+        --cache "$work/network_outputs.sqlite" --set "seed=$seed" --quiet ${config_args[@]+"${config_args[@]}"} ${extra[@]+"${extra[@]}"}
       runs+=("$out")
     done
     "$bin/localizer" eval --poses "${runs[@]}" --gt "$dir/query_poses.txt" --thresholds "0.05,0.5;0.25,2;0.5,5" --row "$scene, $cfg"

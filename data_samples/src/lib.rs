@@ -15,12 +15,14 @@
 
 pub mod camera;
 pub mod geom;
+pub mod label_noise;
 pub mod noise;
 pub mod render;
 pub mod scene;
 pub mod texture;
 
 pub use camera::{Camera, Placement};
+pub use label_noise::LabelConfusion;
 pub use render::{labels, render, render_ss, Rendered, World};
 pub use scene::{build_scene, mapping_cameras, query_cameras, Car, CarSet, CameraPlan, Lighting, Scene};
 

@@ -9,7 +9,7 @@ use clap::Args;
 use shared::bundle::MapBundle;
 use shared::camera::{read_intrinsics, IntrinsicsSource};
 use shared::geometry::format_pose_line;
-use shared::localization::stages::SccVerdict;
+use shared::localization::rules::SccVerdict;
 use shared::localization::{localize, query_camera, LocalizerConfig, MapIndex, QueryDetails, QueryImage, QueryModels, QueryReport, Stage};
 use shared::model_runtime::{sha256_hex, ModelCatalog};
 use shared::network_cache::NetworkOutputCache;
@@ -84,7 +84,7 @@ fn query_paths(inputs: &[PathBuf]) -> Result<Vec<(String, PathBuf)>> {
 const VIZ_MAX_LINES: usize = 150;
 
 fn write_viz(dir: &Path, name: &str, query: &image::RgbImage, map: &MapIndex, details: &QueryDetails) -> Result<()> {
-    use shared::viz::{depth_figure, matches_figure, CYAN, RED};
+    use shared::viz::{depth_figure, matches_figure, CYAN, RED, YELLOW};
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let stem = Path::new(name).file_stem().map(|s| s.to_string_lossy().replace('/', "_")).unwrap_or_default();
     if let Some(best) = details.best_candidate {
@@ -99,7 +99,14 @@ fn write_viz(dir: &Path, name: &str, query: &image::RgbImage, map: &MapIndex, de
             .map(|&(qk, dk, x, verdict)| {
                 let q = details.features[x].keypoints[qk];
                 let d = db.features[x].features.keypoints[dk];
-                ((q.x, q.y), (d.x, d.y), if verdict == SccVerdict::Keep { CYAN } else { RED })
+                // Cyan: kept; yellow: kept by the map's calibration where the paper's
+                // plain rules would remove it; red: removed.
+                let colour = match verdict {
+                    SccVerdict::Keep => CYAN,
+                    SccVerdict::KeptByMap => YELLOW,
+                    SccVerdict::Dynamic | SccVerdict::LabelMismatch => RED,
+                };
+                ((q.x, q.y), (d.x, d.y), colour)
             })
             .collect();
         matches_figure(query, &db_image, &lines, 480).save(dir.join(format!("{stem}_scc.png")))?;

@@ -7,6 +7,7 @@ use std::path::Path;
 use anyhow::Result;
 use shared::bundle::MapBundle;
 use shared::geometry::format_pose_line;
+use shared::network_calibration::NetworkCalibration;
 use shared::semantics::UNLABELED;
 
 /// The statistics `inspect --json` prints (other tools read these keys).
@@ -42,7 +43,49 @@ pub fn statistics(bundle: &MapBundle, bundle_bytes: u64) -> serde_json::Value {
         "global_descriptor": { "kind": bundle.global_descriptor_kind, "dim": bundle.global_descriptor_dim },
         "models": bundle.models,
         "bundle_bytes": bundle_bytes,
+        "network_calibration": bundle.network_calibration,
+        "segmentation_confusion": bundle.network_calibration.segmentation.as_ref().map(|s| s.confusion()),
     })
+}
+
+/// A label's confusion is shown when it has at least this many view pairs.
+const MIN_PAIRS_SHOWN: u64 = 500;
+
+/// What the map measured of its networks, in a few lines.
+fn write_calibration(out: &mut impl Write, calibration: &NetworkCalibration) -> Result<()> {
+    match &calibration.segmentation {
+        Some(s) => {
+            let confusion = s.confusion();
+            // Labels with few view pairs say little; the most confused of the others.
+            let pairs: Vec<u64> = s.cooccurrence.iter().map(|row| row.iter().sum()).collect();
+            let mut confused: Vec<(f64, usize, usize)> = (0..confusion.len())
+                .filter(|&a| pairs[a] >= MIN_PAIRS_SHOWN)
+                .flat_map(|a| (0..confusion.len()).filter(move |&b| b != a).map(move |b| (a, b)))
+                .map(|(a, b)| (confusion[a][b], a, b))
+                .filter(|c| c.0 >= 0.01)
+                .collect();
+            confused.sort_by(|x, y| y.0.total_cmp(&x.0));
+            let confused: Vec<String> = confused.iter().take(6).map(|(p, a, b)| format!("{} as {} {:.0}%", s.classes[*a], s.classes[*b], 100.0 * p)).collect();
+            writeln!(out, "  segmentation on this map: two views of one point agree {:.1}% ({} tracks); most confused (labels with {MIN_PAIRS_SHOWN}+ view pairs): {}", 100.0 * s.agreement_rate, s.tracks, if confused.is_empty() { "none".into() } else { confused.join(", ") })?;
+            let dynamic: Vec<String> = s.dynamic_classes.iter().filter(|d| d.keypoints > 0).map(|d| format!("{} {:.2} ({} of {} keypoints)", d.name, d.relative_rate, d.on_points, d.keypoints)).collect();
+            writeln!(out, "  dynamic classes on 3D points (rate relative to all keypoints; about 0 when they move): {}", if dynamic.is_empty() { "none seen".into() } else { dynamic.join(", ") })?;
+        }
+        None => writeln!(out, "  segmentation: not measured (no segmentation model)")?,
+    }
+    match &calibration.depth {
+        Some(d) => writeln!(
+            out,
+            "  depth network on this map: median rank correlation with the points' true depths {:.2} over {} images; true-match ordinal cost p50 {:.2}, p90 {:.2}, p99 {:.2} ({} matches)",
+            d.median_rank_correlation,
+            d.rank_correlation.len(),
+            d.true_match_cost_quantile(0.5),
+            d.true_match_cost_quantile(0.9),
+            d.true_match_cost_quantile(0.99),
+            d.true_matches
+        )?,
+        None => writeln!(out, "  depth network: not measured (no depth model, or too few points per image)")?,
+    }
+    Ok(())
 }
 
 pub fn inspect(path: &Path, json: bool) -> Result<()> {
@@ -76,6 +119,7 @@ pub fn inspect(path: &Path, json: bool) -> Result<()> {
     for m in &bundle.models {
         writeln!(out, "  model {} ({}): sha256 {}", m.name, m.task, m.sha256)?;
     }
+    write_calibration(&mut out, &bundle.network_calibration)?;
     writeln!(out, "  size: {:.1} MB", bytes as f64 / 1e6)?;
     Ok(())
 }

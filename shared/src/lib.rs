@@ -4,7 +4,8 @@
 //! Data flows one way. Images ([`image`], [`camera`]) go to networks ([`model_runtime`]):
 //! local features ([`features`]), per-pixel labels ([`semantics`]), relative depth
 //! ([`depth`]) and global descriptors ([`retrieval`]), whose outputs are kept in
-//! [`network_cache`]. Features go to matches ([`matching`]), matches to geometry
+//! [`network_cache`]; how far the segmentation and depth networks can be trusted on a
+//! map's scene is measured by the map itself ([`network_calibration`]). Features go to matches ([`matching`]), matches to geometry
 //! ([`geometry`], [`estimators`], COLMAP through [`sfm`] and [`colmap`]).
 //!
 //! Two pipelines are built from these stages:
@@ -27,6 +28,7 @@ pub mod model_runtime;
 pub mod features;
 pub mod semantics;
 pub mod depth;
+pub mod network_calibration;
 pub mod retrieval;
 pub mod network_cache;
 pub mod matching;

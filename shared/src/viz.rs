@@ -1,5 +1,6 @@
 //! Pictures a person reads like the paper's figures: a query beside a database image with
-//! matches drawn (Fig. 2: kept in cyan, rejected by SCC in red), and a depth map in a jet
+//! matches drawn (Fig. 2: kept in cyan, rejected by SCC in red; yellow for matches the
+//! map's calibration keeps where the paper's plain rule would reject them), and a depth map in a jet
 //! colour map beside the query with its inliers coloured by DCV (Fig. 4).
 
 use ::image::{imageops, Rgb, RgbImage};
@@ -9,6 +10,7 @@ use crate::depth::DepthMap;
 
 pub const CYAN: Rgb<u8> = Rgb([0, 255, 255]);
 pub const RED: Rgb<u8> = Rgb([255, 40, 40]);
+pub const YELLOW: Rgb<u8> = Rgb([255, 220, 0]);
 
 /// The jet colour map on [0, 1] (blue, cyan, yellow, red).
 pub fn jet(v: f32) -> Rgb<u8> {

@@ -16,6 +16,101 @@ fn build_map(scene: &Path, out: &Path) {
     assert!(o.status.success(), "{}", stderr(&o));
 }
 
+/// The map's tracks, their views labelled with the scene's true labels corrupted by a
+/// known confusion: the mapper's measurement of the segmentation model
+/// (`calibrate_networks`) matches the truth to within 2 percentage points per entry, and
+/// the calibrated SCC decides by it.
+fn measured_confusion_matches_a_known_one(scene: &Path, map: &Path) {
+    use shared::localization::rules::{RuleSource, SccVerdict, SemanticRules};
+    let mut bundle = shared::bundle::MapBundle::open(map).unwrap();
+    let id = |name: &str| bundle.labels.index_of(name).unwrap_or_else(|| panic!("no label {name}"));
+    let (road, sidewalk, building, vegetation, sky, car) = (id("road"), id("sidewalk"), id("building"), id("vegetation"), id("sky"), id("car"));
+    // The scene's labels are Cityscapes train ids (data_samples README).
+    let from_scene = |v: u8| match v {
+        0 => road,
+        1 => sidewalk,
+        2 => building,
+        8 => vegetation,
+        10 => sky,
+        13 => car,
+        _ => shared::semantics::UNLABELED,
+    };
+    let confusion = data_samples::LabelConfusion {
+        rows: [(building, vec![(building, 0.7), (car, 0.2), (vegetation, 0.1)]), (sidewalk, vec![(sidewalk, 0.85), (road, 0.15)]), (car, vec![(car, 0.6), (building, 0.4)])].into(),
+    };
+    let mut truth: Vec<Vec<Vec<u8>>> = Vec::new();
+    for (i, im) in bundle.images.iter_mut().enumerate() {
+        let stem = Path::new(&im.name).file_stem().unwrap().to_string_lossy().to_string();
+        let gt = image::open(scene.join("labels").join(format!("{stem}.png"))).unwrap().to_luma8();
+        let mut per_extractor = Vec::new();
+        for (x, f) in im.features.iter_mut().enumerate() {
+            let t: Vec<u8> = f
+                .features
+                .keypoints
+                .iter()
+                .map(|k| from_scene(gt.get_pixel((k.x.round().max(0.0) as u32).min(gt.width() - 1), (k.y.round().max(0.0) as u32).min(gt.height() - 1))[0]))
+                .collect();
+            f.labels = confusion.corrupt(&t, (i * 8 + x) as u64);
+            per_extractor.push(t);
+        }
+        truth.push(per_extractor);
+    }
+    let calibration = shared::mapping::calibrate_networks(&bundle, &[]);
+    let measured = calibration.segmentation.as_ref().expect("the map has labels").confusion();
+    // The truth: over ordered pairs of two views of one track, with true labels t_i and
+    // t_j, the expected pairs (a, b) are sum K[t_i][a] K[t_j][b].
+    let n = bundle.labels.names.len();
+    let mut tracks: Vec<Vec<u8>> = vec![Vec::new(); bundle.points.len()];
+    for o in &bundle.observations {
+        let t = truth[o.image as usize][o.extractor as usize][o.keypoint as usize];
+        if t != shared::semantics::UNLABELED {
+            tracks[o.point_id as usize].push(t);
+        }
+    }
+    let mut expected = vec![vec![0.0f64; n]; n];
+    for track in &tracks {
+        for (i, &ti) in track.iter().enumerate() {
+            for (j, &tj) in track.iter().enumerate() {
+                if i != j {
+                    for (a, row) in expected.iter_mut().enumerate() {
+                        for (b, cell) in row.iter_mut().enumerate() {
+                            *cell += confusion.probability(ti, a as u8) * confusion.probability(tj, b as u8);
+                        }
+                    }
+                }
+            }
+        }
+    }
+    // Rows with at least 2,000 view pairs: there sampling alone moves an entry by about
+    // 1 point, so 2 points tell a right estimate from a wrong one.
+    let mut checked = Vec::new();
+    for a in 0..n {
+        let row: f64 = expected[a].iter().sum();
+        if row < 2000.0 {
+            continue;
+        }
+        for b in 0..n {
+            let want = expected[a][b] / row;
+            assert!((measured[a][b] - want).abs() < 0.02, "confusion {} as {}: measured {:.4}, truth {want:.4}", bundle.labels.names[a], bundle.labels.names[b], measured[a][b]);
+        }
+        checked.push(bundle.labels.names[a].clone());
+    }
+    println!("confusion checked against the truth on {checked:?}");
+    assert!(checked.len() >= 3 && checked.contains(&"building".to_string()) && checked.contains(&"car".to_string()), "labels with enough view pairs: {checked:?}");
+    // SCC with this map: the confused pairs go together, the others do not; parked cars
+    // make 3D points, so "car" is not removed as dynamic (the plain rules remove it).
+    let config = shared::localization::LocalizerConfig::default();
+    let rules = SemanticRules::for_map(&bundle.labels, &calibration, RuleSource::Calibrated, &config);
+    // Kept where the plain rules would remove: KeptByMap.
+    assert_eq!(rules.check(car, building), SccVerdict::KeptByMap, "{:?}", rules.report);
+    assert_eq!(rules.check(vegetation, building), SccVerdict::KeptByMap, "{:?}", rules.report);
+    assert_eq!(rules.check(building, building), SccVerdict::Keep, "{:?}", rules.report);
+    assert_eq!(rules.check(sky, building), SccVerdict::LabelMismatch, "{:?}", rules.report);
+    assert_eq!(rules.check(road, building), SccVerdict::LabelMismatch, "{:?}", rules.report);
+    let plain = SemanticRules::for_map(&bundle.labels, &calibration, RuleSource::Plain, &config);
+    assert_eq!((plain.check(car, building), plain.check(vegetation, building)), (SccVerdict::Dynamic, SccVerdict::LabelMismatch));
+}
+
 #[test]
 fn synthetic_queries_are_localized_within_a_quarter_metre_and_two_degrees() {
     let dir = temp_dir("loc");
@@ -23,6 +118,7 @@ fn synthetic_queries_are_localized_within_a_quarter_metre_and_two_degrees() {
     synthetic_scene(&scene, &["--seed", "11", "--mapping", "10", "--queries", "4", "--no-depth-preview"]);
     let map = dir.path().join("map.db");
     build_map(&scene, &map);
+    measured_confusion_matches_a_known_one(&scene, &map);
 
     // Queries: the four renders, a corrupt file, and one with intrinsics of another size.
     let queries = dir.path().join("queries");
@@ -93,11 +189,16 @@ fn synthetic_queries_are_localized_within_a_quarter_metre_and_two_degrees() {
     let first = &entries[0];
     assert_eq!(first["localized"], true);
     assert!(first["counts"]["scc_dynamic"].as_u64().unwrap() > 0 || first["counts"]["scc_label_mismatch"].as_u64().unwrap() > 0, "{first}");
+    // The rules SCC and DCV decided with, and the map's statistics behind them.
+    assert_eq!(first["rules"]["scc"]["rules"], "calibrated", "{first}");
+    assert!(first["rules"]["scc"]["min_likelihood_ratio"].is_number(), "{first}");
+    assert_eq!(first["rules"]["dcv"]["rules"], "calibrated", "{first}");
+    assert!(first["rules"]["dcv"]["median_rank_correlation"].is_number() && first["rules"]["dcv"]["threshold"].is_number(), "{first}");
     for key in ["total", "decode", "net_r2d2", "net_disk", "net_espnet", "net_pydnet", "retrieval", "matching_scw", "ransac", "dcv"] {
         assert!(first["timings_ms"][key].is_number(), "timing {key} missing: {first}");
     }
-    // The focal from the file, refined within focal_tolerance when that fits better.
-    assert!(first["focal_source"] == "file" || first["focal_source"] == "refined", "{first}");
+    // The focal from the file, used as given.
+    assert_eq!(first["focal_source"], "file", "{first}");
     assert!(entries.iter().any(|q| q["name"] == "zz_broken.png" && q["localized"] == false && q["failure"].as_str().unwrap().contains("zz_broken.png")));
 
     assert!(entries.iter().all(|q| q["networks_cached"] == false), "the first run computes every output");

@@ -23,12 +23,16 @@ fn sacre_coeur_map_registers_the_images_and_labels_points_by_majority_vote() {
     let manifest = shared::model_runtime::ModelCatalog::load(&models()).unwrap();
     let mut used: Vec<(String, String)> = st["models"].as_array().unwrap().iter().map(|m| (m["name"].as_str().unwrap().to_string(), m["task"].as_str().unwrap().to_string())).collect();
     used.sort();
-    assert_eq!(used, vec![("disk".into(), "local_features".into()), ("espnet".into(), "semantic_segmentation".into()), ("r2d2".into(), "local_features".into())]);
+    assert_eq!(
+        used,
+        vec![("disk".into(), "local_features".into()), ("espnet".into(), "semantic_segmentation".into()), ("pydnet".into(), "monocular_depth".into()), ("r2d2".into(), "local_features".into())]
+    );
     for m in st["models"].as_array().unwrap() {
         let spec = manifest.get(m["name"].as_str().unwrap()).unwrap();
         assert_eq!(m["sha256"].as_str().unwrap(), spec.sha256.to_ascii_lowercase());
     }
     check_majority_votes(&out);
+    check_network_calibration(&st);
 
     // Exports: the poses file has one line per registered image; the COLMAP text model
     // has as many points as the bundle.
@@ -40,6 +44,30 @@ fn sacre_coeur_map_registers_the_images_and_labels_points_by_majority_vote() {
     assert!(run("mapper", &["export-colmap", s(&out), "--out", s(&model)]).status.success());
     let pts = std::fs::read_to_string(model.join("points3D.txt")).unwrap().lines().filter(|l| !l.starts_with('#')).count() as u64;
     assert_eq!(pts, st["points3d"].as_u64().unwrap());
+}
+
+/// The map's measurement of its networks, as `inspect --json` shows it. espnet calls much
+/// of the basilica "person": the map sees that class on its (static, multi-view) points
+/// at about the rate of every other keypoint, so it is not a class that moves here.
+fn check_network_calibration(st: &serde_json::Value) {
+    let seg = &st["network_calibration"]["segmentation"];
+    let agreement = seg["agreement_rate"].as_f64().unwrap();
+    assert!(agreement > 0.3 && agreement < 1.0, "{seg}");
+    assert!(seg["tracks"].as_u64().unwrap() > 1000, "{seg}");
+    let person = seg["dynamic_classes"].as_array().unwrap().iter().find(|d| d["name"] == "person").expect("person is a dynamic class");
+    assert!(person["on_points"].as_u64().unwrap() > 500 && person["relative_rate"].as_f64().unwrap() > 0.5, "{person}");
+    let confusion = st["segmentation_confusion"].as_array().unwrap();
+    for row in confusion {
+        let sum: f64 = row.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).sum();
+        assert!(sum == 0.0 || (sum - 1.0).abs() < 1e-9, "{row}");
+    }
+    let depth = &st["network_calibration"]["depth"];
+    let rho = depth["median_rank_correlation"].as_f64().unwrap();
+    assert!((-1.0..=1.0).contains(&rho), "{depth}");
+    assert!(depth["rank_correlation"].as_array().unwrap().len() >= 9, "{depth}");
+    let percentiles: Vec<f64> = depth["true_match_cost_percentiles"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+    assert_eq!(percentiles.len(), 101);
+    assert!(percentiles.windows(2).all(|w| w[0] <= w[1]), "{percentiles:?}");
 }
 
 /// Each sampled point's label is the most frequent label of its observations' keypoints

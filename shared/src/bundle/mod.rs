@@ -4,7 +4,7 @@
 //!
 //! | table | columns |
 //! |---|---|
-//! | `metadata` | `key` TEXT PRIMARY KEY, `value` TEXT: `schema_version`, `tool_version`, `created_at` (RFC 3339, UTC), `config` (JSON, [`BuildConfig`]), `models` (JSON list of {name, task, sha256}), `global_descriptor_kind`, `table_rows` (JSON: the row count of every table when written) |
+//! | `metadata` | `key` TEXT PRIMARY KEY, `value` TEXT: `schema_version`, `tool_version`, `created_at` (RFC 3339, UTC), `config` (JSON, [`BuildConfig`]), `models` (JSON list of {name, task, sha256}), `global_descriptor_kind`, `table_rows` (JSON: the row count of every table when written), `network_calibration` (JSON, [`NetworkCalibration`]: how far the segmentation and depth networks can be trusted on this map, measured on its tracks and points) |
 //! | `labels` | `label_id` INTEGER PRIMARY KEY, `name`, `dynamic` (0/1): the segmentation model's classes |
 //! | `cameras` | `camera_id` INTEGER PRIMARY KEY, `model` (COLMAP name), `width`, `height`, `params` (f64 blob, COLMAP order and pixel convention) |
 //! | `extractors` | `extractor_id` INTEGER PRIMARY KEY, `name`, `dim`, `fingerprint` (model sha256 and settings) |
@@ -31,6 +31,7 @@ use serde::{Deserialize, Serialize};
 use crate::camera::{Camera, IntrinsicsSource};
 use crate::features::FeatureSet;
 use crate::geometry::Pose;
+use crate::network_calibration::NetworkCalibration;
 use crate::semantics::LabelSet;
 use crate::sfm::SfmMode;
 
@@ -38,7 +39,7 @@ mod read;
 mod validate;
 mod write;
 
-pub const SCHEMA_VERSION: u32 = 2;
+pub const SCHEMA_VERSION: u32 = 3;
 
 /// How the map was built (the `config` metadata): what the localizer must do the same way.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -142,6 +143,8 @@ pub struct MapBundle {
     /// One row per image.
     pub global_descriptors: Vec<Vec<f32>>,
     pub codebook: Option<Codebook>,
+    /// What the map measured of its networks (SCC and DCV decide with it).
+    pub network_calibration: NetworkCalibration,
 }
 
 impl MapBundle {

@@ -9,6 +9,7 @@ use nalgebra::Vector3;
 use rusqlite::types::FromSql;
 use rusqlite::{Connection, OpenFlags, OptionalExtension, Row};
 
+use crate::network_calibration::NetworkCalibration;
 use super::{BuildConfig, Codebook, ExtractorRecord, ImageFeatures, MapBundle, MapImage, MapPoint, ModelRecord, Observation, SCHEMA_VERSION};
 use crate::blob;
 use crate::camera::{Camera, CameraModel, IntrinsicsSource};
@@ -18,7 +19,7 @@ use crate::semantics::{LabelSet, UNLABELED};
 use crate::{Error, Result};
 
 /// Metadata every bundle of this schema has.
-const METADATA_KEYS: [&str; 7] = ["schema_version", "tool_version", "created_at", "config", "models", "global_descriptor_kind", "table_rows"];
+const METADATA_KEYS: [&str; 8] = ["schema_version", "tool_version", "created_at", "config", "models", "global_descriptor_kind", "table_rows", "network_calibration"];
 
 /// One row of the keypoints table, read.
 struct KeypointRow {
@@ -348,6 +349,8 @@ impl MapBundle {
         let json = |key: &str| -> Result<serde_json::Value> { serde_json::from_str(&meta[key]).map_err(|e| reader.damaged(format!("table metadata, key {key}"), e.to_string())) };
         let config: BuildConfig = serde_json::from_value(json("config")?).map_err(|e| reader.damaged("table metadata, key config", e.to_string()))?;
         let models: Vec<ModelRecord> = serde_json::from_value(json("models")?).map_err(|e| reader.damaged("table metadata, key models", e.to_string()))?;
+        let network_calibration: NetworkCalibration =
+            serde_json::from_value(json("network_calibration")?).map_err(|e| reader.damaged("table metadata, key network_calibration", e.to_string()))?;
         let extractors = reader.extractors()?;
         let mut images = reader.images()?;
         reader.features(&mut images, &extractors)?;
@@ -367,6 +370,7 @@ impl MapBundle {
             global_descriptor_dim,
             global_descriptors,
             codebook: reader.codebook()?,
+            network_calibration,
         };
         bundle.validate().map_err(|(place, reason)| reader.damaged(place, reason))?;
         Ok(bundle)

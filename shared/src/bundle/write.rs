@@ -50,6 +50,7 @@ impl MapBundle {
             ("models", encode("models", serde_json::to_string(&self.models))?),
             ("global_descriptor_kind", self.global_descriptor_kind.clone()),
             ("table_rows", encode("table rows", serde_json::to_string(&self.table_rows()))?),
+            ("network_calibration", encode("network calibration", serde_json::to_string(&self.network_calibration))?),
         ];
         for (k, v) in meta {
             tx.execute("INSERT INTO metadata VALUES (?1, ?2)", params![k, v]).map_err(e)?;

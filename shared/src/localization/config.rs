@@ -3,6 +3,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use super::rules::RuleSource;
 use crate::estimators::RansacOptions;
 use crate::{Error, Result};
 
@@ -47,9 +48,30 @@ pub struct LocalizerConfig {
     pub cluster_angle_deg: f64,
     /// A candidate's own pose needs this many inliers to take part in clustering.
     pub cluster_min_inliers: usize,
-    /// DCV: matches whose normalised adaptive ordinal cost exceeds this are flagged (and
-    /// removed unless the pose found without them reprojects them within e_t).
+    /// SCC's rules: `calibrated` by the map's measurement of its segmentation model, or
+    /// `plain` (the paper's: dynamic classes go, labels must agree). See [`super::rules`].
+    pub semantic_rules: RuleSource,
+    /// Calibrated SCC: a pair of different labels (map, query) is rejected when the query's
+    /// label is less than this many times as likely on a new view of a point with the
+    /// map's label as on a view of any point (the map's held-out views; a wrong match's
+    /// label is about independent of its point).
+    pub scc_min_likelihood_ratio: f64,
+    /// Calibrated SCC: a dynamic class is removed only when its keypoints land on the
+    /// map's 3D points at less than this rate relative to all keypoints (about 0 for
+    /// things that move, about 1 for a class the model puts on static structure).
+    pub scc_dynamic_max_relative_rate: f64,
+    /// DCV's rules: `calibrated` by the map's measurement of its depth network, or `plain`
+    /// (the fixed `dcv_threshold`).
+    pub depth_rules: RuleSource,
+    /// Plain DCV: matches whose normalised adaptive ordinal cost exceeds this are flagged
+    /// (and removed unless the pose found without them reprojects them within e_t).
     pub dcv_threshold: f64,
+    /// Calibrated DCV: the threshold is the cost this share of the map's true matches stay
+    /// under ...
+    pub dcv_true_match_quantile: f64,
+    /// ... and DCV stands aside when the network's depth order agrees with the map's
+    /// depths by a median rank correlation below this.
+    pub dcv_min_rank_correlation: f64,
     /// A pose needs at least this many inliers.
     pub min_inliers: usize,
     pub ransac_max_iterations: usize,
@@ -89,7 +111,13 @@ impl Default for LocalizerConfig {
             cluster_distance_fraction: 0.1,
             cluster_angle_deg: 15.0,
             cluster_min_inliers: 12,
+            semantic_rules: RuleSource::Calibrated,
+            scc_min_likelihood_ratio: 0.1,
+            scc_dynamic_max_relative_rate: 0.25,
+            depth_rules: RuleSource::Calibrated,
             dcv_threshold: 3.0,
+            dcv_true_match_quantile: 0.99,
+            dcv_min_rank_correlation: 0.3,
             min_inliers: 12,
             ransac_max_iterations: 10_000,
             seed: 0,
@@ -154,5 +182,8 @@ mod tests {
         assert!(c.set(&["no_such_threshold=1".into()]).is_err());
         assert!(c.set(&["top_k".into()]).unwrap_err().to_string().contains("NAME=VALUE"));
         assert!(LocalizerConfig::from_toml("top_k = \"ten\"").is_err());
+        c.set(&["semantic_rules=plain".into()]).unwrap();
+        assert_eq!((c.semantic_rules, c.depth_rules), (RuleSource::Plain, RuleSource::Calibrated));
+        assert!(c.set(&["depth_rules=sometimes".into()]).is_err());
     }
 }

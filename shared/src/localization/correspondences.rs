@@ -7,7 +7,8 @@ use nalgebra::Vector3;
 
 use super::candidates::CandidateMatches;
 use super::networks::NetworkOutputs;
-use super::stages::{semantic_consistency_check, SccVerdict};
+use super::rules::{SccVerdict, SemanticRules};
+use crate::semantics::UNLABELED;
 use crate::bundle::MapBundle;
 
 /// One 2D-3D correspondence and where it came from.
@@ -32,14 +33,19 @@ pub struct Correspondences {
     pub before_scc: usize,
     pub scc_dynamic: usize,
     pub scc_label_mismatch: usize,
+    /// Kept by calibrated rules where the plain ones would remove: query keypoints on a
+    /// dynamic class the map sees on its 3D points, and label pairs the map shows go
+    /// together.
+    pub scc_dynamic_kept: usize,
+    pub scc_compatible_kept: usize,
     /// The 2D-2D matches of the best kept candidate with SCC's verdict (for pictures):
     /// (query keypoint, database keypoint, extractor, verdict).
     pub best_matches: Vec<(usize, usize, usize, SccVerdict)>,
 }
 
 /// The 2D-3D matches of the `kept` candidates: each 2D-2D match whose database keypoint
-/// belongs to a 3D point, checked by SCC (with `with_scc`).
-pub fn correspondences(bundle: &MapBundle, outputs: &NetworkOutputs, candidates: &[CandidateMatches], kept: &[usize], with_scc: bool) -> Correspondences {
+/// belongs to a 3D point, checked by SCC with `rules` (none: SCC is off).
+pub fn correspondences(bundle: &MapBundle, outputs: &NetworkOutputs, candidates: &[CandidateMatches], kept: &[usize], rules: Option<&SemanticRules>) -> Correspondences {
     let mut out = Correspondences { per_candidate: vec![Vec::new(); candidates.len()], ..Default::default() };
     let best_image = kept.first().map(|&c| candidates[c].image);
     for &c in kept {
@@ -48,10 +54,10 @@ pub fn correspondences(bundle: &MapBundle, outputs: &NetworkOutputs, candidates:
             for m in matches {
                 let (qk, dk) = (m.query as usize, m.train as usize);
                 let pid = db.features[x].point_ids[dk];
-                let verdict = if pid >= 0 && with_scc {
-                    semantic_consistency_check(outputs.labels[x][qk], bundle.points[pid as usize].label, &bundle.labels)
-                } else {
-                    SccVerdict::Keep
+                let (query_label, point_label) = (outputs.labels[x][qk], if pid >= 0 { bundle.points[pid as usize].label } else { UNLABELED });
+                let verdict = match rules {
+                    Some(rules) if pid >= 0 => rules.check(query_label, point_label),
+                    _ => SccVerdict::Keep,
                 };
                 if Some(candidates[c].image) == best_image {
                     out.best_matches.push((qk, dk, x, verdict));
@@ -64,7 +70,11 @@ pub fn correspondences(bundle: &MapBundle, outputs: &NetworkOutputs, candidates:
                 match verdict {
                     SccVerdict::Dynamic => out.scc_dynamic += 1,
                     SccVerdict::LabelMismatch => out.scc_label_mismatch += 1,
-                    SccVerdict::Keep => {
+                    SccVerdict::Keep | SccVerdict::KeptByMap => {
+                        if verdict == SccVerdict::KeptByMap {
+                            out.scc_dynamic_kept += bundle.labels.is_dynamic(query_label) as usize;
+                            out.scc_compatible_kept += (point_label != UNLABELED && point_label != query_label) as usize;
+                        }
                         let k = outputs.features[x].keypoints[qk];
                         out.per_candidate[c].push(Correspondence {
                             pixel: (k.x as f64, k.y as f64),

@@ -20,7 +20,7 @@ use crate::geometry::Pose;
 pub struct DepthCheck {
     /// The normalised adaptive ordinal cost of each correspondence.
     pub costs: Vec<f64>,
-    /// Correspondences whose cost exceeds `dcv_threshold`.
+    /// Correspondences whose cost exceeds the threshold.
     pub flagged: Vec<usize>,
     /// Flagged correspondences kept by the safeguard.
     pub restored: Vec<usize>,
@@ -34,7 +34,8 @@ impl DepthCheck {
     }
 }
 
-/// DCV of `matches` (one candidate's, after SCC) with the candidate's pose `pose`.
+/// DCV of `matches` (one candidate's, after SCC) with the candidate's pose `pose`,
+/// flagging costs above `threshold` ([`super::rules::DepthRules`]).
 ///
 /// The safeguard ("false detections ... are neglected by comparing the reprojection error
 /// before and after being removed"): the pose is estimated again without the flagged
@@ -43,14 +44,14 @@ impl DepthCheck {
 /// match, is taken to be wrong, and the match is kept. The comparison is per match and
 /// against a pose the flagged matches did not shape, so it cannot be won by refitting.
 /// Nothing is removed when fewer than `min_inliers` matches would remain.
-pub fn depth_consistency(camera: &Camera, matches: &[Correspondence], pose: &Pose, depth: &DepthMap, ransac: &RansacOptions, config: &LocalizerConfig) -> DepthCheck {
+pub fn depth_consistency(camera: &Camera, matches: &[Correspondence], pose: &Pose, depth: &DepthMap, threshold: f64, ransac: &RansacOptions, config: &LocalizerConfig) -> DepthCheck {
     let n = matches.len();
     let estimated: Vec<f64> = matches.iter().map(|m| pose.transform(&m.point).z).collect();
     let predicted: Vec<f64> = matches.iter().map(|m| depth.depth_at(m.pixel.0 as f32, m.pixel.1 as f32) as f64).collect();
     let costs = adaptive_ordinal_cost(&estimated, &predicted);
-    let flagged: Vec<usize> = (0..n).filter(|&k| costs[k] > config.dcv_threshold).collect();
+    let flagged: Vec<usize> = (0..n).filter(|&k| costs[k] > threshold).collect();
     let mut check = DepthCheck { costs, restored: flagged.clone(), flagged, kept: vec![true; n] };
-    let unflagged: Vec<usize> = (0..n).filter(|&k| check.costs[k] <= config.dcv_threshold).collect();
+    let unflagged: Vec<usize> = (0..n).filter(|&k| check.costs[k] <= threshold).collect();
     if check.flagged.is_empty() || unflagged.len() < config.min_inliers {
         return check;
     }
@@ -69,23 +70,35 @@ pub fn depth_consistency(camera: &Camera, matches: &[Correspondence], pose: &Pos
     check
 }
 
+/// The camera for DCV when the query's is a guess: the one the pooled RANSAC and the
+/// intrinsics search find on the matches of the `used` candidates (before DCV); `None`
+/// when they find none or keep the guess.
+pub fn camera_for_dcv(guess: &Camera, per_candidate: &[Vec<Correspondence>], used: &[usize], ransac: &RansacOptions, config: &LocalizerConfig) -> Option<Camera> {
+    let pool = super::correspondences::pool_correspondences(per_candidate, used);
+    if pool.len() < config.min_inliers.max(4) {
+        return None;
+    }
+    super::pose::estimate_pose(guess, &pool, None, false, ransac, config)?.estimated_camera
+}
+
 /// DCV of every candidate in `used` that has a pose, each with its own pose; the matches
 /// DCV removes are taken out of `per_candidate`. Returns, per candidate checked, what DCV
 /// did and the matches it checked (before removal, in the order of the check's indices).
-#[allow(clippy::type_complexity)]
+#[allow(clippy::type_complexity, clippy::too_many_arguments)]
 pub fn verify_candidates(
     camera: &Camera,
     per_candidate: &mut [Vec<Correspondence>],
     used: &[usize],
     poses: &[Option<RansacReport<Pose>>],
     depth: &DepthMap,
+    threshold: f64,
     ransac: &RansacOptions,
     config: &LocalizerConfig,
 ) -> Vec<(usize, DepthCheck, Vec<Correspondence>)> {
     let mut out = Vec::new();
     for &c in used {
         let Some(pose) = &poses[c] else { continue };
-        let check = depth_consistency(camera, &per_candidate[c], &pose.model, depth, ransac, config);
+        let check = depth_consistency(camera, &per_candidate[c], &pose.model, depth, threshold, ransac, config);
         let checked = per_candidate[c].clone();
         let mut keep = check.kept.iter();
         per_candidate[c].retain(|_| *keep.next().unwrap_or(&true));
@@ -132,7 +145,7 @@ mod tests {
         let mut map = vec![w as f32, h as f32, 1.0, 1.0];
         map.extend(depth_values);
         let depth = DepthMap::from_f32s(&map).unwrap();
-        let check = depth_consistency(camera, &matches, &pose, &depth, &RansacOptions::default(), &LocalizerConfig::default());
+        let check = depth_consistency(camera, &matches, &pose, &depth, LocalizerConfig::default().dcv_threshold, &RansacOptions::default(), &LocalizerConfig::default());
         let mut planted: Vec<usize> = network_wrong.iter().chain(&match_wrong).copied().collect();
         planted.sort();
         assert_eq!(check.flagged, planted);
@@ -141,7 +154,7 @@ mod tests {
         let dropped: Vec<usize> = (0..matches.len()).filter(|&k| !check.kept[k]).collect();
         assert_eq!(dropped, match_wrong);
         // Too few matches to judge: nothing is removed.
-        let few = depth_consistency(camera, &matches[..11], &pose, &depth, &RansacOptions::default(), &LocalizerConfig::default());
+        let few = depth_consistency(camera, &matches[..11], &pose, &depth, LocalizerConfig::default().dcv_threshold, &RansacOptions::default(), &LocalizerConfig::default());
         assert!(few.kept.iter().all(|&k| k));
     }
 }

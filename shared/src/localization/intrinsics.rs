@@ -73,6 +73,7 @@ mod tests {
             global_descriptor_dim: 0,
             global_descriptors: Vec::new(),
             codebook: None,
+            network_calibration: Default::default(),
         }
     }
 

@@ -17,8 +17,9 @@
 //! DCV in per query-retrieval pair, an overall set of matches are taken ... allowing the
 //! final PnP pose computation".
 //!
-//! The formulas themselves (Eqs. 1 and 4, SCC, the clustering) are pure functions in
-//! [`stages`]. Every stage can be switched off for ablations ([`Stage`]); the thresholds
+//! The formulas themselves (Eqs. 1 and 4, the clustering) are pure functions in
+//! [`stages`]; SCC's and DCV's rules, plain or calibrated by the map's measurement of its
+//! networks, in [`rules`]. Every stage can be switched off for ablations ([`Stage`]); the thresholds
 //! are in [`LocalizerConfig`]; the report ([`QueryReport`]) says what each stage did.
 
 pub mod candidates;
@@ -29,6 +30,7 @@ pub mod intrinsics;
 pub mod networks;
 pub mod pose;
 pub mod report;
+pub mod rules;
 pub mod stages;
 pub mod verification;
 
@@ -99,7 +101,9 @@ pub fn localize(
     report.timings_ms.insert("matching_scw".into(), ms(t));
 
     let t = Instant::now();
-    let found = correspondences::correspondences(&map.bundle, &outputs, &matched, &kept, on(Stage::Scc));
+    let semantic_rules = rules::SemanticRules::for_map(&map.bundle.labels, &map.bundle.network_calibration, config.semantic_rules, config);
+    let depth_rules = rules::DepthRules::for_map(&map.bundle.network_calibration, config.depth_rules, config);
+    let found = correspondences::correspondences(&map.bundle, &outputs, &matched, &kept, on(Stage::Scc).then_some(&semantic_rules));
     for &c in &kept {
         report.candidates[c].matches_2d3d = found.per_candidate[c].len();
     }
@@ -111,7 +115,8 @@ pub fn localize(
     // Pixel thresholds are given at the resolution the query's features were found at.
     let ransac = config.pnp_ransac(crate::image::resize_factor(camera.width, camera.height, map.bundle.config.max_image_size));
     let (with_matches, without_matches): (Vec<usize>, Vec<usize>) = kept.iter().partition(|&&c| !found.per_candidate[c].is_empty());
-    let need_poses = on(Stage::Cluster) || (on(Stage::Dcv) && outputs.depth.is_some());
+    let with_dcv = on(Stage::Dcv) && outputs.depth.is_some() && depth_rules.active;
+    let need_poses = on(Stage::Cluster) || with_dcv;
     let poses = if need_poses { verification::candidate_poses(camera, &found.per_candidate, &with_matches, &ransac) } else { vec![None; matched.len()] };
     let clustering = verification::cluster_candidates(&with_matches, &poses, on(Stage::Cluster), map.scene_scale, config);
     for (&c, why) in without_matches.iter().map(|c| (c, "no 3D matches")).chain(clustering.outside_cluster.iter().map(|c| (c, "cluster"))) {
@@ -124,14 +129,24 @@ pub fn localize(
 
     let t = Instant::now();
     let mut per_candidate = found.per_candidate;
-    if let (Some(depth), true) = (&outputs.depth, on(Stage::Dcv)) {
-        for (c, check, checked) in depth_check::verify_candidates(camera, &mut per_candidate, &clustering.used, &poses, depth, &ransac, config) {
+    if let (Some(depth), true) = (&outputs.depth, with_dcv) {
+        // DCV judges each match by the candidate's pose: its estimated depths (Eq. 3) and
+        // the safeguard's reprojection. A guessed focal (no intrinsics, no EXIF) makes
+        // both wrong away from the image centre, so the camera is first estimated on the
+        // pooled matches and the candidates' poses are found again with it.
+        let estimated = if camera_known { None } else { depth_check::camera_for_dcv(camera, &per_candidate, &clustering.used, &ransac, config) };
+        let (dcv_camera, dcv_poses) = match &estimated {
+            Some(c) => (c, verification::candidate_poses(c, &per_candidate, &clustering.used, &ransac)),
+            None => (camera, poses.clone()),
+        };
+        for (c, check, checked) in depth_check::verify_candidates(dcv_camera, &mut per_candidate, &clustering.used, &dcv_poses, depth, depth_rules.threshold, &ransac, config) {
             (report.candidates[c].dcv_flagged, report.candidates[c].dcv_removed) = (check.flagged.len(), check.removed());
             (report.counts.dcv_flagged, report.counts.dcv_removed) = (report.counts.dcv_flagged + check.flagged.len(), report.counts.dcv_removed + check.removed());
             details.dcv.extend(checked.into_iter().zip(&check.costs).zip(&check.kept).map(|((m, &cost), &kept)| (m, cost, kept)));
         }
     }
     report.timings_ms.insert("dcv".into(), ms(t));
+    report.rules = report::RulesReport { scc: on(Stage::Scc).then_some(semantic_rules.report), dcv: on(Stage::Dcv).then_some(depth_rules) };
 
     let t = Instant::now();
     let pool = correspondences::pool_correspondences(&per_candidate, &clustering.used);

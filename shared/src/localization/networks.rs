@@ -30,7 +30,7 @@ pub struct QueryModels {
 impl QueryModels {
     /// The networks that describe queries as the map's images were described: the map's
     /// extractors (same fingerprints), its segmentation and global descriptor models, and
-    /// with `with_depth` the catalog's first depth model.
+    /// with `with_depth` the depth model the map measured (else the catalog's first).
     pub fn for_map(bundle: &MapBundle, catalog: Option<&ModelCatalog>, with_depth: bool, cache: Option<NetworkOutputCache>) -> Result<Self> {
         let c = &bundle.config;
         let extraction = ExtractionConfig {
@@ -55,8 +55,9 @@ impl QueryModels {
             (Some(c), Some(n)) => Segmenter::from_catalog(c, Some(n), extraction.max_image_size)?,
             _ => None,
         };
+        let depth_model = bundle.models.iter().find(|m| m.task == Task::MonocularDepth.as_str()).map(|m| m.name.as_str());
         let depth = match catalog {
-            Some(c) if with_depth => DepthPredictor::from_catalog(c, None, extraction.max_image_size)?,
+            Some(c) if with_depth => DepthPredictor::from_catalog(c, depth_model, extraction.max_image_size)?,
             _ => None,
         };
         let global = match (catalog, bundle.global_descriptor_kind.strip_prefix("onnx:")) {

@@ -11,7 +11,7 @@ use super::Correspondence;
 use crate::bundle::MapBundle;
 use crate::depth::DepthMap;
 use crate::features::FeatureSet;
-use crate::localization::stages::SccVerdict;
+use super::rules::{DepthRules, SccVerdict, SemanticRulesReport};
 
 #[derive(Clone, Debug, Default, Serialize)]
 pub struct CandidateReport {
@@ -40,6 +40,11 @@ pub struct MatchCounts {
     pub before_scc: usize,
     pub scc_dynamic: usize,
     pub scc_label_mismatch: usize,
+    /// Kept by the calibrated rules where the plain ones would remove: query keypoints on
+    /// a dynamic class that the map sees on its 3D points, and matches of different
+    /// labels that the map shows go together.
+    pub scc_dynamic_kept: usize,
+    pub scc_compatible_kept: usize,
     pub after_scc: usize,
     /// DCV over the candidates that go on: matches flagged, and removed.
     pub dcv_flagged: usize,
@@ -67,11 +72,20 @@ pub struct QueryReport {
     pub camera: String,
     pub candidates: Vec<CandidateReport>,
     pub counts: MatchCounts,
+    /// The rules SCC and DCV decided with (absent for a stage switched off).
+    pub rules: RulesReport,
     pub mean_reprojection_error_px: Option<f64>,
     pub timings_ms: BTreeMap<String, f64>,
     /// Every network output came from the cache (`--cache`): the network timings are
     /// lookups, not inference.
     pub networks_cached: bool,
+}
+
+/// SCC's and DCV's rules for this map, with the statistics behind them.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct RulesReport {
+    pub scc: Option<SemanticRulesReport>,
+    pub dcv: Option<DepthRules>,
 }
 
 /// What the visualisations need besides the report.
@@ -107,6 +121,7 @@ impl MatchCounts {
     pub fn record_scc(&mut self, found: &Correspondences) {
         self.per_extractor = found.per_extractor.clone();
         (self.before_scc, self.scc_dynamic, self.scc_label_mismatch) = (found.before_scc, found.scc_dynamic, found.scc_label_mismatch);
+        (self.scc_dynamic_kept, self.scc_compatible_kept) = (found.scc_dynamic_kept, found.scc_compatible_kept);
         self.after_scc = found.per_candidate.iter().map(Vec::len).sum();
     }
 }

@@ -1,10 +1,9 @@
 //! The paper's verification stages as pure functions: the semantic consistency weight
-//! (SCW, Eq. 1), the semantic consistency check (SCC), pose clustering against wrong
-//! retrievals, and the adaptive ordinal cost of depth consistency verification (DCV,
-//! Eqs. 3-4).
+//! (SCW, Eq. 1), candidate selection, pose clustering against wrong retrievals, and the
+//! adaptive ordinal cost of depth consistency verification (DCV, Eqs. 3-4). The rules of
+//! the semantic consistency check (SCC) and DCV's threshold are in [`super::rules`].
 
 use crate::geometry::Pose;
-use crate::semantics::{LabelSet, UNLABELED};
 
 /// Eq. 1: S_R = (a1 S_c + a2 S_f) / (a1 + a2), with S_c the homography inliers and S_f
 /// the matches whose two keypoints carry the same semantic label.
@@ -27,27 +26,6 @@ pub fn select_candidates(weights: &[f64], top_n: usize, min_ratio: f64) -> Vec<u
 }
 
 /// Why SCC dropped a 2D-3D match.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum SccVerdict {
-    Keep,
-    /// The query keypoint lies on a dynamic class (people, vehicles).
-    Dynamic,
-    /// The query keypoint's label differs from the 3D point's majority label.
-    LabelMismatch,
-}
-
-/// SCC for one match: drops query keypoints on dynamic classes, and matches whose two
-/// labels differ. Unlabelled keypoints or points are kept (nothing to compare).
-pub fn semantic_consistency_check(query_label: u8, point_label: u8, labels: &LabelSet) -> SccVerdict {
-    if query_label != UNLABELED && labels.is_dynamic(query_label) {
-        return SccVerdict::Dynamic;
-    }
-    if query_label != UNLABELED && point_label != UNLABELED && query_label != point_label {
-        return SccVerdict::LabelMismatch;
-    }
-    SccVerdict::Keep
-}
-
 /// The largest set of mutually consistent poses: for each pose, the poses within
 /// `max_distance` of its camera centre and `max_angle_deg` of its orientation; the
 /// largest such neighbourhood wins (ties: the earlier pose). Returns the indices of the
@@ -110,16 +88,6 @@ mod tests {
         assert_eq!(select_candidates(&[10.0, 80.0, 30.0, 79.0, 0.0], 2, 0.3), vec![1, 3]);
         assert_eq!(select_candidates(&[10.0, 80.0, 30.0], 5, 0.3), vec![1, 2]);
         assert!(select_candidates(&[0.0, 0.0], 3, 0.5).is_empty());
-    }
-
-    #[test]
-    fn scc_drops_dynamic_and_inconsistent_matches() {
-        let labels = LabelSet { names: vec!["road".into(), "building".into(), "car".into()], dynamic: vec![false, false, true] };
-        assert_eq!(semantic_consistency_check(1, 1, &labels), SccVerdict::Keep);
-        assert_eq!(semantic_consistency_check(1, 0, &labels), SccVerdict::LabelMismatch);
-        assert_eq!(semantic_consistency_check(2, 2, &labels), SccVerdict::Dynamic);
-        assert_eq!(semantic_consistency_check(UNLABELED, 0, &labels), SccVerdict::Keep);
-        assert_eq!(semantic_consistency_check(0, UNLABELED, &labels), SccVerdict::Keep);
     }
 
     #[test]

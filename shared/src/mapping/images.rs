@@ -1,6 +1,6 @@
 //! The first stages of mapping, per database image: read and decode it, then describe
 //! it with every network (local features of each extractor, the label of each keypoint,
-//! the global descriptor), each output from the cache when it holds it.
+//! the depth at each keypoint, the global descriptor), each output from the cache when it holds it.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -45,6 +45,9 @@ pub struct DescribedImage {
     pub features: Vec<FeatureSet>,
     pub labels: Vec<Vec<u8>>,
     pub colours: Vec<Vec<[u8; 3]>>,
+    /// Per extractor, the depth network's relative depth at each keypoint (empty without
+    /// a depth model): what the map measures the network by ([`super::calibrate_networks`]).
+    pub keypoint_depths: Vec<Vec<f32>>,
     /// The global descriptor model's output (empty when the map uses VLAD, filled in by
     /// [`super::global_descriptors`]).
     pub global: Vec<f32>,
@@ -59,6 +62,7 @@ pub fn describe_image(models: &MappingModels, cache: &NetworkOutputCache, read: 
     let (camera, intrinsics_source) = camera_for_image(&read.name, &read.path, image.width(), image.height(), intrinsics)?;
     let mut outputs = ImageOutputs::new(image, Some(cache), Some(&read.sha256));
     let (mut features, mut labels, mut colours) = (Vec::new(), Vec::new(), Vec::new());
+    let depth = models.depth.as_ref().map(|d| outputs.depth(d)).transpose()?;
     for extractor in &models.extractors {
         let set = outputs.features(extractor.as_ref())?;
         labels.push(match &models.segmenter {
@@ -72,6 +76,10 @@ pub fn describe_image(models: &MappingModels, cache: &NetworkOutputCache, read: 
         Some(g) => outputs.global_descriptor(g)?,
         None => Vec::new(),
     };
+    let keypoint_depths = match &depth {
+        Some(d) => features.iter().map(|set| set.keypoints.iter().map(|k| d.depth_at(k.x, k.y)).collect()).collect(),
+        None => Vec::new(),
+    };
     Ok(DescribedImage {
         name: read.name.clone(),
         sha256: read.sha256.clone(),
@@ -81,6 +89,7 @@ pub fn describe_image(models: &MappingModels, cache: &NetworkOutputCache, read: 
         features,
         labels,
         colours,
+        keypoint_depths,
         global,
         feature_sets_from_cache: outputs.feature_sets_from_cache,
     })

@@ -12,17 +12,22 @@
 //! 5. [`reconstruct`]: COLMAP through the pycolmap bridge, incremental SfM or
 //!    triangulation at known poses;
 //! 6. [`attach_points`]: the 3D points with their tracks, majority-vote labels and colours;
-//! 7. [`assemble_bundle`]: everything the localizer needs, in one [`MapBundle`].
+//! 7. [`calibrate_networks`]: how far the segmentation and depth networks can be trusted
+//!    on this scene, measured on the tracks and the true depths of the points;
+//! 8. [`assemble_bundle`]: everything the localizer needs, in one [`MapBundle`] (it runs
+//!    stage 7 on what it assembled).
 //!
 //! [`to_colmap`] turns a bundle back into a COLMAP model, with the same
 //! [`KeypointLayout`] as the build.
 
+mod calibrate;
 mod images;
 mod keypoint_layout;
 mod pairs;
 mod points;
 mod reconstruct;
 
+pub use calibrate::calibrate_networks;
 pub use images::{describe_image, describe_images, read_image, DescribedImage, DescribedImages, ReadImage};
 pub use keypoint_layout::KeypointLayout;
 pub use pairs::{global_descriptors, match_images, select_pairs, GlobalDescriptors, PairSelection, DEFAULT_RETRIEVAL_PAIRS, EXHAUSTIVE_PAIRS_MAX_IMAGES};
@@ -32,25 +37,29 @@ pub use reconstruct::{group_cameras, reconstruct, KnownPoses, MapCameras, Recons
 use crate::bundle::{BuildConfig, ExtractorRecord, ImageFeatures, MapBundle, MapImage, ModelRecord};
 use crate::camera::COLMAP_PIXEL_OFFSET;
 use crate::colmap::{ColmapImage, ColmapModel, ColmapPoint, INVALID_POINT3D_ID};
+use crate::depth::DepthPredictor;
 use crate::features::{build_extractors, ExtractionConfig, LocalFeatureExtractor, ENHANCED_SUFFIX};
 use crate::model_runtime::{ModelCatalog, Task};
 use crate::retrieval::GlobalDescriptorModel;
 use crate::semantics::Segmenter;
 use crate::{Error, Result};
 
-/// The networks of a map, loaded once: the local feature extractors, the segmentation
-/// model and the global descriptor model (each optional but the extractors).
+/// The networks of a map, loaded once: the local feature extractors, the segmentation,
+/// depth and global descriptor models (each optional but the extractors). The depth
+/// model does not describe the map: the map measures it on its own points, so that the
+/// localizer knows how far to trust it ([`calibrate_networks`]).
 pub struct MappingModels {
     pub extractors: Vec<Box<dyn LocalFeatureExtractor>>,
     pub segmenter: Option<Segmenter>,
+    pub depth: Option<DepthPredictor>,
     pub global: Option<GlobalDescriptorModel>,
     /// The manifest records of the models in use, in manifest order (for the bundle).
     pub records: Vec<ModelRecord>,
 }
 
 impl MappingModels {
-    /// The named extractors, and the catalog's first segmentation and global descriptor
-    /// models (none without a catalog).
+    /// The named extractors, and the catalog's first segmentation, depth and global
+    /// descriptor models (none without a catalog).
     pub fn load(catalog: Option<&ModelCatalog>, extractor_names: &[String], extraction: &ExtractionConfig) -> Result<Self> {
         if extractor_names.is_empty() || extractor_names.iter().any(|n| n.trim().is_empty()) {
             return Err(Error::Invalid("no local feature extractor named (an empty name in the list)".into()));
@@ -58,16 +67,17 @@ impl MappingModels {
         let extractors = build_extractors(extractor_names, catalog, extraction)?;
         let segmenter = catalog.map(|c| Segmenter::from_catalog(c, None, extraction.max_image_size)).transpose()?.flatten();
         let global = catalog.map(|c| GlobalDescriptorModel::from_catalog(c, None, extraction.max_image_size)).transpose()?.flatten();
+        let depth = catalog.map(|c| DepthPredictor::from_catalog(c, None, extraction.max_image_size)).transpose()?.flatten();
         let in_use = |name: &str, task: Task| match task {
             Task::LocalFeatures => extractor_names.iter().any(|n| n.trim_end_matches(ENHANCED_SUFFIX) == name),
             Task::SemanticSegmentation => segmenter.as_ref().is_some_and(|s| s.network().name() == name),
             Task::GlobalDescriptor => global.as_ref().is_some_and(|g| g.network().name() == name),
-            Task::MonocularDepth => false,
+            Task::MonocularDepth => depth.as_ref().is_some_and(|d| d.network().name() == name),
         };
         let records = catalog
             .map(|c| c.models.iter().filter(|m| in_use(&m.name, m.task)).map(|m| ModelRecord { name: m.name.clone(), task: m.task.as_str().into(), sha256: m.sha256.to_ascii_lowercase() }).collect())
             .unwrap_or_default();
-        Ok(MappingModels { extractors, segmenter, global, records })
+        Ok(MappingModels { extractors, segmenter, depth, global, records })
     }
 }
 
@@ -79,6 +89,9 @@ impl std::fmt::Display for MappingModels {
         match &self.segmenter {
             Some(s) => write!(f, "segmentation {}", s.network().name())?,
             None => write!(f, "no segmentation model")?,
+        }
+        if let Some(d) = &self.depth {
+            write!(f, ", depth {}", d.network().name())?;
         }
         if let Some(g) = &self.global {
             write!(f, ", global {}", g.network().name())?;
@@ -96,6 +109,10 @@ pub struct BuildReport {
     pub points3d: usize,
     pub verified_pairs: usize,
     pub mean_reprojection_error_px: f64,
+    /// What the map measured of its networks: how often two views of one 3D point get the
+    /// same label, and the depth network's median rank correlation with the true depths.
+    pub segmentation_agreement: Option<f64>,
+    pub depth_rank_correlation: Option<f64>,
     /// Files left out because they are not whole images.
     pub unreadable_images: Vec<String>,
     pub stage_seconds: std::collections::BTreeMap<String, f64>,
@@ -111,6 +128,8 @@ impl BuildReport {
             points3d: bundle.points.len(),
             verified_pairs: reconstruction.summary.verified_pairs,
             mean_reprojection_error_px: reconstruction.summary.mean_reprojection_error,
+            segmentation_agreement: bundle.network_calibration.segmentation.as_ref().map(|s| s.agreement_rate),
+            depth_rank_correlation: bundle.network_calibration.depth.as_ref().map(|d| d.median_rank_correlation),
             unreadable_images,
             stage_seconds: stage_seconds.iter().map(|(n, t)| (n.to_string(), *t)).collect(),
             total_seconds,
@@ -129,7 +148,14 @@ impl std::fmt::Display for BuildReport {
             self.points3d,
             self.mean_reprojection_error_px,
             self.verified_pairs
-        )
+        )?;
+        if let Some(a) = self.segmentation_agreement {
+            write!(f, "; segmentation: two views of a point agree {:.0}%", 100.0 * a)?;
+        }
+        if let Some(r) = self.depth_rank_correlation {
+            write!(f, "; depth: rank correlation {r:.2} with the points' depths")?;
+        }
+        Ok(())
     }
 }
 
@@ -171,6 +197,7 @@ pub fn assemble_bundle(
         *slot = Some(im.pose);
     }
     let global_descriptor_dim = images.first().map(|im| im.global.len()).unwrap_or(0);
+    let keypoint_depths: Vec<Vec<Vec<f32>>> = images.iter().map(|im| im.keypoint_depths.clone()).collect();
     let mut global_descriptors = Vec::with_capacity(images.len());
     let mut map_images = Vec::with_capacity(images.len());
     for ((i, im), point_ids) in images.into_iter().enumerate().zip(points.point_ids) {
@@ -186,7 +213,7 @@ pub fn assemble_bundle(
         });
         global_descriptors.push(im.global);
     }
-    Ok(MapBundle {
+    let mut bundle = MapBundle {
         tool_version: env!("CARGO_PKG_VERSION").to_string(),
         created_at: chrono::Utc::now().to_rfc3339_opts(chrono::SecondsFormat::Secs, true),
         config,
@@ -201,7 +228,10 @@ pub fn assemble_bundle(
         global_descriptor_dim,
         global_descriptors,
         codebook: global.codebook,
-    })
+        network_calibration: Default::default(),
+    };
+    bundle.network_calibration = calibrate_networks(&bundle, &keypoint_depths);
+    Ok(bundle)
 }
 
 /// The bundle as a COLMAP model: every extractor's keypoints concatenated per image, as

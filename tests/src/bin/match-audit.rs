@@ -6,14 +6,17 @@
 //! Prints, per query and in all, how many right and wrong matches SCC removes (as
 //! dynamic, as a label mismatch) and keeps, and how many DCV flags and removes.
 //!
-//!   match-audit --map MAP --images DIR --gt POSES --models DIR [--intrinsics FILE] [--cache FILE] [--threshold-px 4]
+//! SCC and DCV follow the configuration's rules (`--set semantic_rules=plain` for the
+//! paper's, `--set depth_rules=plain`).
+//!
+//!   match-audit --map MAP --images DIR --gt POSES --models DIR [--intrinsics FILE] [--cache FILE] [--threshold-px 4] [--set NAME=VALUE]...
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
 use shared::geometry::Pose;
-use shared::localization::stages::{semantic_consistency_check, SccVerdict};
+use shared::localization::rules::{DepthRules, SccVerdict, SemanticRules};
 use shared::localization::{candidates, correspondences, depth_check, networks, verification, Correspondence, LocalizerConfig, MapIndex, QueryImage, QueryModels, QueryReport};
 use shared::model_runtime::{sha256_hex, ModelCatalog};
 use shared::network_cache::NetworkOutputCache;
@@ -26,11 +29,13 @@ struct Args {
     intrinsics: Option<PathBuf>,
     cache: Option<PathBuf>,
     threshold_px: f64,
+    overrides: Vec<String>,
 }
 
 fn parse_args() -> Result<Args> {
     let mut it = std::env::args().skip(1);
     let (mut map, mut images, mut gt, mut models, mut intrinsics, mut cache, mut threshold_px) = (None, None, None, None, None, None, 4.0);
+    let mut overrides = Vec::new();
     while let Some(flag) = it.next() {
         let mut value = || it.next().with_context(|| format!("{flag} needs a value"));
         match flag.as_str() {
@@ -41,11 +46,12 @@ fn parse_args() -> Result<Args> {
             "--intrinsics" => intrinsics = Some(PathBuf::from(value()?)),
             "--cache" => cache = Some(PathBuf::from(value()?)),
             "--threshold-px" => threshold_px = value()?.parse().context("--threshold-px takes a number")?,
-            other => bail!("unknown argument {other}; usage: match-audit --map MAP --images DIR --gt POSES --models DIR [--intrinsics FILE] [--cache FILE] [--threshold-px 4]"),
+            "--set" => overrides.push(value()?),
+            other => bail!("unknown argument {other}; usage: match-audit --map MAP --images DIR --gt POSES --models DIR [--intrinsics FILE] [--cache FILE] [--threshold-px 4] [--set NAME=VALUE]..."),
         }
     }
     let need = |v: Option<PathBuf>, name: &str| v.with_context(|| format!("{name} is required"));
-    Ok(Args { map: need(map, "--map")?, images: need(images, "--images")?, gt: need(gt, "--gt")?, models: need(models, "--models")?, intrinsics, cache, threshold_px })
+    Ok(Args { map: need(map, "--map")?, images: need(images, "--images")?, gt: need(gt, "--gt")?, models: need(models, "--models")?, intrinsics, cache, threshold_px, overrides })
 }
 
 /// Right and wrong matches in one category.
@@ -80,38 +86,39 @@ struct Audit {
     dcv_removed: Tally,
 }
 
-/// The audit of one query through the localizer's stages, with the default configuration.
-fn audit_query(map: &MapIndex, models: &QueryModels, query: &QueryImage, camera: &shared::camera::Camera, truth: &Pose, threshold_px: f64) -> Result<Audit> {
-    let config = LocalizerConfig::default();
+/// The audit of one query through the localizer's stages, with `config`.
+fn audit_query(map: &MapIndex, models: &QueryModels, query: &QueryImage, camera: &shared::camera::Camera, truth: &Pose, threshold_px: f64, config: &LocalizerConfig) -> Result<Audit> {
     let bundle = &map.bundle;
+    let semantic_rules = SemanticRules::for_map(&bundle.labels, &bundle.network_calibration, config.semantic_rules, config);
+    let depth_rules = DepthRules::for_map(&bundle.network_calibration, config.depth_rules, config);
     let mut report = QueryReport::default();
     let outputs = networks::run_networks(models, query, true, &mut report)?;
     let retrieved = candidates::retrieve(map, &outputs, config.top_k)?;
-    let matched = candidates::match_candidates(map, &outputs, &retrieved, outputs.features.len(), &config);
-    let kept = candidates::rank_candidates(&matched, true, &config);
+    let matched = candidates::match_candidates(map, &outputs, &retrieved, outputs.features.len(), config);
+    let kept = candidates::rank_candidates(&matched, true, config);
     let scale = shared::image::resize_factor(camera.width, camera.height, bundle.config.max_image_size);
     let right = |m: &Correspondence| camera.project(&truth.transform(&m.point)).is_some_and(|p| (p.x - m.pixel.0).hypot(p.y - m.pixel.1) < threshold_px * scale);
     let mut audit = Audit::default();
     // SCC, judged on every 2D-3D match of the kept candidates.
-    let all = correspondences::correspondences(bundle, &outputs, &matched, &kept, false);
+    let all = correspondences::correspondences(bundle, &outputs, &matched, &kept, None);
     for m in all.per_candidate.iter().flatten() {
-        let verdict = semantic_consistency_check(outputs.labels[m.extractor][m.query_keypoint], bundle.points[m.point_id as usize].label, &bundle.labels);
+        let verdict = semantic_rules.check(outputs.labels[m.extractor][m.query_keypoint], bundle.points[m.point_id as usize].label);
         match verdict {
             SccVerdict::Dynamic => audit.scc_dynamic.add(right(m)),
             SccVerdict::LabelMismatch => audit.scc_mismatch.add(right(m)),
-            SccVerdict::Keep => audit.scc_kept.add(right(m)),
+            SccVerdict::Keep | SccVerdict::KeptByMap => audit.scc_kept.add(right(m)),
         }
     }
     // DCV, on what SCC kept, per candidate that goes on, as the localizer does it.
-    let found = correspondences::correspondences(bundle, &outputs, &matched, &kept, true);
+    let found = correspondences::correspondences(bundle, &outputs, &matched, &kept, Some(&semantic_rules));
     let ransac = shared::estimators::RansacOptions { max_error_px: config.pnp_threshold_px * scale, seed: config.seed, ..Default::default() };
     let with_matches: Vec<usize> = kept.iter().copied().filter(|&c| !found.per_candidate[c].is_empty()).collect();
     let poses = verification::candidate_poses(camera, &found.per_candidate, &with_matches, &ransac);
-    let clustering = verification::cluster_candidates(&with_matches, &poses, true, map.scene_scale, &config);
-    if let Some(depth) = &outputs.depth {
+    let clustering = verification::cluster_candidates(&with_matches, &poses, true, map.scene_scale, config);
+    if let (Some(depth), true) = (&outputs.depth, depth_rules.active) {
         for &c in &clustering.used {
             let Some(pose) = &poses[c] else { continue };
-            let check = depth_check::depth_consistency(camera, &found.per_candidate[c], &pose.model, depth, &ransac, &config);
+            let check = depth_check::depth_consistency(camera, &found.per_candidate[c], &pose.model, depth, depth_rules.threshold, &ransac, config);
             let restored: BTreeSet<usize> = check.restored.iter().copied().collect();
             for &k in &check.flagged {
                 let m = &found.per_candidate[c][k];
@@ -142,6 +149,8 @@ fn run() -> Result<()> {
     let cache = args.cache.as_deref().map(NetworkOutputCache::open).transpose()?;
     let models = QueryModels::for_map(&bundle, Some(&catalog), true, cache)?;
     let map = MapIndex::new(bundle);
+    let mut config = LocalizerConfig::default();
+    config.set(&args.overrides)?;
     let truth = shared::geometry::read_poses(&args.gt)?;
     let intrinsics: BTreeMap<String, shared::camera::Camera> = args.intrinsics.as_deref().map(shared::camera::read_intrinsics).transpose()?.unwrap_or_default();
     println!("Right / wrong 2D-3D matches by ground truth (reprojection within {} px at the features' resolution):\n", args.threshold_px);
@@ -155,7 +164,7 @@ fn run() -> Result<()> {
         let image = shared::image::decode_rgb(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
         let (camera, _) = shared::localization::query_camera(&map.bundle, &name, &path, image.width(), image.height(), &intrinsics)?;
         let query = QueryImage { name: &name, image: &image, sha256: Some(sha256_hex(&bytes)) };
-        let a = audit_query(&map, &models, &query, &camera, pose, args.threshold_px)?;
+        let a = audit_query(&map, &models, &query, &camera, pose, args.threshold_px, &config)?;
         println!("| {name} | {} | {} | {} | {} | {} |", a.scc_dynamic, a.scc_mismatch, a.scc_kept, a.dcv_flagged, a.dcv_removed);
         for (t, x) in [(&mut total.scc_dynamic, a.scc_dynamic), (&mut total.scc_mismatch, a.scc_mismatch), (&mut total.scc_kept, a.scc_kept), (&mut total.dcv_flagged, a.dcv_flagged), (&mut total.dcv_removed, a.dcv_removed)] {
             t.right += x.right;

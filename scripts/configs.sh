@@ -1,0 +1,24 @@
+# Sourced by the evaluation scripts (strecha.sh, ablation.sh, leave_one_out.sh): turns a
+# configuration name into `localizer query` arguments. A name is parts joined by '+':
+#   full        the defaults (SCC and DCV with the map's calibrated rules)
+#   -STAGE      that stage disabled (scw, scc, multi, cluster, wransac, dcv); a bare STAGE
+#               means the same
+#   plain       the paper's plain rules for SCC and DCV (--set semantic_rules=plain
+#               --set depth_rules=plain); plain-scc or plain-dcv for one of them
+# e.g. "plain+-dcv". Sets the array config_args.
+config_to_args() {
+  config_args=()
+  local part
+  IFS='+' read -ra parts <<< "$1"
+  for part in "${parts[@]}"; do
+    case "$part" in
+      full) ;;
+      plain) config_args+=(--set semantic_rules=plain --set depth_rules=plain) ;;
+      plain-scc) config_args+=(--set semantic_rules=plain) ;;
+      plain-dcv) config_args+=(--set depth_rules=plain) ;;
+      -*) config_args+=(--disable "${part#-}") ;;
+      scw|scc|multi|cluster|wransac|dcv) config_args+=(--disable "$part") ;;
+      *) echo "unknown configuration part '$part' in '$1'" >&2; return 2 ;;
+    esac
+  done
+}
