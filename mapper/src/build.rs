@@ -29,9 +29,12 @@ pub struct BuildArgs {
     /// Comma-separated local feature extractors (default: every local-feature model, else `classic`).
     #[arg(long, value_delimiter = ',', value_parser = NonEmptyStringValueParser::new())]
     features: Vec<String>,
-    /// `name MODEL width height params...` per image (COLMAP camera models).
+    /// `name MODEL width height params...` per image (COLMAP camera models), used as given.
     #[arg(long)]
     intrinsics: Option<PathBuf>,
+    /// Let SfM refine the focal and distortion of cameras given with --intrinsics too.
+    #[arg(long)]
+    refine_intrinsics: bool,
     /// `name qw qx qy qz tx ty tz` per image (world-to-camera): triangulate at these fixed poses instead of SfM.
     #[arg(long)]
     poses: Option<PathBuf>,
@@ -121,7 +124,7 @@ pub fn run(args: BuildArgs) -> Result<()> {
         Some(msg) => spinner.set_message(msg.to_string()),
         None => {}
     };
-    let reconstruction = mapping::reconstruct(&images, &pairs, &matches, known_poses.as_ref(), work_dir, &mut on_line);
+    let reconstruction = mapping::reconstruct(&images, &pairs, &matches, known_poses.as_ref(), args.refine_intrinsics, work_dir, &mut on_line);
     spinner.finish_and_clear();
     let reconstruction = reconstruction.context("structure from motion failed; no bundle was written")?;
     clock.done("COLMAP");

@@ -63,13 +63,17 @@ impl Reconstruction {
 }
 
 /// Runs COLMAP in `work_dir` on the images (image ids are indices + 1) and the matched
-/// pairs: triangulation at `known_poses` when given, else incremental SfM that refines
-/// the focal lengths and distortion. `on_line` gets the bridge's progress lines.
+/// pairs: triangulation at `known_poses` when given, else incremental SfM. SfM refines
+/// the focal lengths and distortion when some camera is a guess (EXIF or the default
+/// focal; COLMAP's bundle adjustment refines all cameras or none), or when
+/// `refine_given_intrinsics` asks for it; cameras that all come from the user's
+/// intrinsics file are held as given. `on_line` gets the bridge's progress lines.
 pub fn reconstruct(
     images: &[DescribedImage],
     pairs: &[(usize, usize)],
     matches: &[Vec<Vec<Match>>],
     known_poses: Option<&KnownPoses>,
+    refine_given_intrinsics: bool,
     work_dir: &Path,
     on_line: &mut dyn FnMut(&str),
 ) -> Result<Reconstruction> {
@@ -104,7 +108,11 @@ pub fn reconstruct(
                 .collect(),
         })
         .collect();
-    let refine = mode == SfmMode::Incremental;
+    // A calibrated camera given by the user is used as given: refining it is for guesses.
+    // (On the synthetic street, SfM moved a given focal of 576 px to 732/764 px and bent
+    // the reconstruction by up to 36 deg between neighbouring cameras.)
+    let guessed = images.iter().any(|im| im.intrinsics_source != IntrinsicsSource::File);
+    let refine = mode == SfmMode::Incremental && (guessed || refine_given_intrinsics);
     let options = SfmOptions { num_threads: rayon::current_num_threads() as i64, refine_focal_length: refine, refine_extra_params: refine, ..Default::default() };
     let (model, summary) = run_colmap(work_dir, mode, &cameras.cameras, &sfm_images, &sfm_pairs, &options, on_line)?;
     if model.images.is_empty() || model.points.is_empty() {
