@@ -1,6 +1,6 @@
 //! Structure from motion through COLMAP: keypoints and matches go to
 //! `scripts/colmap_sfm.py` (pycolmap, in the project's virtual environment) in a small
-//! exchange format ([`SfmInput`], typed here), and the reconstruction comes back as a
+//! exchange format (`SfmInput`, typed here), and the reconstruction comes back as a
 //! COLMAP binary model with a summary ([`SfmSummary`]). See the script's docstring for
 //! the format. The script's progress lines reach the caller as it prints them.
 

@@ -27,9 +27,9 @@ pub const UNKNOWN_FOCAL_REFINE: f64 = 1.15;
 /// may trade a boundary inlier or two: on one sacre_coeur fold (known intrinsics) the
 /// refined focal kept 947 of 948 inliers, and refusing it for that left the pose 2.4 % of
 /// the scene scale off.
-const FOCAL_SEARCH_MAX_INLIER_LOSS: f64 = 0.01;
+pub const FOCAL_SEARCH_MAX_INLIER_LOSS: f64 = 0.01;
 /// A search that moves the focal by less than this (log factor, about 0.5 %) ends the rounds.
-const UNKNOWN_FOCAL_SETTLED: f64 = 0.005;
+pub const UNKNOWN_FOCAL_SETTLED: f64 = 0.005;
 
 /// The focal scale in [lo, hi] whose pose, refined on the inliers, reprojects them best:
 /// 25 log-spaced factors, then 13 around the best at a sixth of the step.

@@ -60,7 +60,7 @@ pub struct FinalPose {
 /// from their point pull the pose; the Cauchy loss gives them less weight. COLMAP's
 /// `estimate_and_refine_absolute_pose` refines with a Cauchy loss of 1 px against its
 /// 12 px threshold.
-const FINAL_CAUCHY_SCALE: f64 = 0.125;
+pub const FINAL_CAUCHY_SCALE: f64 = 0.125;
 /// Levenberg-Marquardt iterations of the final refinement (it stops on convergence).
 const FINAL_REFINE_ITERATIONS: usize = 100;
 

@@ -55,7 +55,7 @@ fn ranks(v: &[f64]) -> Vec<usize> {
 
 /// The adaptive ordinal cost of DCV (Eq. 4), divided by its mean: for match k with
 /// estimated depth EDV_k (Eq. 3, from the pose) and predicted depth PDV_k (from the depth
-/// network), C_k = |D[i] - D[j]| where D holds the PDVs sorted ascending, i is the rank of
+/// network), `C_k = |D[i] - D[j]|` where D holds the PDVs sorted ascending, i is the rank of
 /// EDV_k among the EDVs and j the rank of PDV_k among the PDVs. Unlike a plain rank
 /// difference, the cost is measured in the predicted depth's own spacing, so a swap of
 /// two nearly equal depths costs little. All zeros when every cost is zero.
