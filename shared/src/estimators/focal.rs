@@ -196,30 +196,41 @@ mod tests {
         assert!((capped - 1.02).abs() < 0.002, "capped factor {capped}");
     }
 
+    /// `count` points seen by `truth` at `pose`, at depths in `depths` along the rays of
+    /// random pixels; every `outlier_every`-th pixel is replaced by a random one, the
+    /// others get Gaussian noise of `noise_px`.
+    fn observed(
+        rng: &mut impl rand::Rng,
+        truth: &Camera,
+        pose: &Pose,
+        count: usize,
+        depths: std::ops::Range<f64>,
+        outlier_every: usize,
+        noise_px: f64,
+    ) -> (Vec<(f64, f64)>, Vec<Vector3<f64>>) {
+        use rand_distr::Distribution;
+        let (w, h) = ((truth.width - 1) as f64, (truth.height - 1) as f64);
+        let noise = rand_distr::Normal::new(0.0, noise_px).unwrap();
+        let (mut pixels, mut points) = (Vec::new(), Vec::new());
+        for k in 0..count {
+            let px = (rng.random_range(0.0..w), rng.random_range(0.0..h));
+            let n = truth.unproject(px.0, px.1);
+            points.push(pose.inverse().transform(&(Vector3::new(n.x, n.y, 1.0) * rng.random_range(depths.clone()))));
+            pixels.push(if k % outlier_every == 0 { (rng.random_range(0.0..w), rng.random_range(0.0..h)) } else { (px.0 + noise.sample(rng), px.1 + noise.sample(rng)) });
+        }
+        (pixels, points)
+    }
+
     /// A telephoto view (focal 2.25 x the default guess) of points 25 to 40 m away, as
     /// sacre_coeur's distant views: the rounds of search find the focal and the pose.
     #[test]
     fn an_unknown_telephoto_focal_is_found_by_the_rounds_of_search() {
-        use rand::Rng;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(21);
         let guess = Camera::simple_radial(1000, 700, crate::camera::DEFAULT_FOCAL_FACTOR * 1000.0);
         let truth = guess.with_focal_scale(2.25);
         let pose = synthetic::random_pose(&mut rng);
-        let noise = rand_distr::Normal::new(0.0, 0.7).unwrap();
-        let (mut pixels, mut points) = (Vec::new(), Vec::new());
-        for k in 0..400 {
-            let px = (rng.random_range(0.0..999.0), rng.random_range(0.0..699.0));
-            let n = truth.unproject(px.0, px.1);
-            let xc = Vector3::new(n.x, n.y, 1.0) * rng.random_range(25.0..40.0);
-            points.push(pose.inverse().transform(&xc));
-            // A quarter outliers: random pixels.
-            pixels.push(if k % 4 == 0 {
-                (rng.random_range(0.0..999.0), rng.random_range(0.0..699.0))
-            } else {
-                use rand_distr::Distribution;
-                (px.0 + noise.sample(&mut rng), px.1 + noise.sample(&mut rng))
-            });
-        }
+        // A quarter outliers: random pixels.
+        let (pixels, points) = observed(&mut rng, &truth, &pose, 400, 25.0..40.0, 4, 0.7);
         let opts = RansacOptions::default();
         let first = estimate_absolute_pose(&guess, &pixels, &points, &opts, &Scoring::Inliers).expect("a pose with the guessed focal");
         let ranges = focal_search_ranges(false, true, 0.05);
@@ -235,24 +246,11 @@ mod tests {
     /// the focal and k come back.
     #[test]
     fn an_unknown_radial_distortion_is_found_after_the_focal() {
-        use rand::Rng;
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(33);
         let guess = Camera::simple_radial(1200, 800, crate::camera::DEFAULT_FOCAL_FACTOR * 1200.0);
         let truth = guess.with_focal_scale(0.62).with_radial_k1(-0.18).unwrap();
         let pose = synthetic::random_pose(&mut rng);
-        let noise = rand_distr::Normal::new(0.0, 0.5).unwrap();
-        let (mut pixels, mut points) = (Vec::new(), Vec::new());
-        for k in 0..500 {
-            let px = (rng.random_range(0.0..1199.0), rng.random_range(0.0..799.0));
-            let n = truth.unproject(px.0, px.1);
-            points.push(pose.inverse().transform(&(Vector3::new(n.x, n.y, 1.0) * rng.random_range(4.0..15.0))));
-            pixels.push(if k % 5 == 0 {
-                (rng.random_range(0.0..1199.0), rng.random_range(0.0..799.0))
-            } else {
-                use rand_distr::Distribution;
-                (px.0 + noise.sample(&mut rng), px.1 + noise.sample(&mut rng))
-            });
-        }
+        let (pixels, points) = observed(&mut rng, &truth, &pose, 500, 4.0..15.0, 5, 0.5);
         let opts = RansacOptions::default();
         let first = estimate_absolute_pose(&guess, &pixels, &points, &opts, &Scoring::Inliers).expect("a pose with the guess");
         let (focal_camera, result) = search_focal(&guess, &pixels, &points, first, &focal_search_ranges(false, true, 0.0), &opts, &Scoring::Inliers, 12);

@@ -197,10 +197,11 @@ pub fn assemble_bundle(
         *slot = Some(im.pose);
     }
     let global_descriptor_dim = images.first().map(|im| im.global.len()).unwrap_or(0);
-    let keypoint_depths: Vec<Vec<Vec<f32>>> = images.iter().map(|im| im.keypoint_depths.clone()).collect();
+    let mut keypoint_depths = Vec::with_capacity(images.len());
     let mut global_descriptors = Vec::with_capacity(images.len());
     let mut map_images = Vec::with_capacity(images.len());
     for ((i, im), point_ids) in images.into_iter().enumerate().zip(points.point_ids) {
+        keypoint_depths.push(im.keypoint_depths);
         let features = im.features.into_iter().zip(im.labels).zip(point_ids).map(|((features, labels), point_ids)| ImageFeatures { features, labels, point_ids }).collect();
         map_images.push(MapImage {
             name: im.name,
