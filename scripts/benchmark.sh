@@ -1,11 +1,12 @@
 #!/usr/bin/env bash
 # The benchmark suite: PnP beside COLMAP's, MMA of the extractors, end-to-end query speed
 # per stage (sacre_coeur and the synthetic scene, longest side 640 and 1024, top-K 5, 10,
-# 20), the ablation of the query pipeline with recall curves, and map scaling (50, 200
+# 20), float against INT8 per network and the two profiles end to end (builds, and
+# queries at 640 and 1024 px, on Herz-Jesus-P25: scripts/profiles.sh), the ablation of the query pipeline with recall curves, and map scaling (50, 200
 # and 1,000 synthetic images). Everything it measures goes under OUT_DIR, and
 # `bench-report` turns it into OUT_DIR/report.md with PNG plots.
 #
-#   scripts/benchmark.sh [OUT_DIR]          (default: ./benchmark; about 25 minutes here)
+#   scripts/benchmark.sh [OUT_DIR]          (default: ./benchmark; about 45 minutes here)
 #
 # Figures are medians over at least 5 queries or runs. The machine is shared: compare
 # only figures from the same run.
@@ -82,6 +83,10 @@ query_args=(--intrinsics "$scene/queries_intrinsics.txt")
 speed synthetic "$scene/mapping" "$scene/queries" 640 --intrinsics "$scene/intrinsics.txt" --poses "$scene/mapping_poses.txt"
 speed synthetic "$scene/mapping" "$scene/queries" 1024 --intrinsics "$scene/intrinsics.txt" --poses "$scene/mapping_poses.txt"
 done_section speed_synthetic
+
+section "precision and profiles: INT8 variants, builds and queries per profile on Herz-Jesus-P25 (scripts/profiles.sh)"
+"$root/scripts/profiles.sh" "$out/profiles"
+done_section profiles
 
 section "ablation on the synthetic scene (640, top-K 10, each stage disabled alone; the full pipeline is the speed run; networks cached after the first)"
 mkdir -p "$out/ablation"

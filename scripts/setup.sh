@@ -28,7 +28,7 @@ if [ -z "$lib" ]; then
   echo "setup: onnxruntime's shared library is missing from .venv; delete .venv and run scripts/setup.sh again" >&2
   exit 1
 fi
-.venv/bin/python -c "import pycolmap, onnxruntime; print('setup: pycolmap', pycolmap.__version__, '/ onnxruntime', onnxruntime.__version__)"
+.venv/bin/python -c "import pycolmap, onnxruntime, onnx, PIL; print('setup: pycolmap', pycolmap.__version__, '/ onnxruntime', onnxruntime.__version__, '/ onnx', onnx.__version__)"
 
 echo "setup: building the Rust workspace (release)"
 cargo build --release --workspace --quiet

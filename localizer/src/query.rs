@@ -13,6 +13,7 @@ use shared::localization::rules::SccVerdict;
 use shared::localization::{localize, query_camera, LocalizerConfig, MapIndex, QueryDetails, QueryImage, QueryModels, QueryReport, Stage};
 use shared::model_runtime::{sha256_hex, ModelCatalog};
 use shared::network_cache::NetworkOutputCache;
+use shared::profile::Profile;
 
 #[derive(Args, Debug)]
 pub struct QueryArgs {
@@ -44,6 +45,10 @@ pub struct QueryArgs {
     /// candidate, and the depth map beside the inliers coloured by DCV.
     #[arg(long)]
     viz: Option<PathBuf>,
+    /// `accurate` (float networks, R2D2's full pyramid) or `fast` (the INT8 variants of
+    /// the models directory, one R2D2 scale); --config and --set apply on top.
+    #[arg(long, value_enum, default_value = "accurate")]
+    profile: Profile,
     /// TOML file with pipeline thresholds (see LocalizerConfig).
     #[arg(long)]
     config: Option<PathBuf>,
@@ -118,13 +123,14 @@ fn write_viz(dir: &Path, name: &str, query: &image::RgbImage, map: &MapIndex, de
     Ok(())
 }
 
-/// The thresholds: defaults, then the `--config` file, then each `--set NAME=VALUE`.
+/// The settings: the profile's, then the `--config` file, then each `--set NAME=VALUE`.
 fn configuration(args: &QueryArgs) -> Result<LocalizerConfig> {
-    let mut config = match &args.config {
-        Some(p) => LocalizerConfig::from_toml(&std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?)
-            .with_context(|| format!("bad config file {}", p.display()))?,
-        None => LocalizerConfig::default(),
-    };
+    let mut config = args.profile.localizer_config();
+    if let Some(p) = &args.config {
+        config
+            .apply_toml(&std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?)
+            .with_context(|| format!("bad config file {}", p.display()))?;
+    }
     config.set(&args.overrides)?;
     if let Some(k) = args.top_k {
         config.top_k = k;
@@ -188,8 +194,18 @@ pub fn run(args: QueryArgs) -> Result<()> {
     let bundle = MapBundle::open(&args.map)?;
     let catalog = ModelCatalog::resolve_dir(args.models.as_deref()).map(|d| ModelCatalog::load(&d)).transpose()?;
     let cache = args.cache.as_deref().map(NetworkOutputCache::open).transpose()?;
-    let models = QueryModels::for_map(&bundle, catalog.as_ref(), !disabled.contains(&Stage::Dcv), cache)
+    let models = QueryModels::for_map(&bundle, catalog.as_ref(), &config, !disabled.contains(&Stage::Dcv), cache)
         .context("the map's models must be available to describe queries the same way (pass --models)")?;
+    let missing = models.missing_variants(config.network_precision);
+    if !missing.is_empty() {
+        eprintln!(
+            "warning: the models directory has no {} variant of {}: {} run in {} (scripts/quantize_models.py writes variants)",
+            config.network_precision.as_str(),
+            missing.join(", "),
+            if missing.len() == 1 { "it" } else { "they" },
+            models.records.iter().find(|r| missing.contains(&r.name)).map_or("float32", |r| r.precision.as_str())
+        );
+    }
     let map = MapIndex::new(bundle);
     let intrinsics = args.intrinsics.as_deref().map(read_intrinsics).transpose()?.unwrap_or_default();
     let queries = query_paths(&args.images)?;

@@ -12,6 +12,7 @@ use shared::image::file_name;
 use shared::mapping::{self, KnownPoses, MapSettings, MappingModels, PairSelection};
 use shared::model_runtime::ModelCatalog;
 use shared::network_cache::NetworkOutputCache;
+use shared::profile::Profile;
 use shared::cli;
 use shared::sfm::HELPER_LINE_PREFIX;
 
@@ -43,6 +44,11 @@ pub struct BuildArgs {
     pairs: PairSelection,
     #[command(flatten)]
     extraction: cli::ExtractionArgs,
+    /// `accurate` (float networks, R2D2's full pyramid) or `fast` (the INT8 variants of
+    /// the models directory, a pyramid of levels 2^(1/2) apart). Queries of either
+    /// profile run against maps of either.
+    #[arg(long, value_enum, default_value = "accurate")]
+    profile: Profile,
     /// Words of the VLAD codebook (when no global descriptor model is configured).
     #[arg(long, default_value_t = 64)]
     vlad_words: usize,
@@ -73,8 +79,13 @@ pub fn run(args: BuildArgs) -> Result<()> {
     }
     let catalog = ModelCatalog::resolve_dir(args.models.as_deref()).map(|d| ModelCatalog::load(&d)).transpose()?;
     let names = if args.features.is_empty() { default_extractor_names(catalog.as_ref()) } else { args.features.clone() };
-    let settings = MapSettings { images_folder: args.images.clone(), extraction: (&args.extraction).into(), pairs: args.pairs, vlad_words: args.vlad_words };
+    let settings = MapSettings { images_folder: args.images.clone(), extraction: args.profile.extraction((&args.extraction).into()), pairs: args.pairs, vlad_words: args.vlad_words };
     let models = MappingModels::load(catalog.as_ref(), &names, &settings.extraction)?;
+    let precision = settings.extraction.precision;
+    let missing: Vec<&str> = models.records.iter().filter(|r| r.precision != precision).map(|r| r.name.as_str()).collect();
+    if !missing.is_empty() {
+        eprintln!("warning: the models directory has no {} variant of {}: float32 runs instead (scripts/quantize_models.py writes variants)", precision.as_str(), missing.join(", "));
+    }
     let intrinsics = args.intrinsics.as_deref().map(read_intrinsics).transpose()?.unwrap_or_default();
     let known_poses = args.poses.as_ref().map(|p| shared::geometry::read_poses(p).map(|poses| KnownPoses { file: p.clone(), poses })).transpose()?;
     let out_dir = args.out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));

@@ -117,7 +117,8 @@ pub fn inspect(path: &Path, json: bool) -> Result<()> {
     }
     writeln!(out, "  global descriptor: {} ({}-d)", bundle.global_descriptor_kind, bundle.global_descriptor_dim)?;
     for m in &bundle.models {
-        writeln!(out, "  model {} ({}): sha256 {}", m.name, m.task, m.sha256)?;
+        let ran = m.variant.as_ref().map(|v| format!(", ran as its {} variant {} (sha256 {})", m.precision.as_str(), v.name, v.sha256)).unwrap_or_default();
+        writeln!(out, "  model {} ({}): sha256 {}{ran}", m.name, m.task, m.sha256)?;
     }
     write_calibration(&mut out, &bundle.network_calibration)?;
     writeln!(out, "  size: {:.1} MB", bytes as f64 / 1e6)?;

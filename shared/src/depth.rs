@@ -1,10 +1,10 @@
 //! Monocular depth prediction: a relative depth map of unknown scale and offset, used by
 //! the depth consistency verification (DCV, paper Sec. 2.4) for ordering only.
 
-use ::image::RgbImage;
 
 use crate::image::sample_bilinear;
-use crate::model_runtime::{ModelCatalog, Task, TaskNetwork};
+use crate::image::ImageSizes;
+use crate::model_runtime::{ModelCatalog, Precision, Task, TaskNetwork};
 use crate::Result;
 
 /// Relative depth at the network's resolution, sampled in original-image coordinates.
@@ -67,8 +67,8 @@ pub struct DepthPredictor {
 
 impl DepthPredictor {
     /// The monocular depth model named `name`, else the manifest's first one.
-    pub fn from_catalog(catalog: &ModelCatalog, name: Option<&str>, max_image_size: u32) -> Result<Option<Self>> {
-        TaskNetwork::from_catalog(catalog, Task::MonocularDepth, name, max_image_size, 1)?.map(Self::new).transpose()
+    pub fn from_catalog(catalog: &ModelCatalog, name: Option<&str>, max_image_size: u32, precision: Precision) -> Result<Option<Self>> {
+        TaskNetwork::from_catalog(catalog, Task::MonocularDepth, name, max_image_size, precision, 1)?.map(Self::new).transpose()
     }
 
     fn new(network: TaskNetwork) -> Result<Self> {
@@ -96,7 +96,7 @@ impl DepthPredictor {
 
     /// Relative depth of an image. Fixed-size models get the image resized to their size
     /// (aspect not kept); the map is sampled back in original coordinates.
-    pub fn predict(&self, image: &RgbImage) -> Result<DepthMap> {
+    pub fn predict(&self, image: &ImageSizes) -> Result<DepthMap> {
         let (resized, input) = self.network.prepare(image);
         let (w, h) = (resized.image.width() as usize, resized.image.height() as usize);
         let model = &self.network.model;

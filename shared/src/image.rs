@@ -122,6 +122,41 @@ impl Resized {
     }
 }
 
+/// An image and the resized copies the networks asked for, each made once: the
+/// extractors' top level, the segmentation input and the depth input are often the same
+/// size, and resizing is the costliest step outside the networks.
+pub struct ImageSizes<'a> {
+    original: &'a RgbImage,
+    copies: std::sync::Mutex<Vec<std::sync::Arc<Resized>>>,
+}
+
+impl<'a> ImageSizes<'a> {
+    pub fn new(original: &'a RgbImage) -> Self {
+        ImageSizes { original, copies: Default::default() }
+    }
+
+    pub fn original(&self) -> &'a RgbImage {
+        self.original
+    }
+
+    /// The image resized to exactly `width` x `height` ([`resize_exact`]), made once.
+    pub fn exact(&self, width: u32, height: u32) -> std::sync::Arc<Resized> {
+        let mut copies = self.copies.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+        if let Some(found) = copies.iter().find(|r| r.image.dimensions() == (width, height)) {
+            return found.clone();
+        }
+        let made = std::sync::Arc::new(resize_exact(self.original, width, height));
+        copies.push(made.clone());
+        made
+    }
+
+    /// The image resized to a longest side of at most `max_side` ([`resize_to_longest_side`]), made once.
+    pub fn longest_side(&self, max_side: u32) -> std::sync::Arc<Resized> {
+        let (w, h) = fit_longest_side(self.original.width(), self.original.height(), max_side);
+        self.exact(w, h)
+    }
+}
+
 /// Resizes so that the longest side is at most `max_side` (never enlarges).
 pub fn resize_to_longest_side(image: &RgbImage, max_side: u32) -> Resized {
     let (w, h) = image.dimensions();
@@ -163,18 +198,24 @@ pub fn resize_exact(image: &RgbImage, width: u32, height: u32) -> Resized {
 /// are multiples of `size_multiple`; padding never moves a pixel, so coordinates stay valid.
 pub fn to_network_input(image: &RgbImage, size_multiple: u32) -> Array4<f32> {
     let m = size_multiple.max(1);
-    let (w, h) = image.dimensions();
-    let pw = w.div_ceil(m) * m;
-    let ph = h.div_ceil(m) * m;
-    let mut input = Array4::<f32>::zeros((1, 3, ph as usize, pw as usize));
+    let (w, h) = (image.width() as usize, image.height() as usize);
+    let (pw, ph) = (w.div_ceil(m as usize) * m as usize, h.div_ceil(m as usize) * m as usize);
+    let mut input = Array4::<f32>::zeros((1, 3, ph, pw));
+    if w == 0 || h == 0 {
+        return input;
+    }
     let raw = image.as_raw();
-    for y in 0..ph as usize {
-        let sy = y.min(h as usize - 1);
-        for x in 0..pw as usize {
-            let sx = x.min(w as usize - 1);
-            let p = (sy * w as usize + sx) * 3;
-            for c in 0..3 {
-                input[[0, c, y, x]] = raw[p + c] as f32 / 255.0;
+    // The array is standard (C) order: plane c, row y starts at (c * ph + y) * pw.
+    if let Some(data) = input.as_slice_mut() {
+        for c in 0..3 {
+            for y in 0..ph {
+                let src = &raw[y.min(h - 1) * w * 3..][..w * 3];
+                let row = &mut data[(c * ph + y) * pw..][..pw];
+                for (x, v) in row[..w].iter_mut().enumerate() {
+                    *v = src[x * 3 + c] as f32 / 255.0;
+                }
+                let edge = row[w - 1];
+                row[w..].iter_mut().for_each(|v| *v = edge);
             }
         }
     }

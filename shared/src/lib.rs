@@ -38,6 +38,7 @@ pub mod sfm;
 pub mod bundle;
 pub mod mapping;
 pub mod localization;
+pub mod profile;
 pub mod evaluation;
 pub mod viz;
 

@@ -14,6 +14,7 @@ use ::image::RgbImage;
 use rusqlite::{params, Connection, OptionalExtension};
 
 use crate::blob;
+use crate::image::ImageSizes;
 use crate::depth::{DepthMap, DepthPredictor};
 use crate::features::{FeatureSet, Keypoint, LocalFeatureExtractor};
 use crate::retrieval::GlobalDescriptorModel;
@@ -137,7 +138,7 @@ impl NetworkOutputCache {
 /// The networks' outputs for one image, each from the cache when it holds it (and a cache
 /// and the image's content hash are given), else computed and stored there.
 pub struct ImageOutputs<'a> {
-    image: &'a RgbImage,
+    image: ImageSizes<'a>,
     cache: Option<(&'a NetworkOutputCache, &'a str)>,
     /// The segmentation, run at most once for all extractors' keypoints.
     label_map: Option<LabelMap>,
@@ -148,7 +149,7 @@ pub struct ImageOutputs<'a> {
 
 impl<'a> ImageOutputs<'a> {
     pub fn new(image: &'a RgbImage, cache: Option<&'a NetworkOutputCache>, image_sha256: Option<&'a str>) -> Self {
-        ImageOutputs { image, cache: cache.zip(image_sha256), label_map: None, computed: 0, feature_sets_from_cache: 0 }
+        ImageOutputs { image: ImageSizes::new(image), cache: cache.zip(image_sha256), label_map: None, computed: 0, feature_sets_from_cache: 0 }
     }
 
     /// `get` from the cache, else `compute` and `put`.
@@ -172,7 +173,7 @@ impl<'a> ImageOutputs<'a> {
     pub fn features(&mut self, extractor: &dyn LocalFeatureExtractor) -> Result<FeatureSet> {
         let fp = extractor.fingerprint();
         let computed_before = self.computed;
-        let set = self.cached(|c, sha| c.get_features(sha, &fp), |s| extractor.extract(s.image), |c, sha, set| c.put_features(sha, &fp, set))?;
+        let set = self.cached(|c, sha| c.get_features(sha, &fp), |s| extractor.extract_from(&s.image), |c, sha, set| c.put_features(sha, &fp, set))?;
         self.feature_sets_from_cache += (self.computed == computed_before) as usize;
         Ok(set)
     }
@@ -185,7 +186,7 @@ impl<'a> ImageOutputs<'a> {
             |s| {
                 let map = match s.label_map.take() {
                     Some(m) => m,
-                    None => segmenter.segment(s.image)?,
+                    None => segmenter.segment(&s.image)?,
                 };
                 let labels = set.keypoints.iter().map(|k| map.label_at(k.x, k.y)).collect();
                 s.label_map = Some(map);
@@ -199,7 +200,7 @@ impl<'a> ImageOutputs<'a> {
         let fp = predictor.fingerprint();
         self.cached(
             |c, sha| Ok(c.get_output(sha, &fp)?.and_then(|v| DepthMap::from_f32s(&v))),
-            |s| predictor.predict(s.image),
+            |s| predictor.predict(&s.image),
             |c, sha, m| c.put_output(sha, &fp, &m.to_f32s()),
         )
     }
@@ -208,7 +209,7 @@ impl<'a> ImageOutputs<'a> {
         let fp = model.fingerprint();
         self.cached(
             |c, sha| Ok(c.get_output(sha, &fp)?.filter(|v| v.len() == model.dim())),
-            |s| model.describe(s.image),
+            |s| model.describe(&s.image),
             |c, sha, v| c.put_output(sha, &fp, v),
         )
     }

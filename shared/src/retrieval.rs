@@ -2,9 +2,9 @@
 //! database images (paper module ii). The paper uses DELF; any network that maps an
 //! image to one D-vector plugs in through the manifest (`task = "global_descriptor"`).
 
-use ::image::RgbImage;
 
-use crate::model_runtime::{ModelCatalog, Task, TaskNetwork};
+use crate::image::ImageSizes;
+use crate::model_runtime::{ModelCatalog, Precision, Task, TaskNetwork};
 use crate::{Error, Result};
 
 pub struct GlobalDescriptorModel {
@@ -14,8 +14,8 @@ pub struct GlobalDescriptorModel {
 
 impl GlobalDescriptorModel {
     /// The global descriptor model named `name`, else the manifest's first one.
-    pub fn from_catalog(catalog: &ModelCatalog, name: Option<&str>, max_image_size: u32) -> Result<Option<Self>> {
-        TaskNetwork::from_catalog(catalog, Task::GlobalDescriptor, name, max_image_size, 1)?.map(Self::new).transpose()
+    pub fn from_catalog(catalog: &ModelCatalog, name: Option<&str>, max_image_size: u32, precision: Precision) -> Result<Option<Self>> {
+        TaskNetwork::from_catalog(catalog, Task::GlobalDescriptor, name, max_image_size, precision, 1)?.map(Self::new).transpose()
     }
 
     fn new(network: TaskNetwork) -> Result<Self> {
@@ -40,7 +40,7 @@ impl GlobalDescriptorModel {
     }
 
     /// The L2-normalised global descriptor of an image.
-    pub fn describe(&self, image: &RgbImage) -> Result<Vec<f32>> {
+    pub fn describe(&self, image: &ImageSizes) -> Result<Vec<f32>> {
         let (_, input) = self.network.prepare(image);
         let model = &self.network.model;
         let mut v: Vec<f32> = model.run(&input, |out| Ok(out.single()?.iter().copied().collect()))?;

@@ -2,9 +2,9 @@
 //! the dynamic classes (people, vehicles) from the model manifest. The paper uses
 //! DeepLabv3+; any segmentation network that honours the manifest contract plugs in.
 
-use ::image::RgbImage;
 
-use crate::model_runtime::{ModelCatalog, ModelSpec, Task, TaskNetwork};
+use crate::image::ImageSizes;
+use crate::model_runtime::{ModelCatalog, ModelSpec, Precision, Task, TaskNetwork};
 use crate::Result;
 
 /// Label value for "no label" (outside the image, or no segmentation model).
@@ -111,8 +111,8 @@ pub struct Segmenter {
 
 impl Segmenter {
     /// The semantic segmentation model named `name`, else the manifest's first one.
-    pub fn from_catalog(catalog: &ModelCatalog, name: Option<&str>, max_image_size: u32) -> Result<Option<Self>> {
-        TaskNetwork::from_catalog(catalog, Task::SemanticSegmentation, name, max_image_size, 1)?.map(Self::new).transpose()
+    pub fn from_catalog(catalog: &ModelCatalog, name: Option<&str>, max_image_size: u32, precision: Precision) -> Result<Option<Self>> {
+        TaskNetwork::from_catalog(catalog, Task::SemanticSegmentation, name, max_image_size, precision, 1)?.map(Self::new).transpose()
     }
 
     fn new(network: TaskNetwork) -> Result<Self> {
@@ -139,7 +139,7 @@ impl Segmenter {
     }
 
     /// Per-pixel labels (argmax over the class logits).
-    pub fn segment(&self, image: &RgbImage) -> Result<LabelMap> {
+    pub fn segment(&self, image: &ImageSizes) -> Result<LabelMap> {
         let (resized, input) = self.network.prepare(image);
         let (w, h) = (resized.image.width() as usize, resized.image.height() as usize);
         let model = &self.network.model;

@@ -5,7 +5,8 @@ mod support;
 
 use shared::depth::DepthPredictor;
 use shared::features::{build_extractors, ExtractionConfig, FeatureSet};
-use shared::model_runtime::{ModelCatalog, OnnxModel};
+use shared::image::ImageSizes;
+use shared::model_runtime::{ModelCatalog, OnnxModel, Precision};
 use shared::retrieval::GlobalDescriptorModel;
 use shared::semantics::Segmenter;
 use support::*;
@@ -73,14 +74,14 @@ fn enhanced_r2d2_scales_descriptors_by_reliability() {
 #[test]
 fn espnet_finds_road_at_the_bottom_and_cars_at_the_sides() {
     let cat = catalog();
-    let seg = Segmenter::from_catalog(&cat, None, 1024).unwrap().expect("espnet is in the manifest");
+    let seg = Segmenter::from_catalog(&cat, None, 1024, Precision::Float32).unwrap().expect("espnet is in the manifest");
     let road = seg.labels.index_of("road").unwrap();
     let car = seg.labels.index_of("car").unwrap();
     assert!(seg.labels.is_dynamic(car) && !seg.labels.is_dynamic(road));
     let mut best_car_side = 0f32;
     for path in cityscapes_images() {
         let img = shared::image::load_rgb(&path).unwrap();
-        let map = seg.segment(&img).unwrap();
+        let map = seg.segment(&ImageSizes::new(&img)).unwrap();
         // Cityscapes frames end in the ego car's bonnet (void) in the last ~12% of rows:
         // the road in front of it is the band from 60% to 80% of the height.
         let bottom_centre = map.fraction_in(road, 0.35, 0.65, 0.6, 0.8);
@@ -102,10 +103,10 @@ fn espnet_finds_road_at_the_bottom_and_cars_at_the_sides() {
 #[test]
 fn pydnet_depth_grows_towards_the_top_of_street_images() {
     let cat = catalog();
-    let depth = DepthPredictor::from_catalog(&cat, None, 640).unwrap().expect("pydnet is in the manifest");
+    let depth = DepthPredictor::from_catalog(&cat, None, 640, Precision::Float32).unwrap().expect("pydnet is in the manifest");
     for path in cityscapes_images() {
         let img = shared::image::load_rgb(&path).unwrap();
-        let d = depth.predict(&img).unwrap();
+        let d = depth.predict(&ImageSizes::new(&img)).unwrap();
         let (top, bottom) = (d.band_mean(0.0, 0.25), d.band_mean(0.75, 1.0));
         assert!(top > bottom, "{}: top band {top} not above bottom band {bottom}", path.display());
         let full = d.at_image_resolution(img.width(), img.height());
@@ -133,11 +134,11 @@ fn superpoint_export_loads_through_the_manifest() {
 fn global_descriptor_slot_runs_a_test_built_graph() {
     let dir = model_dir_with("gd", "global.onnx", &onnx::global_descriptor_like(2, 64), "name = \"toy-global\"\ntask = \"global_descriptor\"");
     let cat = ModelCatalog::load(dir.path()).unwrap();
-    let g = GlobalDescriptorModel::from_catalog(&cat, None, 256).unwrap().unwrap();
+    let g = GlobalDescriptorModel::from_catalog(&cat, None, 256, Precision::Float32).unwrap().unwrap();
     assert_eq!(g.dim(), 64);
     let imgs = sacre_coeur_images();
-    let a = g.describe(&shared::image::load_rgb(&imgs[0]).unwrap()).unwrap();
-    let b = g.describe(&shared::image::load_rgb(&imgs[3]).unwrap()).unwrap();
+    let a = g.describe(&ImageSizes::new(&shared::image::load_rgb(&imgs[0]).unwrap())).unwrap();
+    let b = g.describe(&ImageSizes::new(&shared::image::load_rgb(&imgs[3]).unwrap())).unwrap();
     let norm = a.iter().map(|v| v * v).sum::<f32>().sqrt();
     assert!((norm - 1.0).abs() < 1e-4);
     assert_ne!(a, b);
@@ -165,7 +166,7 @@ fn model_whose_outputs_do_not_fit_its_task_is_refused() {
     let labels: Vec<String> = (0..20).map(|i| format!("\"c{i}\"")).collect();
     let dir = model_dir_with("contract", "m.onnx", &bytes, &format!("name = \"seg\"\ntask = \"semantic_segmentation\"\nlabels = [{}]", labels.join(",")));
     let cat = ModelCatalog::load(dir.path()).unwrap();
-    let err = Segmenter::from_catalog(&cat, None, 256).err().expect("refused").to_string();
+    let err = Segmenter::from_catalog(&cat, None, 256, Precision::Float32).err().expect("refused").to_string();
     assert!(err.contains("'seg'") && err.contains("[1, classes, H, W]"), "{err}");
 
     let dir = model_dir_with("contract2", "m.onnx", &bytes, "name = \"feat\"\ntask = \"local_features\"");

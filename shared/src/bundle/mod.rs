@@ -4,10 +4,10 @@
 //!
 //! | table | columns |
 //! |---|---|
-//! | `metadata` | `key` TEXT PRIMARY KEY, `value` TEXT: `schema_version`, `tool_version`, `created_at` (RFC 3339, UTC), `config` (JSON, [`BuildConfig`]), `models` (JSON list of {name, task, sha256}), `global_descriptor_kind`, `table_rows` (JSON: the row count of every table when written), `network_calibration` (JSON, [`NetworkCalibration`]: how far the segmentation and depth networks can be trusted on this map, measured on its tracks and points) |
+//! | `metadata` | `key` TEXT PRIMARY KEY, `value` TEXT: `schema_version`, `tool_version`, `created_at` (RFC 3339, UTC), `config` (JSON, [`BuildConfig`]), `models` (JSON list of {name, task, sha256, precision, variant}: each network by the name and sha256 of its float model, with the variant that ran when it was not that model), `global_descriptor_kind`, `table_rows` (JSON: the row count of every table when written), `network_calibration` (JSON, [`NetworkCalibration`]: how far the segmentation and depth networks can be trusted on this map, measured on its tracks and points) |
 //! | `labels` | `label_id` INTEGER PRIMARY KEY, `name`, `dynamic` (0/1): the segmentation model's classes |
 //! | `cameras` | `camera_id` INTEGER PRIMARY KEY, `model` (COLMAP name), `width`, `height`, `params` (f64 blob, COLMAP order and pixel convention) |
-//! | `extractors` | `extractor_id` INTEGER PRIMARY KEY, `name`, `dim`, `fingerprint` (model sha256 and settings) |
+//! | `extractors` | `extractor_id` INTEGER PRIMARY KEY, `name`, `dim`, `fingerprint` (sha256 of the model file that ran and the settings), `descriptor_space` (what a query's extractor must share to be matched against the map: the float model's sha256 and the descriptor settings) |
 //! | `images` | `image_id` INTEGER PRIMARY KEY, `name` (relative to the image folder), `camera_id`, `registered` (0/1), `qw qx qy qz tx ty tz` (world-to-camera; NULL when not registered), `content_sha256`, `intrinsics_source` (file/exif/default), `exif_camera` (make, model, focal and size from EXIF; NULL without) |
 //! | `keypoints` | (`image_id`, `extractor_id`) PRIMARY KEY, `count`, `xy` (f32 x,y pairs, toolkit pixel convention: centre of the top-left pixel at 0,0), `scale` (f32), `scores` (f32 triples: score, reliability, repeatability), `labels` (u8, 255 = none), `point_ids` (i64, -1 = not in a 3D point) |
 //! | `descriptors` | (`image_id`, `extractor_id`) PRIMARY KEY, `dim`, `data` (f16 rows) |
@@ -33,13 +33,14 @@ use crate::features::FeatureSet;
 use crate::geometry::Pose;
 use crate::network_calibration::NetworkCalibration;
 use crate::semantics::LabelSet;
+use crate::model_runtime::{ModelRef, OnnxModel, Precision};
 use crate::sfm::SfmMode;
 
 mod read;
 mod validate;
 mod write;
 
-pub const SCHEMA_VERSION: u32 = 3;
+pub const SCHEMA_VERSION: u32 = 4;
 
 /// How the map was built (the `config` metadata): what the localizer must do the same way.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -52,6 +53,14 @@ pub struct BuildConfig {
     /// The reading of s in the enhanced R2D2 descriptor (Eq. 2), for `-enhanced` extractors.
     pub descriptor_score: crate::features::DescriptorScore,
     pub descriptor_score_rescaled: bool,
+    /// The R2D2 pyramid the map's images were described with (queries choose their own).
+    #[serde(default = "default_min_pyramid_scale")]
+    pub min_pyramid_scale: f32,
+    #[serde(default = "default_pyramid_step")]
+    pub pyramid_step: f32,
+    /// The precision the networks ran in (see `models` for each network's variant).
+    #[serde(default)]
+    pub precision: Precision,
     /// The pair selection (`auto`, `exhaustive`, `retrieval:K`) and the pairs it gave.
     pub pairs: String,
     pub num_pairs: usize,
@@ -61,11 +70,47 @@ pub struct BuildConfig {
     pub images_folder: PathBuf,
 }
 
+fn default_min_pyramid_scale() -> f32 {
+    crate::features::ExtractionConfig::default().min_pyramid_scale
+}
+
+fn default_pyramid_step() -> f32 {
+    crate::features::R2D2_PYRAMID_STEP
+}
+
+/// A network that built a map or described a query.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ModelRecord {
+    /// The float model's name and sha256, whichever variant ran.
     pub name: String,
     pub task: String,
     pub sha256: String,
+    #[serde(default)]
+    pub precision: Precision,
+    /// The variant that ran, when it was not the float model itself.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub variant: Option<ModelRef>,
+}
+
+impl ModelRecord {
+    pub fn of(model: &OnnxModel) -> Self {
+        let spec = &model.spec;
+        ModelRecord {
+            name: spec.family_name().to_string(),
+            task: spec.task.as_str().into(),
+            sha256: spec.lineage_sha256(),
+            precision: spec.precision,
+            variant: spec.is_variant().then(|| ModelRef { name: spec.name.clone(), sha256: model.sha256.to_ascii_lowercase() }),
+        }
+    }
+
+    /// `r2d2`, or `r2d2 (int8, r2d2-int8)` for a variant.
+    pub fn describe(&self) -> String {
+        match &self.variant {
+            Some(v) => format!("{} ({}, {})", self.name, self.precision.as_str(), v.name),
+            None => self.name.clone(),
+        }
+    }
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -73,6 +118,7 @@ pub struct ExtractorRecord {
     pub name: String,
     pub dim: usize,
     pub fingerprint: String,
+    pub descriptor_space: String,
 }
 
 /// One extractor's keypoints on one map image, with their labels and 3D points.

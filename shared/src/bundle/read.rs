@@ -151,14 +151,14 @@ impl Reader<'_> {
 
     fn extractors(&self) -> Result<Vec<ExtractorRecord>> {
         let mut out: Vec<ExtractorRecord> = Vec::new();
-        self.for_each_row("extractors", "SELECT extractor_id, name, dim, fingerprint FROM extractors ORDER BY extractor_id", |row| {
+        self.for_each_row("extractors", "SELECT extractor_id, name, dim, fingerprint, descriptor_space FROM extractors ORDER BY extractor_id", |row| {
             let (_, name) = self.sequential_id(row, "extractors", "extractor", out.len())?;
             let place = || name.clone();
             let dim: i64 = self.get(row, 2, &place)?;
             if !(1..=65_536).contains(&dim) {
                 return Err(self.damaged(place(), format!("descriptor dimension {dim}")));
             }
-            out.push(ExtractorRecord { name: self.get(row, 1, &place)?, dim: dim as usize, fingerprint: self.get(row, 3, &place)? });
+            out.push(ExtractorRecord { name: self.get(row, 1, &place)?, dim: dim as usize, fingerprint: self.get(row, 3, &place)?, descriptor_space: self.get(row, 4, &place)? });
             Ok(())
         })?;
         Ok(out)

@@ -12,7 +12,7 @@ pub(super) const SCHEMA: &str = "
 CREATE TABLE metadata (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 CREATE TABLE labels (label_id INTEGER PRIMARY KEY, name TEXT NOT NULL, dynamic INTEGER NOT NULL);
 CREATE TABLE cameras (camera_id INTEGER PRIMARY KEY, model TEXT NOT NULL, width INTEGER NOT NULL, height INTEGER NOT NULL, params BLOB NOT NULL);
-CREATE TABLE extractors (extractor_id INTEGER PRIMARY KEY, name TEXT NOT NULL UNIQUE, dim INTEGER NOT NULL, fingerprint TEXT NOT NULL);
+CREATE TABLE extractors (extractor_id INTEGER PRIMARY KEY, name TEXT NOT NULL UNIQUE, dim INTEGER NOT NULL, fingerprint TEXT NOT NULL, descriptor_space TEXT NOT NULL);
 CREATE TABLE images (image_id INTEGER PRIMARY KEY, name TEXT NOT NULL UNIQUE, camera_id INTEGER NOT NULL REFERENCES cameras,
     registered INTEGER NOT NULL, qw REAL, qx REAL, qy REAL, qz REAL, tx REAL, ty REAL, tz REAL,
     content_sha256 TEXT NOT NULL, intrinsics_source TEXT NOT NULL, exif_camera TEXT);
@@ -62,7 +62,7 @@ impl MapBundle {
             tx.execute("INSERT INTO cameras VALUES (?1, ?2, ?3, ?4, ?5)", params![id, c.model.name(), c.width, c.height, blob::to_bytes(&c.params)]).map_err(e)?;
         }
         for (i, x) in self.extractors.iter().enumerate() {
-            tx.execute("INSERT INTO extractors VALUES (?1, ?2, ?3, ?4)", params![i as i64, x.name, x.dim as i64, x.fingerprint]).map_err(e)?;
+            tx.execute("INSERT INTO extractors VALUES (?1, ?2, ?3, ?4, ?5)", params![i as i64, x.name, x.dim as i64, x.fingerprint, x.descriptor_space]).map_err(e)?;
         }
         self.write_images(&tx).map_err(e)?;
         self.write_points(&tx).map_err(e)?;

@@ -25,6 +25,7 @@ use ::image::RgbImage;
 use rayon::prelude::*;
 
 use super::{ExtractionConfig, FeatureSet, Keypoint, LocalFeatureExtractor, l2_normalize_rows, CLASSIC};
+use crate::image::ImageSizes;
 use crate::Result;
 
 /// Bumped whenever the algorithm's output changes (part of the fingerprint).
@@ -92,7 +93,13 @@ impl LocalFeatureExtractor for ClassicExtractor {
         format!("{VERSION}:{}:{}", self.config.max_image_size, self.config.max_keypoints)
     }
 
-    fn extract(&self, image: &RgbImage) -> Result<FeatureSet> {
+    /// The algorithm's version: its descriptors do not depend on the settings.
+    fn descriptor_space(&self) -> String {
+        format!("{VERSION}:{DIM}")
+    }
+
+    fn extract_from(&self, image: &ImageSizes) -> Result<FeatureSet> {
+        let image = image.original();
         let mut set = FeatureSet {
             extractor: CLASSIC.to_string(),
             dim: DIM,

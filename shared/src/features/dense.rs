@@ -7,12 +7,11 @@
 //! - SuperPoint: `logits [1,65,H/8,W/8]` (64 cell positions + dustbin) and a coarse
 //!   `descriptors [1,D,H/8,W/8]` map, 9x9 NMS on the softmaxed heatmap.
 
-use ::image::RgbImage;
 use ndarray::ArrayViewD;
 
 use super::nms::local_maxima;
 use super::{l2_normalize_rows, top_k_by, ExtractionConfig, FeatureSet, Keypoint, LocalFeatureExtractor, ENHANCED_SUFFIX};
-use crate::image::{fit_longest_side, resize_exact, resize_to_longest_side, sample_bilinear, to_network_input, Resized};
+use crate::image::{fit_longest_side, sample_bilinear, to_network_input, ImageSizes, Resized};
 use crate::model_runtime::{ModelCatalog, ModelSpec, OnnxModel};
 use crate::{Error, Result};
 
@@ -132,8 +131,18 @@ impl DenseExtractor {
         if dim <= 0 {
             return Err(model.contract("descriptor dimension must be fixed in the graph".into()));
         }
-        let name = if enhanced { format!("{}{ENHANCED_SUFFIX}", spec.name) } else { spec.name.clone() };
+        let family = spec.family_name();
+        let name = if enhanced { format!("{family}{ENHANCED_SUFFIX}") } else { family.to_string() };
         Ok(DenseExtractor { name, model, decoder, enhanced, config, dim: dim as usize, superpoint_outputs })
+    }
+
+    /// The reading of s in d' = d x s (Eq. 2), for enhanced extractors: it changes the descriptors.
+    fn enhancement(&self) -> String {
+        if !self.enhanced {
+            return String::new();
+        }
+        let c = &self.config;
+        format!(":{:?}{}", c.descriptor_score, if c.descriptor_score_rescaled { ":rescaled" } else { "" })
     }
 
     pub fn decoder(&self) -> DenseDecoder {
@@ -147,9 +156,9 @@ impl DenseExtractor {
         })
     }
 
-    /// Pyramid of scales for R2D2: 1, 2^(-1/4), ... down to `min_pyramid_scale`.
+    /// Pyramid of scales for R2D2: 1, 1 / step, 1 / step^2, ... down to `min_pyramid_scale`.
     fn pyramid_scales(&self) -> Vec<f32> {
-        let factor = 2f32.powf(0.25);
+        let factor = self.config.pyramid_step.max(1.01);
         let mut scales = vec![];
         let mut s = 1.0f32;
         while s + 1e-3 >= self.config.min_pyramid_scale {
@@ -159,13 +168,14 @@ impl DenseExtractor {
         scales
     }
 
-    fn extract_r2d2(&self, image: &RgbImage) -> Result<FeatureSet> {
-        let (bw, bh) = fit_longest_side(image.width(), image.height(), self.config.max_image_size);
+    fn extract_r2d2(&self, image: &ImageSizes) -> Result<FeatureSet> {
+        let original = image.original();
+        let (bw, bh) = fit_longest_side(original.width(), original.height(), self.config.max_image_size);
         let mut candidates: Vec<(Keypoint, Vec<f32>)> = Vec::new();
         for s in self.pyramid_scales() {
             let lw = ((bw as f32 * s).round() as u32).max(16);
             let lh = ((bh as f32 * s).round() as u32).max(16);
-            let level = resize_exact(image, lw, lh);
+            let level = image.exact(lw, lh);
             let input = to_network_input(&level.image, self.size_multiple());
             let found = self.model.run(&input, |out| {
                 let desc = out.get("descriptors")?;
@@ -199,8 +209,8 @@ impl DenseExtractor {
         Ok(self.finish(candidates))
     }
 
-    fn extract_disk(&self, image: &RgbImage) -> Result<FeatureSet> {
-        let base = resize_to_longest_side(image, self.config.max_image_size);
+    fn extract_disk(&self, image: &ImageSizes) -> Result<FeatureSet> {
+        let base = image.longest_side(self.config.max_image_size);
         let (bw, bh) = base.image.dimensions();
         let input = to_network_input(&base.image, self.size_multiple());
         let mut candidates = self.model.run(&input, |out| {
@@ -219,9 +229,9 @@ impl DenseExtractor {
         Ok(self.finish(candidates))
     }
 
-    fn extract_superpoint(&self, image: &RgbImage) -> Result<FeatureSet> {
+    fn extract_superpoint(&self, image: &ImageSizes) -> Result<FeatureSet> {
         let (logits_name, desc_name) = self.superpoint_outputs.clone().unwrap_or_default();
-        let base = resize_to_longest_side(image, self.config.max_image_size);
+        let base = image.longest_side(self.config.max_image_size);
         let (bw, bh) = (base.image.width() as usize, base.image.height() as usize);
         let input = to_network_input(&base.image, self.size_multiple());
         let (_, _, ph, pw) = input.dim();
@@ -323,17 +333,24 @@ impl LocalFeatureExtractor for DenseExtractor {
         let mut f = format!("{}:{}:{}:{}", self.name, self.model.sha256, c.max_image_size, c.max_keypoints);
         if self.decoder == DenseDecoder::R2d2 {
             f += &format!(":{}:{}:{}", c.reliability_threshold, c.repeatability_threshold, c.min_pyramid_scale);
-        }
-        if self.enhanced {
-            f += &format!(":{:?}", c.descriptor_score);
-            if c.descriptor_score_rescaled {
-                f += ":rescaled";
+            // Only a step other than R2D2's own is spelled out, so that features cached
+            // before the step could be chosen keep their key.
+            if c.pyramid_step != super::R2D2_PYRAMID_STEP {
+                f += &format!(":step{}", c.pyramid_step);
             }
         }
-        f
+        f + &self.enhancement()
     }
 
-    fn extract(&self, image: &RgbImage) -> Result<FeatureSet> {
+    fn descriptor_space(&self) -> String {
+        format!("{}:{}:{}{}", self.name, self.model.spec.lineage_sha256(), self.dim, self.enhancement())
+    }
+
+    fn network(&self) -> Option<&OnnxModel> {
+        Some(&self.model)
+    }
+
+    fn extract_from(&self, image: &ImageSizes) -> Result<FeatureSet> {
         match self.decoder {
             DenseDecoder::R2d2 => self.extract_r2d2(image),
             DenseDecoder::Disk => self.extract_disk(image),

@@ -13,13 +13,16 @@ pub mod nms;
 use ::image::RgbImage;
 use serde::{Deserialize, Serialize};
 
-use crate::model_runtime::{ModelCatalog, Task};
+use crate::image::ImageSizes;
+use crate::model_runtime::{ModelCatalog, OnnxModel, Precision, Task};
 use crate::{Error, Result};
 
 /// Name of the extractor that needs no model file.
 pub const CLASSIC: &str = "classic";
 /// Suffix that turns an R2D2-type extractor into the paper's enhanced descriptor (Eq. 2).
 pub const ENHANCED_SUFFIX: &str = "-enhanced";
+/// R2D2's pyramid: each level 2^(1/4) smaller than the one above.
+pub const R2D2_PYRAMID_STEP: f32 = 1.189_207_1;
 
 /// One detected keypoint, in original-image pixels (centre of the top-left pixel at 0, 0).
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
@@ -128,8 +131,13 @@ pub struct ExtractionConfig {
     pub reliability_threshold: f32,
     /// R2D2: keep keypoints with repeatability at least this.
     pub repeatability_threshold: f32,
-    /// R2D2: smallest pyramid level, as a fraction of the largest.
+    /// R2D2: smallest pyramid level, as a fraction of the largest (1 for one scale).
     pub min_pyramid_scale: f32,
+    /// R2D2: the factor between pyramid levels (2^(1/4), R2D2's own).
+    pub pyramid_step: f32,
+    /// The precision of the networks run: float32, or their INT8 variants where the
+    /// models directory has them (`scripts/quantize_models.py`).
+    pub precision: Precision,
     /// R2D2-enhanced: which score multiplies the descriptor ...
     pub descriptor_score: DescriptorScore,
     /// ... and whether it is rescaled from [floor, 1] to [0, 1] ([`DescriptorScore::weight`]).
@@ -149,6 +157,8 @@ impl Default for ExtractionConfig {
             reliability_threshold: 0.7,
             repeatability_threshold: 0.7,
             min_pyramid_scale: 0.3,
+            pyramid_step: R2D2_PYRAMID_STEP,
+            precision: Precision::Float32,
             descriptor_score: DescriptorScore::Reliability,
             descriptor_score_rescaled: true,
         }
@@ -162,10 +172,25 @@ pub trait LocalFeatureExtractor: Send + Sync {
     fn name(&self) -> &str;
     fn descriptor_dim(&self) -> usize;
     /// sha256 of the model file, with the settings that change its output, for feature
-    /// caches; `None` only for extractors with no model.
+    /// caches.
     fn fingerprint(&self) -> String;
-    /// Keypoints and descriptors of one image (original resolution; the extractor resizes).
-    fn extract(&self, image: &RgbImage) -> Result<FeatureSet>;
+    /// What two feature sets must share for their descriptors to be matched: the
+    /// extractor, the lineage of its model (a variant's float model's sha256) and the
+    /// settings that change descriptors. Query-time settings (the pyramid, thresholds,
+    /// the keypoint budget, the precision) are not part of it.
+    fn descriptor_space(&self) -> String;
+    /// The network it runs, for the records of maps and reports (none for `classic`).
+    fn network(&self) -> Option<&OnnxModel> {
+        None
+    }
+    /// Keypoints and descriptors of one image (original resolution; the extractor takes
+    /// the sizes it needs from `image`, which keeps them for the other networks).
+    fn extract_from(&self, image: &ImageSizes) -> Result<FeatureSet>;
+
+    /// [`Self::extract_from`] for an image no other network sees.
+    fn extract(&self, image: &RgbImage) -> Result<FeatureSet> {
+        self.extract_from(&ImageSizes::new(image))
+    }
 }
 
 /// The extractor names a catalog offers: every local-feature model, `-enhanced` for
@@ -213,8 +238,9 @@ pub fn build_extractors(
             Some(base) => (base, true),
             None => (name, false),
         };
-        let spec = catalog
-            .and_then(|c| c.get(model_name).filter(|m| m.task == Task::LocalFeatures).map(|m| (c, m)));
+        let spec = catalog.and_then(|c| {
+            c.get(model_name).filter(|m| m.task == Task::LocalFeatures && !m.is_variant()).map(|m| (c, c.with_precision(m, config.precision)))
+        });
         let Some((catalog, spec)) = spec else {
             return Err(Error::UnknownExtractor {
                 name: name.to_string(),

@@ -5,6 +5,7 @@ use serde::{Deserialize, Serialize};
 
 use super::rules::RuleSource;
 use crate::estimators::RansacOptions;
+use crate::model_runtime::Precision;
 use crate::{Error, Result};
 
 /// Stages that `--disable` can switch off (named in lower case: scw, scc, multi,
@@ -96,6 +97,13 @@ pub struct LocalizerConfig {
     /// synthetic scene, the sacre_coeur leave-one-out: the same figures within the seeds'
     /// spread), and on as the paper has it.
     pub weighted_sampling: bool,
+    /// The precision of the query's networks: `float32`, or `int8` for the INT8 variants
+    /// the models directory has (`scripts/quantize_models.py`; float where it has none).
+    pub network_precision: Precision,
+    /// R2D2's pyramid for queries: the smallest level (1 for one scale) and the factor
+    /// between levels; unset, the map's.
+    pub query_min_pyramid_scale: Option<f32>,
+    pub query_pyramid_step: Option<f32>,
 }
 
 impl Default for LocalizerConfig {
@@ -125,6 +133,9 @@ impl Default for LocalizerConfig {
             estimate_unknown_distortion: true,
             focal_tolerance: 0.0,
             weighted_sampling: true,
+            network_precision: Precision::Float32,
+            query_min_pyramid_scale: None,
+            query_pyramid_step: None,
         }
     }
 }
@@ -148,23 +159,36 @@ impl LocalizerConfig {
         toml::from_str(text).map_err(|e| Error::Invalid(e.to_string()))
     }
 
+    /// Applies a configuration file (TOML, the field names of [`LocalizerConfig`]) on top
+    /// of these settings: the fields it names change, the others stay.
+    pub fn apply_toml(&mut self, text: &str) -> Result<()> {
+        let given: toml::Table = toml::from_str(text).map_err(|e| Error::Invalid(e.to_string()))?;
+        self.merge(given)
+    }
+
     /// Applies `NAME=VALUE` overrides (`--set`), the values in TOML syntax (a bare word is
     /// taken as a string).
     pub fn set(&mut self, overrides: &[String]) -> Result<()> {
-        if overrides.is_empty() {
-            return Ok(());
-        }
         let bad = |why: String| Error::Invalid(format!("bad --set: {why} (names are those of LocalizerConfig)"));
-        let mut table = toml::Table::try_from(&*self).map_err(|e| bad(e.to_string()))?;
+        let mut given = toml::Table::new();
         for o in overrides {
             let (key, value) = o.split_once('=').ok_or_else(|| bad(format!("--set takes NAME=VALUE, not '{o}'")))?;
             let value: toml::Value = toml::from_str::<toml::Table>(&format!("v = {value}"))
                 .ok()
                 .and_then(|mut t| t.remove("v"))
                 .unwrap_or_else(|| toml::Value::String(value.to_string()));
-            table.insert(key.trim().to_string(), value);
+            given.insert(key.trim().to_string(), value);
         }
-        *self = table.try_into().map_err(|e: toml::de::Error| bad(e.to_string()))?;
+        self.merge(given).map_err(|e| bad(e.to_string()))
+    }
+
+    fn merge(&mut self, given: toml::Table) -> Result<()> {
+        if given.is_empty() {
+            return Ok(());
+        }
+        let mut table = toml::Table::try_from(&*self).map_err(|e| Error::Invalid(e.to_string()))?;
+        table.extend(given);
+        *self = table.try_into().map_err(|e: toml::de::Error| Error::Invalid(e.to_string()))?;
         Ok(())
     }
 }
@@ -185,5 +209,15 @@ mod tests {
         c.set(&["semantic_rules=plain".into()]).unwrap();
         assert_eq!((c.semantic_rules, c.depth_rules), (RuleSource::Plain, RuleSource::Calibrated));
         assert!(c.set(&["depth_rules=sometimes".into()]).is_err());
+    }
+
+    #[test]
+    fn a_config_file_changes_only_the_fields_it_names() {
+        let mut c = LocalizerConfig { network_precision: Precision::Int8, query_min_pyramid_scale: Some(1.0), ..Default::default() };
+        c.apply_toml("top_k = 3").unwrap();
+        assert_eq!((c.top_k, c.network_precision, c.query_min_pyramid_scale), (3, Precision::Int8, Some(1.0)));
+        c.set(&["network_precision=float32".into(), "query_min_pyramid_scale=0.5".into()]).unwrap();
+        assert_eq!((c.network_precision, c.query_min_pyramid_scale), (Precision::Float32, Some(0.5)));
+        assert!(c.apply_toml("no_such_field = 1").is_err());
     }
 }

@@ -6,10 +6,11 @@ use std::time::Instant;
 use ::image::RgbImage;
 
 use super::{ms, QueryReport};
-use crate::bundle::MapBundle;
+use super::LocalizerConfig;
+use crate::bundle::{MapBundle, ModelRecord};
 use crate::depth::{DepthMap, DepthPredictor};
 use crate::features::{build_extractors, ExtractionConfig, FeatureSet, LocalFeatureExtractor};
-use crate::model_runtime::{ModelCatalog, Task};
+use crate::model_runtime::{ModelCatalog, OnnxModel, Precision, Task};
 use crate::network_cache::{ImageOutputs, NetworkOutputCache};
 use crate::retrieval::GlobalDescriptorModel;
 use crate::semantics::{Segmenter, UNLABELED};
@@ -25,47 +26,82 @@ pub struct QueryModels {
     /// model's fingerprint) and stored after they are computed; their timings then say
     /// how long the lookup took.
     pub cache: Option<NetworkOutputCache>,
+    /// The networks that run, with the variant of each (for reports).
+    pub records: Vec<ModelRecord>,
 }
 
 impl QueryModels {
-    /// The networks that describe queries as the map's images were described: the map's
-    /// extractors (same fingerprints), its segmentation and global descriptor models, and
-    /// with `with_depth` the depth model the map measured (else the catalog's first).
-    pub fn for_map(bundle: &MapBundle, catalog: Option<&ModelCatalog>, with_depth: bool, cache: Option<NetworkOutputCache>) -> Result<Self> {
+    /// The networks that describe queries in the map's descriptor spaces: the map's
+    /// extractors (the same models, or their variants), its segmentation and global
+    /// descriptor models, and with `with_depth` the depth model the map measured (else the
+    /// catalog's first), each in `config.network_precision` where the catalog has that
+    /// variant, and R2D2's pyramid as `config` asks (else the map's).
+    pub fn for_map(bundle: &MapBundle, catalog: Option<&ModelCatalog>, config: &LocalizerConfig, with_depth: bool, cache: Option<NetworkOutputCache>) -> Result<Self> {
         let c = &bundle.config;
         let extraction = ExtractionConfig {
             max_image_size: c.max_image_size,
             max_keypoints: c.max_keypoints,
             descriptor_score: c.descriptor_score,
             descriptor_score_rescaled: c.descriptor_score_rescaled,
+            min_pyramid_scale: config.query_min_pyramid_scale.unwrap_or(c.min_pyramid_scale),
+            pyramid_step: config.query_pyramid_step.unwrap_or(c.pyramid_step),
+            precision: config.network_precision,
             ..Default::default()
         };
         let names: Vec<String> = bundle.extractors.iter().map(|e| e.name.clone()).collect();
         let extractors = build_extractors(&names, catalog, &extraction)?;
         for (e, rec) in extractors.iter().zip(&bundle.extractors) {
-            if e.fingerprint() != rec.fingerprint {
+            if e.descriptor_space() != rec.descriptor_space {
                 return Err(Error::Invalid(format!(
-                    "extractor {} differs from the one the map was built with (model or settings changed); rebuild the map or use the same models",
+                    "extractor {} describes images differently from the one the map was built with (another model, or other descriptor settings): rebuild the map or use the models it was built with",
                     rec.name
                 )));
             }
         }
-        let segmentation = bundle.models.iter().find(|m| m.task == Task::SemanticSegmentation.as_str()).map(|m| m.name.as_str());
-        let segmenter = match (catalog, segmentation) {
-            (Some(c), Some(n)) => Segmenter::from_catalog(c, Some(n), extraction.max_image_size)?,
+        let (size, precision) = (extraction.max_image_size, extraction.precision);
+        let recorded = |task: Task| bundle.models.iter().find(|m| m.task == task.as_str());
+        let segmenter = match (catalog, recorded(Task::SemanticSegmentation)) {
+            (Some(c), Some(m)) => Segmenter::from_catalog(c, Some(&m.name), size, precision)?,
             _ => None,
         };
-        let depth_model = bundle.models.iter().find(|m| m.task == Task::MonocularDepth.as_str()).map(|m| m.name.as_str());
         let depth = match catalog {
-            Some(c) if with_depth => DepthPredictor::from_catalog(c, depth_model, extraction.max_image_size)?,
+            Some(c) if with_depth => DepthPredictor::from_catalog(c, recorded(Task::MonocularDepth).map(|m| m.name.as_str()), size, precision)?,
             _ => None,
         };
         let global = match (catalog, bundle.global_descriptor_kind.strip_prefix("onnx:")) {
-            (Some(c), Some(n)) => GlobalDescriptorModel::from_catalog(c, Some(n), extraction.max_image_size)?,
+            (Some(c), Some(n)) => GlobalDescriptorModel::from_catalog(c, Some(n), size, precision)?,
             (None, Some(n)) => return Err(Error::Invalid(format!("the map's global descriptors come from model '{n}', which needs a models directory"))),
             _ => None,
         };
-        Ok(QueryModels { extractors, segmenter, depth, global, cache })
+        let networks: Vec<&OnnxModel> = extractors
+            .iter()
+            .filter_map(|e| e.network())
+            .chain(segmenter.as_ref().map(|s| &s.network().model))
+            .chain(depth.as_ref().map(|d| &d.network().model))
+            .chain(global.as_ref().map(|g| &g.network().model))
+            .collect();
+        let mut records: Vec<ModelRecord> = Vec::new();
+        for (model, record) in networks.iter().map(|m| (m, ModelRecord::of(m))) {
+            // The map's labels, calibration and global descriptors came from its own
+            // models: another model (not a variant of the same file) is refused.
+            if let Some(map_record) = bundle.models.iter().find(|r| r.name == record.name && r.task == record.task) {
+                if map_record.sha256 != record.sha256 {
+                    return Err(model.contract(format!(
+                        "the map was built with {} '{}' of sha256 {}, but this models directory's is {} (neither is a variant of the other): use the models the map was built with, or rebuild the map",
+                        record.task, record.name, map_record.sha256, record.sha256
+                    )));
+                }
+            }
+            if !records.contains(&record) {
+                records.push(record);
+            }
+        }
+        Ok(QueryModels { extractors, segmenter, depth, global, cache, records })
+    }
+
+    /// The networks that would run for `precision` but have no variant of it here.
+    pub fn missing_variants(&self, precision: Precision) -> Vec<String> {
+        self.records.iter().filter(|r| r.precision != precision).map(|r| r.name.clone()).collect()
     }
 }
 
@@ -125,5 +161,6 @@ pub fn run_networks(models: &QueryModels, query: &QueryImage, with_depth: bool, 
         report.timings_ms.insert(format!("net_{}", g.network().name()), global_ms);
     }
     report.networks_cached = models.cache.is_some() && query.sha256.is_some() && outputs.computed == 0;
+    report.networks = models.records.clone();
     Ok(NetworkOutputs { features, labels, depth, global, global_ms })
 }

@@ -8,7 +8,7 @@ use serde::Serialize;
 use super::candidates::CandidateMatches;
 use super::correspondences::Correspondences;
 use super::Correspondence;
-use crate::bundle::MapBundle;
+use crate::bundle::{MapBundle, ModelRecord};
 use crate::depth::DepthMap;
 use crate::features::FeatureSet;
 use super::rules::{DepthRules, SccVerdict, SemanticRulesReport};
@@ -79,6 +79,8 @@ pub struct QueryReport {
     /// Every network output came from the cache (`--cache`): the network timings are
     /// lookups, not inference.
     pub networks_cached: bool,
+    /// The networks that described the query, each with the variant that ran.
+    pub networks: Vec<ModelRecord>,
 }
 
 /// SCC's and DCV's rules for this map, with the statistics behind them.

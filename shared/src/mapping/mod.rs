@@ -38,8 +38,8 @@ use crate::bundle::{BuildConfig, ExtractorRecord, ImageFeatures, MapBundle, MapI
 use crate::camera::COLMAP_PIXEL_OFFSET;
 use crate::colmap::{ColmapImage, ColmapModel, ColmapPoint, INVALID_POINT3D_ID};
 use crate::depth::DepthPredictor;
-use crate::features::{build_extractors, ExtractionConfig, LocalFeatureExtractor, ENHANCED_SUFFIX};
-use crate::model_runtime::{ModelCatalog, Task};
+use crate::features::{build_extractors, ExtractionConfig, LocalFeatureExtractor};
+use crate::model_runtime::ModelCatalog;
 use crate::retrieval::GlobalDescriptorModel;
 use crate::semantics::Segmenter;
 use crate::{Error, Result};
@@ -53,7 +53,7 @@ pub struct MappingModels {
     pub segmenter: Option<Segmenter>,
     pub depth: Option<DepthPredictor>,
     pub global: Option<GlobalDescriptorModel>,
-    /// The manifest records of the models in use, in manifest order (for the bundle).
+    /// The networks in use: extractors, segmentation, global descriptor, depth (for the bundle).
     pub records: Vec<ModelRecord>,
 }
 
@@ -65,18 +65,22 @@ impl MappingModels {
             return Err(Error::Invalid("no local feature extractor named (an empty name in the list)".into()));
         }
         let extractors = build_extractors(extractor_names, catalog, extraction)?;
-        let segmenter = catalog.map(|c| Segmenter::from_catalog(c, None, extraction.max_image_size)).transpose()?.flatten();
-        let global = catalog.map(|c| GlobalDescriptorModel::from_catalog(c, None, extraction.max_image_size)).transpose()?.flatten();
-        let depth = catalog.map(|c| DepthPredictor::from_catalog(c, None, extraction.max_image_size)).transpose()?.flatten();
-        let in_use = |name: &str, task: Task| match task {
-            Task::LocalFeatures => extractor_names.iter().any(|n| n.trim_end_matches(ENHANCED_SUFFIX) == name),
-            Task::SemanticSegmentation => segmenter.as_ref().is_some_and(|s| s.network().name() == name),
-            Task::GlobalDescriptor => global.as_ref().is_some_and(|g| g.network().name() == name),
-            Task::MonocularDepth => depth.as_ref().is_some_and(|d| d.network().name() == name),
-        };
-        let records = catalog
-            .map(|c| c.models.iter().filter(|m| in_use(&m.name, m.task)).map(|m| ModelRecord { name: m.name.clone(), task: m.task.as_str().into(), sha256: m.sha256.to_ascii_lowercase() }).collect())
-            .unwrap_or_default();
+        let (size, precision) = (extraction.max_image_size, extraction.precision);
+        let segmenter = catalog.map(|c| Segmenter::from_catalog(c, None, size, precision)).transpose()?.flatten();
+        let global = catalog.map(|c| GlobalDescriptorModel::from_catalog(c, None, size, precision)).transpose()?.flatten();
+        let depth = catalog.map(|c| DepthPredictor::from_catalog(c, None, size, precision)).transpose()?.flatten();
+        let networks = extractors
+            .iter()
+            .filter_map(|e| e.network())
+            .chain(segmenter.as_ref().map(|s| &s.network().model))
+            .chain(global.as_ref().map(|g| &g.network().model))
+            .chain(depth.as_ref().map(|d| &d.network().model));
+        let mut records: Vec<ModelRecord> = Vec::new();
+        for record in networks.map(ModelRecord::of) {
+            if !records.contains(&record) {
+                records.push(record);
+            }
+        }
         Ok(MappingModels { extractors, segmenter, depth, global, records })
     }
 }
@@ -95,6 +99,10 @@ impl std::fmt::Display for MappingModels {
         }
         if let Some(g) = &self.global {
             write!(f, ", global {}", g.network().name())?;
+        }
+        let variants: Vec<String> = self.records.iter().filter(|r| r.variant.is_some()).map(ModelRecord::describe).collect();
+        if !variants.is_empty() {
+            write!(f, "; variants {}", variants.join(", "))?;
         }
         write!(f, ")")
     }
@@ -185,6 +193,9 @@ pub fn assemble_bundle(
         max_keypoints: settings.extraction.max_keypoints,
         descriptor_score: settings.extraction.descriptor_score,
         descriptor_score_rescaled: settings.extraction.descriptor_score_rescaled,
+        min_pyramid_scale: settings.extraction.min_pyramid_scale,
+        pyramid_step: settings.extraction.pyramid_step,
+        precision: settings.extraction.precision,
         pairs: settings.pairs.to_string(),
         num_pairs: pairs,
         sfm_mode: reconstruction.mode,
@@ -221,7 +232,7 @@ pub fn assemble_bundle(
         models: models.records.clone(),
         labels: models.segmenter.as_ref().map(|s| s.labels.clone()).unwrap_or_default(),
         cameras: reconstruction.refined_cameras(),
-        extractors: models.extractors.iter().map(|e| ExtractorRecord { name: e.name().into(), dim: e.descriptor_dim(), fingerprint: e.fingerprint() }).collect(),
+        extractors: models.extractors.iter().map(|e| ExtractorRecord { name: e.name().into(), dim: e.descriptor_dim(), fingerprint: e.fingerprint(), descriptor_space: e.descriptor_space() }).collect(),
         images: map_images,
         points: points.points,
         observations: points.observations,

@@ -16,6 +16,63 @@ use crate::{Error, Result};
 pub const ORT_LIB_ENV: &str = "SEMLOC_ORT_LIB";
 /// Environment variable with the number of ORT intra-op threads (default: all cores).
 pub const ORT_THREADS_ENV: &str = "SEMLOC_ORT_THREADS";
+/// Environment variable with ONNX Runtime session options, `name=0|1` comma-separated
+/// ([`SessionSettings`]), for measuring them; the defaults are the measured best.
+pub const ORT_OPTIONS_ENV: &str = "SEMLOC_ORT_OPTIONS";
+
+/// How ONNX Runtime sessions are set up (README, "Speed", for the measurements).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct SessionSettings {
+    /// Intra-op threads spin while waiting for work (`spinning`).
+    pub spinning: bool,
+    /// Memory pattern planning (`mem_pattern`).
+    pub memory_pattern: bool,
+    /// The CPU execution provider's memory arena (`arena`).
+    pub arena: bool,
+    /// One intra-op thread pool for every session of the process instead of one each (`global_pool`).
+    pub global_pool: bool,
+}
+
+impl Default for SessionSettings {
+    fn default() -> Self {
+        // Memory patterns are planned per input shape: with R2D2's pyramid (a new shape per
+        // level) ORT planned and allocated afresh, and the second query of a run took its
+        // R2D2 2.7x as long as the later ones (13 s against 4.9 s on strecha at 1024 px, INT8);
+        // without them it took 7 s, and the later queries no longer (README, "Speed").
+        SessionSettings { spinning: true, memory_pattern: false, arena: true, global_pool: false }
+    }
+}
+
+impl SessionSettings {
+    /// The defaults, with `SEMLOC_ORT_OPTIONS` applied (unknown names are an error).
+    pub fn from_env() -> Result<Self> {
+        let mut s = SessionSettings::default();
+        let Ok(text) = std::env::var(ORT_OPTIONS_ENV) else { return Ok(s) };
+        for item in text.split(',').map(str::trim).filter(|i| !i.is_empty()) {
+            let bad = || Error::Invalid(format!("{ORT_OPTIONS_ENV}: '{item}' is not NAME=0|1 with NAME one of spinning, mem_pattern, arena, global_pool"));
+            let (name, value) = item.split_once('=').ok_or_else(bad)?;
+            let on = match value.trim() {
+                "1" | "true" => true,
+                "0" | "false" => false,
+                _ => return Err(bad()),
+            };
+            match name.trim() {
+                "spinning" => s.spinning = on,
+                "mem_pattern" => s.memory_pattern = on,
+                "arena" => s.arena = on,
+                "global_pool" => s.global_pool = on,
+                _ => return Err(bad()),
+            }
+        }
+        Ok(s)
+    }
+}
+
+static SETTINGS: OnceLock<std::result::Result<SessionSettings, String>> = OnceLock::new();
+
+fn session_settings() -> Result<SessionSettings> {
+    SETTINGS.get_or_init(|| SessionSettings::from_env().map_err(|e| e.to_string())).clone().map_err(Error::Invalid)
+}
 
 static ENVIRONMENT: OnceLock<std::result::Result<ort::environment::Environment, Error>> = OnceLock::new();
 
@@ -65,11 +122,17 @@ fn environment() -> Result<&'static ort::environment::Environment> {
     let env = ENVIRONMENT.get_or_init(|| {
         let lib = find_onnxruntime_library()?;
         let failed = |reason: String| Error::RuntimeLoad { path: lib.clone(), reason };
-        ort::init_from(&lib)
-            .map_err(|e| failed(e.to_string()))?
-            .with_name("semloc")
-            .build()
-            .map_err(|e| failed(format!("cannot start ONNX Runtime: {e}")))
+        let settings = session_settings()?;
+        let mut builder = ort::init_from(&lib).map_err(|e| failed(e.to_string()))?.with_name("semloc");
+        if settings.global_pool {
+            let pool = ort::environment::GlobalThreadPoolOptions::default()
+                .with_intra_threads(ort_threads())
+                .and_then(|p| p.with_inter_threads(1))
+                .and_then(|p| p.with_spin_control(settings.spinning))
+                .map_err(|e| failed(format!("cannot set up ONNX Runtime's thread pool: {e}")))?;
+            builder = builder.with_global_thread_pool(pool);
+        }
+        builder.build().map_err(|e| failed(format!("cannot start ONNX Runtime: {e}")))
     });
     // The failure is kept for the process's life; each caller gets its own copy.
     env.as_ref().map_err(|e| match e {
@@ -160,14 +223,25 @@ impl OnnxModel {
             });
         }
         let runtime_err = |e: ort::Error| Error::Runtime { name: spec.name.clone(), reason: e.to_string() };
-        let session = Session::builder(environment()?)
+        let settings = session_settings()?;
+        let mut builder = Session::builder(environment()?)
             .map_err(runtime_err)?
             .with_optimization_level(GraphOptimizationLevel::All)
             .map_err(|e| runtime_err(e.into()))?
-            .with_intra_threads(ort_threads())
+            .with_memory_pattern(settings.memory_pattern)
             .map_err(|e| runtime_err(e.into()))?
-            .with_inter_threads(1)
-            .map_err(|e| runtime_err(e.into()))?
+            .with_execution_providers([ort::ep::CPU::default().with_arena_allocator(settings.arena).build()])
+            .map_err(|e| runtime_err(e.into()))?;
+        if !settings.global_pool {
+            builder = builder
+                .with_intra_threads(ort_threads())
+                .map_err(|e| runtime_err(e.into()))?
+                .with_inter_threads(1)
+                .map_err(|e| runtime_err(e.into()))?
+                .with_intra_op_spinning(settings.spinning)
+                .map_err(|e| runtime_err(e.into()))?;
+        }
+        let session = builder
             .commit_from_memory(&bytes)
             .map_err(|e| Error::ModelContract {
                 name: spec.name.clone(),

@@ -237,6 +237,87 @@ fn speed_section(out: &Path, md: &mut String) -> Result<()> {
     Ok(())
 }
 
+/// Float against INT8 per network, and the two profiles end to end (scripts/profiles.sh).
+fn profiles_section(out: &Path, md: &mut String) -> Result<()> {
+    let dir = out.join("profiles");
+    let quantization = read_json(&dir.join("models/quantization_report.json"))?;
+    let _ = writeln!(md, "## Precision and profiles
+");
+    let _ = writeln!(
+        md,
+        "INT8 variants by `scripts/quantize_models.py` (calibrated on sacre_coeur), each network timed float and INT8 at the parity input \
+         (median of 3, 2 threads); a variant is written only when its outputs keep parity and it runs faster.\n"
+    );
+    let _ = writeln!(md, "| network | input | float s | INT8 s | INT8 / float | float nodes | last pass | written |\n|---|---|---|---|---|---|---|---|");
+    for (name, r) in quantization.as_object().into_iter().flatten() {
+        let (f, q) = (r["float_seconds"].as_f64().unwrap_or(f64::NAN), r["int8_seconds"].as_f64().unwrap_or(f64::NAN));
+        let last = r["passes"].as_array().and_then(|p| p.last()).cloned().unwrap_or_default();
+        let figures: Vec<String> = last["figures"]
+            .as_object()
+            .into_iter()
+            .flatten()
+            .flat_map(|(o, f)| f.as_object().into_iter().flatten().map(move |(k, v)| format!("{o} {k} {}", fmt(v.as_f64().unwrap_or(f64::NAN), 3))))
+            .collect();
+        let _ = writeln!(
+            md,
+            "| {name} | {} | {} | {} | {} | {} | {} | {} |",
+            r["input"].as_str().unwrap_or(""),
+            fmt(f, 3),
+            fmt(q, 3),
+            fmt(q / f, 2),
+            last["float_nodes"],
+            figures.join("; "),
+            r["written"].as_str().unwrap_or("")
+        );
+    }
+    let _ = writeln!(md, "\nA 20-image map of Herz-Jesus-P25 at 1024 px (surveyed poses), from empty caches, seconds:\n");
+    let _ = writeln!(md, "| profile | total | stages |\n|---|---|---|");
+    let mut totals = BTreeMap::new();
+    for profile in ["accurate", "fast"] {
+        let Ok(b) = read_json(&dir.join(format!("build_{profile}.json"))) else { continue };
+        let stages: Vec<String> = b["stage_seconds"].as_object().into_iter().flatten().map(|(k, v)| format!("{k} {:.1}", v.as_f64().unwrap_or(0.0))).collect();
+        let total = b["total_seconds"].as_f64().unwrap_or(f64::NAN);
+        totals.insert(profile, total);
+        let _ = writeln!(md, "| {profile} | {} | {} |", fmt(total, 1), stages.join(", "));
+    }
+    if let (Some(a), Some(f)) = (totals.get("accurate"), totals.get("fast")) {
+        let _ = writeln!(md, "\nThe fast build takes {} of the accurate one's time ({:.2}x faster).", fmt(f / a, 2), a / f);
+    }
+    let _ = writeln!(md, "\nIts 5 other photos as queries (no cache), medians over the queries (ms), and their accuracy against the survey:\n");
+    let _ = writeln!(md, "| query | localized | (0.05 m, 0.5 deg) | (0.25 m, 2 deg) | median m | median deg | total | networks | {} |", STAGES.join(" | "));
+    let _ = writeln!(md, "|---|---|---|---|---|---|---|---|{}", "---|".repeat(STAGES.len()));
+    let (mut categories, mut values) = (Vec::new(), vec![Vec::new(); STAGES.len()]);
+    for name in ["query_640_accurate", "query_640_fast", "query_1024_accurate", "query_1024_fast", "query_1024_fast_fastmap"] {
+        let (Ok(report), Ok(eval)) = (read_json(&dir.join(format!("{name}.json"))), read_json(&dir.join(format!("{name}_eval.json")))) else { continue };
+        let (m, localized, total) = stage_medians(&report);
+        let get = |s: &str| m.get(s).copied().unwrap_or(0.0);
+        let recall = |i: usize| fmt(100.0 * eval["recall"][i]["fraction"].as_f64().unwrap_or(f64::NAN), 0);
+        let label = name.trim_start_matches("query_").replace('_', " ");
+        let cells: Vec<String> = STAGES.iter().map(|s| fmt(get(s), 0)).collect();
+        let _ = writeln!(
+            md,
+            "| {label} | {localized}/{total} | {}% | {}% | {} | {} | {} | {} | {} |",
+            recall(0),
+            recall(1),
+            fmt(eval["median_position_error_m"].as_f64().unwrap_or(f64::NAN), 4),
+            fmt(eval["median_rotation_error_deg"].as_f64().unwrap_or(f64::NAN), 3),
+            fmt(get("total"), 0),
+            fmt(get("networks"), 0),
+            cells.join(" | ")
+        );
+        categories.push(label);
+        for (i, s) in STAGES.iter().enumerate() {
+            values[i].push(get(s) / 1e3);
+        }
+    }
+    if !categories.is_empty() {
+        let parts: Vec<String> = STAGES.iter().map(|s| s.trim_start_matches("net_").to_string()).collect();
+        stacked_bars(&dir.join("profiles.png"), "median time per query, by stage and profile", &categories, &parts, &values, "seconds")?;
+        let _ = writeln!(md, "\n![per-stage time per profile](profiles/profiles.png)\n");
+    }
+    Ok(())
+}
+
 fn ablation_section(out: &Path, md: &mut String) -> Result<()> {
     let dir = out.join("ablation");
     let gt = read_poses(&dir.join("gt.txt"))?;
@@ -399,10 +480,11 @@ fn run(out: &Path) -> Result<()> {
         let parts: Vec<String> = times.lines().map(|l| format!("{l} s")).collect();
         let _ = writeln!(md, "Suite sections: {}.\n", parts.join(", "));
     }
-    let sections: [(&str, Section); 6] = [
+    let sections: [(&str, Section); 7] = [
         ("PnP", pnp_section),
         ("MMA", mma_section),
         ("speed", speed_section),
+        ("precision and profiles", profiles_section),
         ("ablation", ablation_section),
         ("scaling", scaling_section),
         ("pictures", viz_section),

@@ -147,10 +147,10 @@ fn run() -> Result<()> {
     let bundle = shared::bundle::MapBundle::open(&args.map)?;
     let catalog = ModelCatalog::load(&args.models)?;
     let cache = args.cache.as_deref().map(NetworkOutputCache::open).transpose()?;
-    let models = QueryModels::for_map(&bundle, Some(&catalog), true, cache)?;
-    let map = MapIndex::new(bundle);
     let mut config = LocalizerConfig::default();
     config.set(&args.overrides)?;
+    let models = QueryModels::for_map(&bundle, Some(&catalog), &config, true, cache)?;
+    let map = MapIndex::new(bundle);
     let truth = shared::geometry::read_poses(&args.gt)?;
     let intrinsics: BTreeMap<String, shared::camera::Camera> = args.intrinsics.as_deref().map(shared::camera::read_intrinsics).transpose()?.unwrap_or_default();
     println!("Right / wrong 2D-3D matches by ground truth (reprojection within {} px at the features' resolution):\n", args.threshold_px);
