@@ -12,7 +12,9 @@ database images). The nodes that must stay in float are chosen per model and che
 (`quantize_model`): each graph output whose parity with the float model fails (NaN, or
 below the thresholds below) gets its head kept in float, then more nodes from both ends
 of the graph, until parity passes. A variant that still fails with half of its weighted
-nodes in float, or that runs no faster than 0.9x the float model, is not written.
+nodes in float, or that takes more than 0.8x the float model's time, is not written
+(a margin: disk with its last convolution in float measured 0.86-0.94x from run to run, r2d2
+0.5-0.66x; a gate between them would write disk's variant on some runs and not on others).
 
 Parity is measured on images not used for calibration, at `--parity-size`:
 - descriptor maps (local features, several channels): cosine of the float and INT8
@@ -56,7 +58,7 @@ except ImportError as e:  # pragma: no cover - a set-up problem, said plainly
 QUANTIZED_TASKS = ("local_features", "semantic_segmentation", "monocular_depth")
 WEIGHTED_OPS = ("Conv", "ConvTranspose", "Gemm", "MatMul")
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff")
-MAX_TIME_RATIO = 0.9
+MAX_TIME_RATIO = 0.8
 MAX_PASSES = 6
 DETECTION_SHARE = 0.005
 THRESHOLDS = {"cosine_median": 0.98, "cosine_p5": 0.90, "pearson": 0.95, "argmax_agreement": 0.95}
@@ -251,7 +253,7 @@ def quantize_model(spec, source, target, calibration, parity_inputs, method):
             print(f"  time at {shape}: float {t_float:.3f} s, int8 {t_int8:.3f} s ({t_int8 / t_float:.2f}x)")
             if t_int8 > MAX_TIME_RATIO * t_float:
                 os.unlink(target)
-                outcome["written"] = f"no: parity passes but it runs no faster than float (more than {MAX_TIME_RATIO}x its time)"
+                outcome["written"] = f"no: parity passes but it saves too little time (more than {MAX_TIME_RATIO}x the float model's)"
                 print(f"  not written: {outcome['written'][4:]}", file=sys.stderr)
                 return None, outcome
             flat = {f"{o}_{k}": round(v, 4) for o, f in figures.items() for k, v in f.items()}

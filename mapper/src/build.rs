@@ -82,7 +82,7 @@ pub fn run(args: BuildArgs) -> Result<()> {
     let settings = MapSettings { images_folder: args.images.clone(), extraction: args.profile.extraction((&args.extraction).into()), pairs: args.pairs, vlad_words: args.vlad_words };
     let models = MappingModels::load(catalog.as_ref(), &names, &settings.extraction)?;
     let precision = settings.extraction.precision;
-    let missing: Vec<&str> = models.records.iter().filter(|r| r.precision != precision).map(|r| r.name.as_str()).collect();
+    let missing = shared::bundle::ModelRecord::without_variant(&models.records, precision);
     if !missing.is_empty() {
         eprintln!("warning: the models directory has no {} variant of {}: float32 runs instead (scripts/quantize_models.py writes variants)", precision.as_str(), missing.join(", "));
     }

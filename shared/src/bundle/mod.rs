@@ -104,6 +104,12 @@ impl ModelRecord {
         }
     }
 
+    /// The names of the networks among `records` that did not run in `precision` (the
+    /// models directory has no such variant of them).
+    pub fn without_variant(records: &[ModelRecord], precision: Precision) -> Vec<String> {
+        records.iter().filter(|r| r.precision != precision).map(|r| r.name.clone()).collect()
+    }
+
     /// `r2d2`, or `r2d2 (int8, r2d2-int8)` for a variant.
     pub fn describe(&self) -> String {
         match &self.variant {

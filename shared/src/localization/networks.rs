@@ -101,7 +101,7 @@ impl QueryModels {
 
     /// The networks that would run for `precision` but have no variant of it here.
     pub fn missing_variants(&self, precision: Precision) -> Vec<String> {
-        self.records.iter().filter(|r| r.precision != precision).map(|r| r.name.clone()).collect()
+        ModelRecord::without_variant(&self.records, precision)
     }
 }
 

@@ -246,7 +246,7 @@ fn profiles_section(out: &Path, md: &mut String) -> Result<()> {
     let _ = writeln!(
         md,
         "INT8 variants by `scripts/quantize_models.py` (calibrated on sacre_coeur), each network timed float and INT8 at the parity input \
-         (median of 3, 2 threads); a variant is written only when its outputs keep parity and it runs faster.\n"
+         (median of 3, 2 threads); a variant is written only when its outputs keep parity and it takes at most 0.8x the float time.\n"
     );
     let _ = writeln!(md, "| network | input | float s | INT8 s | INT8 / float | float nodes | last pass | written |\n|---|---|---|---|---|---|---|---|");
     for (name, r) in quantization.as_object().into_iter().flatten() {
