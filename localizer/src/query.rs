@@ -46,7 +46,8 @@ pub struct QueryArgs {
     #[arg(long)]
     viz: Option<PathBuf>,
     /// `accurate` (float networks, R2D2's full pyramid) or `fast` (the INT8 variants of
-    /// the models directory, one R2D2 scale); --config and --set apply on top.
+    /// the models directory, R2D2's pyramid only down to 0.7 of the query); --config and --set
+    /// apply on top.
     #[arg(long, value_enum, default_value = "accurate")]
     profile: Profile,
     /// TOML file with pipeline thresholds (see LocalizerConfig).
