@@ -39,6 +39,11 @@ pub struct BuildArgs {
     /// `name qw qx qy qz tx ty tz` per image (world-to-camera): triangulate at these fixed poses instead of SfM.
     #[arg(long)]
     poses: Option<PathBuf>,
+    /// An existing COLMAP model (binary or text) of these images: its cameras and poses are
+    /// used as given and the points triangulated at them with this toolkit's features;
+    /// images of --images that the model does not have are left out and listed.
+    #[arg(long, conflicts_with_all = ["poses", "intrinsics", "refine_intrinsics"])]
+    from_colmap: Option<PathBuf>,
     /// `exhaustive`, `retrieval:K` or `auto` (exhaustive up to 40 images).
     #[arg(long, default_value = "auto")]
     pairs: PairSelection,
@@ -69,11 +74,12 @@ pub struct BuildArgs {
 pub fn run(args: BuildArgs) -> Result<()> {
     let mut clock = cli::StageClock::default();
     let say = |msg: String| if !args.quiet { eprintln!("{msg}") };
-    let folder = shared::image::list_images(&args.images)?;
+    let mut folder = shared::image::list_images(&args.images)?;
     if !folder.other_files.is_empty() {
         let names: Vec<String> = folder.other_files.iter().map(|p| file_name(p)).collect();
         say(format!("skipping {} files that are not images: {}", names.len(), names.join(", ")));
     }
+    let reference_model = args.from_colmap.as_deref().map(|dir| reference_model(dir, &args.images, &mut folder.images)).transpose()?;
     if folder.images.len() < 2 {
         bail!("{} holds {} images; a map needs at least 2", args.images.display(), folder.images.len());
     }
@@ -86,8 +92,13 @@ pub fn run(args: BuildArgs) -> Result<()> {
     if !missing.is_empty() {
         eprintln!("warning: the models directory has no {} variant of {}: float32 runs instead (scripts/quantize_models.py writes variants)", precision.as_str(), missing.join(", "));
     }
-    let intrinsics = args.intrinsics.as_deref().map(read_intrinsics).transpose()?.unwrap_or_default();
-    let known_poses = args.poses.as_ref().map(|p| shared::geometry::read_poses(p).map(|poses| KnownPoses { file: p.clone(), poses })).transpose()?;
+    let (intrinsics, known_poses) = match reference_model {
+        Some((intrinsics, poses)) => (intrinsics, Some(poses)),
+        None => (
+            args.intrinsics.as_deref().map(read_intrinsics).transpose()?.unwrap_or_default(),
+            args.poses.as_ref().map(|p| shared::geometry::read_poses(p).map(|poses| KnownPoses { file: p.clone(), poses })).transpose()?,
+        ),
+    };
     let out_dir = args.out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     let cache = NetworkOutputCache::open(&args.cache.clone().unwrap_or_else(|| out_dir.join(".semloc-cache/network_outputs.sqlite")))?;
     say(format!("mapping {} images with {models}", folder.images.len()));
@@ -153,4 +164,33 @@ pub fn run(args: BuildArgs) -> Result<()> {
     say(report.to_string());
     say(format!("stage times: {}", clock.summary()));
     Ok(())
+}
+
+/// The cameras (by image name) and poses of an existing COLMAP model, used as given;
+/// `images` keeps only the images the model has. What the folder and the model do not
+/// share is said.
+fn reference_model(dir: &Path, folder: &Path, images: &mut Vec<PathBuf>) -> Result<(std::collections::BTreeMap<String, shared::camera::Camera>, KnownPoses)> {
+    let model = shared::colmap::read_model(dir).with_context(|| format!("cannot read the COLMAP model given with --from-colmap {}", dir.display()))?;
+    let mut intrinsics = std::collections::BTreeMap::new();
+    let mut poses = std::collections::BTreeMap::new();
+    for im in model.images.values() {
+        // `validate` checked that every image's camera exists.
+        if let Some(camera) = model.cameras.get(&im.camera_id) {
+            intrinsics.insert(im.name.clone(), camera.clone());
+            poses.insert(im.name.clone(), im.pose);
+        }
+    }
+    let (kept, left_out): (Vec<PathBuf>, Vec<PathBuf>) = std::mem::take(images).into_iter().partition(|p| poses.contains_key(&file_name(p)));
+    if !left_out.is_empty() {
+        let names: Vec<String> = left_out.iter().map(|p| file_name(p)).collect();
+        eprintln!("warning: {} images of {} are not in the COLMAP model {} and are left out of the map: {}", names.len(), folder.display(), dir.display(), names.join(", "));
+    }
+    let in_folder: std::collections::BTreeSet<String> = kept.iter().map(|p| file_name(p)).collect();
+    let missing: Vec<&String> = poses.keys().filter(|n| !in_folder.contains(*n)).collect();
+    if !missing.is_empty() {
+        let names: Vec<&str> = missing.iter().map(|n| n.as_str()).collect();
+        eprintln!("warning: {} images of the COLMAP model are not in {}: {}", names.len(), folder.display(), names.join(", "));
+    }
+    *images = kept;
+    Ok((intrinsics, KnownPoses { file: dir.to_path_buf(), poses }))
 }

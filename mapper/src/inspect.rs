@@ -44,6 +44,7 @@ pub fn statistics(bundle: &MapBundle, bundle_bytes: u64) -> serde_json::Value {
         "models": bundle.models,
         "bundle_bytes": bundle_bytes,
         "network_calibration": bundle.network_calibration,
+        "lineage": bundle.lineage,
         "segmentation_confusion": bundle.network_calibration.segmentation.as_ref().map(|s| s.confusion()),
     })
 }
@@ -88,6 +89,34 @@ fn write_calibration(out: &mut impl Write, calibration: &NetworkCalibration) -> 
     Ok(())
 }
 
+/// How the map came to be, one line per step.
+fn write_lineage(out: &mut impl Write, lineage: &[shared::bundle::LineageEntry]) -> Result<()> {
+    if lineage.is_empty() {
+        return Ok(writeln!(out, "  lineage: not recorded (built before lineage was kept)")?);
+    }
+    writeln!(out, "  lineage:")?;
+    for step in lineage {
+        let operation = serde_json::to_value(step.operation)?.as_str().unwrap_or("?").to_string();
+        let mut line = format!("    {} {operation} (version {})", step.date, step.tool_version);
+        if let Some(parent) = &step.parent_sha256 {
+            line += &format!(", from bundle sha256 {parent}");
+        }
+        if !step.images_added.is_empty() {
+            line += &format!(", {} images added", step.images_added.len());
+        }
+        if !step.images_removed.is_empty() {
+            line += &format!(", removed: {}", step.images_removed.join(" "));
+        }
+        if let Some(a) = &step.alignment {
+            let inliers = a.residuals.iter().filter(|r| r.inlier).collect::<Vec<_>>();
+            let worst = inliers.iter().map(|r| r.residual).fold(0.0, f64::max);
+            line += &format!(", to {} {} ({} of {} inliers, largest inlier residual {worst:.4}, scale {:.6})", a.residuals.len(), a.reference.replace('_', " "), inliers.len(), a.residuals.len(), a.scale);
+        }
+        writeln!(out, "{line}")?;
+    }
+    Ok(())
+}
+
 pub fn inspect(path: &Path, json: bool) -> Result<()> {
     let bundle = MapBundle::open(path)?;
     let bytes = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
@@ -121,6 +150,7 @@ pub fn inspect(path: &Path, json: bool) -> Result<()> {
         writeln!(out, "  model {} ({}): sha256 {}{ran}", m.name, m.task, m.sha256)?;
     }
     write_calibration(&mut out, &bundle.network_calibration)?;
+    write_lineage(&mut out, &bundle.lineage)?;
     writeln!(out, "  size: {:.1} MB", bytes as f64 / 1e6)?;
     Ok(())
 }

@@ -2,6 +2,7 @@
 //! inspect and export bundles. The stages live in the `shared` crate; this binary
 //! parses arguments, wires the stages together and reports progress.
 
+mod align;
 mod build;
 mod inspect;
 
@@ -21,6 +22,9 @@ struct Cli {
 enum Command {
     /// Extract features, run COLMAP, label the 3D points, write one SQLite bundle.
     Build(Box<build::BuildArgs>),
+    /// Bring a map into a surveyed frame: a robust similarity fitted on surveyed cameras or
+    /// ground control points, applied to every pose and point (residuals printed and stored).
+    Align(align::AlignArgs),
     /// Print a bundle's contents and statistics.
     Inspect {
         bundle: PathBuf,
@@ -52,6 +56,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Build(args) => build::run(*args),
+        Command::Align(args) => align::run(args),
         Command::Inspect { bundle, json } => inspect::inspect(&bundle, json),
         Command::ExportPoses { bundle, out } => inspect::export_poses(&bundle, &out),
         Command::ExportColmap { bundle, out } => inspect::export_colmap(&bundle, &out),

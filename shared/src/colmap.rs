@@ -1,5 +1,6 @@
-//! COLMAP models: the binary format (`cameras.bin`, `images.bin`, `points3D.bin`) read in
-//! Rust, and the text format written, so that a map can come from or go to COLMAP.
+//! COLMAP models: the binary format (`cameras.bin`, `images.bin`, `points3D.bin`) and the
+//! text format (`cameras.txt`, `images.txt`, `points3D.txt`) read in Rust ([`read_model`]
+//! takes either), and the text format written, so that a map can come from or go to COLMAP.
 //! Coordinates are kept in COLMAP's pixel convention here; callers convert with
 //! [`crate::camera::COLMAP_PIXEL_OFFSET`].
 
@@ -142,6 +143,96 @@ pub fn read_binary_model(dir: &Path) -> Result<ColmapModel> {
     Ok(model)
 }
 
+/// Reads a COLMAP model from a directory, binary when it has `cameras.bin`, else text.
+pub fn read_model(dir: &Path) -> Result<ColmapModel> {
+    if dir.join("cameras.bin").is_file() {
+        read_binary_model(dir)
+    } else if dir.join("cameras.txt").is_file() {
+        read_text_model(dir)
+    } else {
+        Err(Error::Invalid(format!("{} holds no COLMAP model (neither cameras.bin nor cameras.txt); give the folder with cameras, images and points3D", dir.display())))
+    }
+}
+
+/// The data lines of a COLMAP text file with their 1-based numbers: `#` comment lines
+/// are skipped, empty lines kept (an image without 2D points has an empty second line).
+fn text_lines(path: &Path) -> Result<Vec<(usize, String)>> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    Ok(text.lines().enumerate().filter(|(_, l)| !l.trim_start().starts_with('#')).map(|(i, l)| (i + 1, l.trim().to_string())).collect())
+}
+
+/// Reads a COLMAP text model from a directory.
+pub fn read_text_model(dir: &Path) -> Result<ColmapModel> {
+    fn numbers<T: std::str::FromStr>(fields: &[&str], bad: &dyn Fn(&str) -> Error) -> Result<Vec<T>> {
+        fields.iter().map(|f| f.parse::<T>().map_err(|_| bad(&format!("'{f}' is not a number")))).collect()
+    }
+    let mut model = ColmapModel::default();
+    let path = dir.join("cameras.txt");
+    for (n, line) in text_lines(&path)?.into_iter().filter(|(_, l)| !l.is_empty()) {
+        let bad = |why: &str| Error::Invalid(format!("{}:{n}: {why} (expected `CAMERA_ID MODEL WIDTH HEIGHT PARAMS...`)", path.display()));
+        let f: Vec<&str> = line.split_whitespace().collect();
+        if f.len() < 4 {
+            return Err(bad(&format!("{} fields", f.len())));
+        }
+        let kind = CameraModel::from_name(f[1]).ok_or_else(|| bad(&format!("camera model {} is not supported (use SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL or OPENCV)", f[1])))?;
+        let ids: Vec<u32> = numbers(&f[..1], &bad)?;
+        let size: Vec<u32> = numbers(&f[2..4], &bad)?;
+        let params: Vec<f64> = numbers(&f[4..], &bad)?;
+        let camera = Camera::new(kind, size[0], size[1], params).map_err(|e| bad(&e.to_string()))?;
+        model.cameras.insert(ids[0], camera);
+    }
+    let path = dir.join("images.txt");
+    let lines = text_lines(&path)?;
+    // Each image is a header line and a points line; trailing empty lines are not images.
+    let mut k = 0;
+    while k < lines.len() {
+        let (n, header) = &lines[k];
+        if header.is_empty() {
+            k += 1;
+            continue;
+        }
+        let bad = |why: &str| Error::Invalid(format!("{}:{n}: {why} (expected `IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME`, then a line of `X Y POINT3D_ID`)", path.display()));
+        let f: Vec<&str> = header.splitn(10, char::is_whitespace).collect();
+        if f.len() < 10 {
+            return Err(bad(&format!("{} fields", f.len())));
+        }
+        let id: u32 = f[0].parse().map_err(|_| bad("the image id is not a number"))?;
+        let v: Vec<f64> = numbers(&f[1..8], &bad)?;
+        let camera_id: u32 = f[8].parse().map_err(|_| bad("the camera id is not a number"))?;
+        let points_line = lines.get(k + 1).map(|(_, l)| l.as_str()).unwrap_or("");
+        let p: Vec<&str> = points_line.split_whitespace().collect();
+        if !p.len().is_multiple_of(3) {
+            return Err(bad(&format!("its points line has {} values, not a multiple of 3", p.len())));
+        }
+        let mut points2d = Vec::with_capacity(p.len() / 3);
+        for xyz in p.chunks(3) {
+            let xy: Vec<f64> = numbers(&xyz[..2], &bad)?;
+            let point = if xyz[2] == "-1" { INVALID_POINT3D_ID } else { xyz[2].parse().map_err(|_| bad(&format!("'{}' is not a point id", xyz[2])))? };
+            points2d.push((xy[0], xy[1], point));
+        }
+        let pose = Pose::from_qt([v[0], v[1], v[2], v[3]], [v[4], v[5], v[6]]);
+        model.images.insert(id, ColmapImage { name: f[9].trim().to_string(), camera_id, pose, points2d });
+        k += 2;
+    }
+    let path = dir.join("points3D.txt");
+    for (n, line) in text_lines(&path)?.into_iter().filter(|(_, l)| !l.is_empty()) {
+        let bad = |why: &str| Error::Invalid(format!("{}:{n}: {why} (expected `POINT3D_ID X Y Z R G B ERROR TRACK...`)", path.display()));
+        let f: Vec<&str> = line.split_whitespace().collect();
+        if f.len() < 8 || !(f.len() - 8).is_multiple_of(2) {
+            return Err(bad(&format!("{} fields", f.len())));
+        }
+        let id: u64 = f[0].parse().map_err(|_| bad("the point id is not a number"))?;
+        let xyz: Vec<f64> = numbers(&f[1..4], &bad)?;
+        let rgb: Vec<u8> = numbers(&f[4..7], &bad)?;
+        let error: f64 = f[7].parse().map_err(|_| bad("the error is not a number"))?;
+        let track_ids: Vec<u32> = numbers(&f[8..], &bad)?;
+        let track = track_ids.chunks(2).map(|c| (c[0], c[1])).collect();
+        model.points.insert(id, ColmapPoint { xyz: Vector3::new(xyz[0], xyz[1], xyz[2]), rgb: [rgb[0], rgb[1], rgb[2]], error, track });
+    }
+    model.validate(dir)?;
+    Ok(model)
+}
+
 impl ColmapModel {
     /// Every reference resolves: images to cameras, tracks to images and 2D points.
     pub fn validate(&self, dir: &Path) -> Result<()> {
@@ -192,5 +283,53 @@ impl ColmapModel {
             pts += &format!("{id} {} {} {} {} {} {} {} {}\n", p.xyz.x, p.xyz.y, p.xyz.z, p.rgb[0], p.rgb[1], p.rgb[2], p.error, track.join(" "));
         }
         write("points3D.txt", pts)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn model() -> ColmapModel {
+        let mut m = ColmapModel::default();
+        m.cameras.insert(1, Camera::new(CameraModel::Pinhole, 640, 480, vec![500.25, 501.5, 320.5, 240.125]).unwrap());
+        m.cameras.insert(3, Camera::simple_radial(800, 600, 700.0));
+        let pose = Pose::from_qt([0.9, 0.1, -0.3, 0.2], [1.5, -2.25, 3.0]);
+        m.images.insert(1, ColmapImage { name: "a b.jpg".into(), camera_id: 1, pose, points2d: vec![(10.5, 20.25, 0), (1.0, 2.0, INVALID_POINT3D_ID)] });
+        m.images.insert(7, ColmapImage { name: "c.jpg".into(), camera_id: 3, pose: Pose::identity(), points2d: Vec::new() });
+        m.points.insert(0, ColmapPoint { xyz: Vector3::new(0.1, 0.2, 5.0), rgb: [1, 2, 3], error: 0.5, track: vec![(1, 0)] });
+        m
+    }
+
+    #[test]
+    fn a_text_model_reads_back_as_written_and_read_model_finds_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let m = model();
+        m.write_text(dir.path()).unwrap();
+        let back = read_model(dir.path()).unwrap();
+        assert_eq!(back.cameras, m.cameras);
+        assert_eq!(back.points, m.points);
+        for (id, im) in &m.images {
+            let b = &back.images[id];
+            assert_eq!((&b.name, b.camera_id, &b.points2d), (&im.name, im.camera_id, &im.points2d));
+            assert!(b.pose.position_error(&im.pose) < 1e-12 && b.pose.rotation_error_deg(&im.pose) < 1e-9);
+        }
+    }
+
+    #[test]
+    fn damaged_text_models_name_the_file_and_line() {
+        let dir = tempfile::tempdir().unwrap();
+        assert!(read_model(dir.path()).unwrap_err().to_string().contains("holds no COLMAP model"));
+        model().write_text(dir.path()).unwrap();
+        let images = dir.path().join("images.txt");
+        let text = std::fs::read_to_string(&images).unwrap().replace("10.5 20.25 0", "10.5 20.25");
+        std::fs::write(&images, text).unwrap();
+        let e = read_model(dir.path()).unwrap_err().to_string();
+        assert!(e.contains("images.txt:") && e.contains("multiple of 3"), "{e}");
+        model().write_text(dir.path()).unwrap();
+        let points = dir.path().join("points3D.txt");
+        std::fs::write(&points, "0 1 2 3 4 5 6 0.5 9 0\n").unwrap();
+        let e = read_model(dir.path()).unwrap_err().to_string();
+        assert!(e.contains("missing image 9"), "{e}");
     }
 }

@@ -120,6 +120,38 @@ pub fn fit_similarity(from: &[Vector3<f64>], to: &[Vector3<f64>]) -> Option<Simi
     Some(Similarity { scale, rotation, translation: mt - scale * (rotation * mf) })
 }
 
+/// The 3D point seen at normalised image coordinates `views[k].1` by the camera with
+/// world-to-camera pose `views[k].0`: the linear least-squares (DLT) triangulation of
+/// x ~ [R | t] X over all views (Hartley and Zisserman, Sec. 12.2). `None` for fewer than
+/// two views, rays that do not constrain a point (no baseline), or a point behind a camera.
+pub fn triangulate(views: &[(Pose, nalgebra::Vector2<f64>)]) -> Option<Vector3<f64>> {
+    if views.len() < 2 {
+        return None;
+    }
+    let mut ata = nalgebra::Matrix4::<f64>::zeros();
+    for (pose, x) in views {
+        let r = pose.rotation.to_rotation_matrix();
+        let p = nalgebra::Matrix3x4::from_columns(&[r.matrix().column(0).into(), r.matrix().column(1).into(), r.matrix().column(2).into(), pose.translation]);
+        for row in [p.row(0) - x.x * p.row(2), p.row(1) - x.y * p.row(2)] {
+            let row = row.transpose();
+            ata += row * row.transpose();
+        }
+    }
+    let eigen = nalgebra::SymmetricEigen::new(ata);
+    let mut order: Vec<usize> = (0..4).collect();
+    order.sort_by(|&a, &b| eigen.eigenvalues[a].total_cmp(&eigen.eigenvalues[b]));
+    // A second null direction means the rays meet along a line (no baseline).
+    if eigen.eigenvalues[order[1]] <= 1e-12 * eigen.eigenvalues[order[3]].max(1e-300) {
+        return None;
+    }
+    let h = eigen.eigenvectors.column(order[0]);
+    if h[3].abs() < 1e-15 {
+        return None;
+    }
+    let point = Vector3::new(h[0] / h[3], h[1] / h[3], h[2] / h[3]);
+    views.iter().all(|(pose, _)| pose.transform(&point).z > 0.0).then_some(point)
+}
+
 /// Reads a poses file: `name qw qx qy qz tx ty tz` per line (world-to-camera); `#` comments.
 pub fn read_poses(path: &Path) -> Result<BTreeMap<String, Pose>> {
     let mut out = BTreeMap::new();
@@ -137,11 +169,13 @@ pub fn read_poses(path: &Path) -> Result<BTreeMap<String, Pose>> {
     Ok(out)
 }
 
-/// One line of a poses file.
+/// One line of a poses file. Values are written exactly (the shortest decimal that reads
+/// back as the same f64): with survey coordinates of millions of metres (UTM), nine
+/// decimals of the quaternion would move a camera centre by millimetres.
 pub fn format_pose_line(name: &str, pose: &Pose) -> String {
     let q = pose.qvec();
     let t = pose.tvec();
-    format!("{name} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9} {:.9}", q[0], q[1], q[2], q[3], t[0], t[1], t[2])
+    format!("{name} {} {} {} {} {} {} {}", q[0], q[1], q[2], q[3], t[0], t[1], t[2])
 }
 
 /// Applies a 3x3 homography to a point; `None` when it maps to infinity.
@@ -164,6 +198,31 @@ mod tests {
     use super::*;
 
     #[test]
+    fn triangulation_recovers_a_point_seen_from_several_cameras() {
+        let point = Vector3::new(0.4, -0.3, 6.0);
+        let views: Vec<(Pose, nalgebra::Vector2<f64>)> = (0..4)
+            .map(|k| {
+                let centre = Vector3::new(k as f64 - 1.5, 0.2 * k as f64, 0.0);
+                let rotation = UnitQuaternion::from_euler_angles(0.02 * k as f64, -0.1 * k as f64, 0.05);
+                let pose = Pose { rotation, translation: -(rotation * centre) };
+                let c = pose.transform(&point);
+                (pose, nalgebra::Vector2::new(c.x / c.z, c.y / c.z))
+            })
+            .collect();
+        assert!((triangulate(&views).unwrap() - point).norm() < 1e-9);
+        assert!(triangulate(&views[..1]).is_none());
+        // The same camera twice: no baseline.
+        assert!(triangulate(&[views[0], views[0]]).is_none());
+        // Rays that meet behind the cameras give no point.
+        let behind = Vector3::new(0.4, -0.3, -6.0);
+        let views_behind: Vec<_> = views.iter().map(|(pose, _)| {
+            let c = pose.transform(&behind);
+            (*pose, nalgebra::Vector2::new(c.x / c.z, c.y / c.z))
+        }).collect();
+        assert!(triangulate(&views_behind).is_none());
+    }
+
+    #[test]
     fn pose_centre_inverse_and_file_round_trip() {
         let rot = UnitQuaternion::from_euler_angles(0.1, -0.4, 0.7);
         let centre = Vector3::new(1.0, 2.0, -3.0);
@@ -176,6 +235,11 @@ mod tests {
         std::fs::write(&f, format!("{}\n", format_pose_line("a b.jpg", &pose).replacen("a b.jpg", "ab.jpg", 1))).unwrap();
         let back = read_poses(&f).unwrap();
         assert!(back["ab.jpg"].rotation_error_deg(&pose) < 1e-6 && back["ab.jpg"].position_error(&pose) < 1e-6);
+        // A camera in UTM coordinates keeps its centre to well under a millimetre.
+        let utm = Pose { rotation: rot, translation: -(rot * Vector3::new(451_234.567, 5_401_234.891, 212.3)) };
+        std::fs::write(&f, format!("{}\n", format_pose_line("utm.jpg", &utm))).unwrap();
+        let back = read_poses(&f).unwrap();
+        assert!(back["utm.jpg"].position_error(&utm) < 1e-6, "{} m", back["utm.jpg"].position_error(&utm));
         std::fs::write(&f, "x.jpg 1 0 0 0 1 2\n").unwrap();
         assert!(read_poses(&f).unwrap_err().to_string().contains("poses.txt:1"));
     }

@@ -4,7 +4,7 @@
 //!
 //! | table | columns |
 //! |---|---|
-//! | `metadata` | `key` TEXT PRIMARY KEY, `value` TEXT: `schema_version`, `tool_version`, `created_at` (RFC 3339, UTC), `config` (JSON, [`BuildConfig`]), `models` (JSON list of {name, task, sha256, precision, variant}: each network by the name and sha256 of its float model, with the variant that ran when it was not that model), `global_descriptor_kind`, `table_rows` (JSON: the row count of every table when written), `network_calibration` (JSON, [`NetworkCalibration`]: how far the segmentation and depth networks can be trusted on this map, measured on its tracks and points) |
+//! | `metadata` | `key` TEXT PRIMARY KEY, `value` TEXT: `schema_version`, `tool_version`, `created_at` (RFC 3339, UTC), `config` (JSON, [`BuildConfig`]), `models` (JSON list of {name, task, sha256, precision, variant}: each network by the name and sha256 of its float model, with the variant that ran when it was not that model), `global_descriptor_kind`, `table_rows` (JSON: the row count of every table when written), `network_calibration` (JSON, [`NetworkCalibration`]: how far the segmentation and depth networks can be trusted on this map, measured on its tracks and points), `lineage` (JSON list of [`LineageEntry`], oldest first: how the map was built, aligned and updated; absent in bundles written before it existed) |
 //! | `labels` | `label_id` INTEGER PRIMARY KEY, `name`, `dynamic` (0/1): the segmentation model's classes |
 //! | `cameras` | `camera_id` INTEGER PRIMARY KEY, `model` (COLMAP name), `width`, `height`, `params` (f64 blob, COLMAP order and pixel convention) |
 //! | `extractors` | `extractor_id` INTEGER PRIMARY KEY, `name`, `dim`, `fingerprint` (sha256 of the model file that ran and the settings), `descriptor_space` (what a query's extractor must share to be matched against the map: the float model's sha256 and the descriptor settings) |
@@ -119,6 +119,77 @@ impl ModelRecord {
     }
 }
 
+/// One step of a bundle's history (the `lineage` metadata), oldest first: the build, then
+/// each alignment or update, each with the content hash of the bundle it started from.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LineageEntry {
+    pub operation: LineageOperation,
+    /// RFC 3339, UTC.
+    pub date: String,
+    pub tool_version: String,
+    /// sha256 of the bundle file this step started from (none for a build).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub parent_sha256: Option<String>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub images_added: Vec<String>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub images_removed: Vec<String>,
+    /// For an alignment: the similarity and its residuals.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub alignment: Option<AlignmentRecord>,
+}
+
+impl LineageEntry {
+    /// A step made now by this tool version.
+    pub fn now(operation: LineageOperation, parent_sha256: Option<String>) -> Self {
+        LineageEntry {
+            operation,
+            date: chrono::Utc::now().to_rfc3339_opts(chrono::SecondsFormat::Secs, true),
+            tool_version: env!("CARGO_PKG_VERSION").to_string(),
+            parent_sha256,
+            images_added: Vec::new(),
+            images_removed: Vec::new(),
+            alignment: None,
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum LineageOperation {
+    Build,
+    Align,
+    Update,
+}
+
+/// A similarity applied to a whole map (`mapper align`): x_target = scale R x_map + t, the
+/// references it was fitted on and how well each agrees after it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct AlignmentRecord {
+    /// `cameras` (surveyed camera poses) or `control_points` (surveyed 3D points with their
+    /// pixel observations).
+    pub reference: String,
+    /// The file(s) the references came from.
+    pub files: Vec<PathBuf>,
+    pub scale: f64,
+    /// (qw, qx, qy, qz).
+    pub rotation: [f64; 4],
+    pub translation: [f64; 3],
+    /// RANSAC's inlier distance, target units.
+    pub inlier_threshold: f64,
+    /// The bounding-box diagonal of the references in the target frame.
+    pub reference_extent: f64,
+    pub residuals: Vec<AlignmentResidual>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct AlignmentResidual {
+    pub name: String,
+    /// Distance between the aligned map position and the surveyed one, target units.
+    pub residual: f64,
+    pub inlier: bool,
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ExtractorRecord {
     pub name: String,
@@ -197,6 +268,8 @@ pub struct MapBundle {
     pub codebook: Option<Codebook>,
     /// What the map measured of its networks (SCC and DCV decide with it).
     pub network_calibration: NetworkCalibration,
+    /// How the map came to be, oldest step first.
+    pub lineage: Vec<LineageEntry>,
 }
 
 impl MapBundle {

@@ -351,6 +351,11 @@ impl MapBundle {
         let models: Vec<ModelRecord> = serde_json::from_value(json("models")?).map_err(|e| reader.damaged("table metadata, key models", e.to_string()))?;
         let network_calibration: NetworkCalibration =
             serde_json::from_value(json("network_calibration")?).map_err(|e| reader.damaged("table metadata, key network_calibration", e.to_string()))?;
+        // Bundles written before lineage was recorded have none.
+        let lineage: Vec<super::LineageEntry> = match meta.get("lineage") {
+            Some(text) => serde_json::from_str(text).map_err(|e| reader.damaged("table metadata, key lineage", e.to_string()))?,
+            None => Vec::new(),
+        };
         let extractors = reader.extractors()?;
         let mut images = reader.images()?;
         reader.features(&mut images, &extractors)?;
@@ -371,6 +376,7 @@ impl MapBundle {
             global_descriptors,
             codebook: reader.codebook()?,
             network_calibration,
+            lineage,
         };
         bundle.validate().map_err(|(place, reason)| reader.damaged(place, reason))?;
         Ok(bundle)

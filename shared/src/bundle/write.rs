@@ -51,6 +51,7 @@ impl MapBundle {
             ("global_descriptor_kind", self.global_descriptor_kind.clone()),
             ("table_rows", encode("table rows", serde_json::to_string(&self.table_rows()))?),
             ("network_calibration", encode("network calibration", serde_json::to_string(&self.network_calibration))?),
+            ("lineage", encode("lineage", serde_json::to_string(&self.lineage))?),
         ];
         for (k, v) in meta {
             tx.execute("INSERT INTO metadata VALUES (?1, ?2)", params![k, v]).map_err(e)?;

@@ -16,7 +16,9 @@
 //! - [`pnp`]: absolute pose RANSAC from 2D-3D matches (P3P on bearings, reprojection error
 //!   in pixels through the camera model, LM local optimisation and final refinement);
 //! - [`refine`]: Levenberg-Marquardt pose refinement on pixel reprojection error;
-//! - [`focal`]: the focal length search around PnP, for queries whose focal is unknown.
+//! - [`focal`]: the focal length search around PnP, for queries whose focal is unknown;
+//! - [`similarity`]: a robust 7-DoF similarity between corresponding 3D points (a map's
+//!   frame to a surveyed one).
 //!
 //! Everything is a pure function of its inputs (no I/O, deterministic for a seed).
 
@@ -29,6 +31,7 @@ pub mod p3p;
 pub mod pnp;
 pub mod ransac;
 pub mod refine;
+pub mod similarity;
 
 #[cfg(test)]
 pub(crate) mod synthetic;
@@ -38,4 +41,5 @@ pub use homography::{estimate_homography, estimate_homography_scored, homography
 pub use p3p::p3p;
 pub use pnp::{estimate_absolute_pose, AbsolutePoseEstimator, PoseHypothesis};
 pub use ransac::{evaluate_model, ransac, required_iterations, Estimator, RansacOptions, RansacReport, Scoring};
+pub use similarity::{estimate_similarity, SimilarityEstimator};
 pub use refine::{mean_reprojection_error, refine_pose, refine_pose_with, RefineOptions, RobustLoss};

@@ -77,6 +77,7 @@ mod tests {
             global_descriptors: Vec::new(),
             codebook: None,
             network_calibration: Default::default(),
+            lineage: Vec::new(),
         }
     }
 

@@ -18,8 +18,10 @@
 //!    stage 7 on what it assembled).
 //!
 //! [`to_colmap`] turns a bundle back into a COLMAP model, with the same
-//! [`KeypointLayout`] as the build.
+//! [`KeypointLayout`] as the build. [`fit_alignment`] and [`apply_alignment`] bring a
+//! finished map into a surveyed frame (`mapper align`).
 
+mod align;
 mod calibrate;
 mod images;
 mod keypoint_layout;
@@ -27,6 +29,10 @@ mod pairs;
 mod points;
 mod reconstruct;
 
+pub use align::{
+    apply_alignment, camera_references, control_point_references, fit_alignment, read_control_observations, read_control_points, Alignment, AlignmentReferences, ControlObservation,
+    DEFAULT_INLIER_FRACTION, MIN_ALIGNMENT_REFERENCES,
+};
 pub use calibrate::calibrate_networks;
 pub use images::{describe_image, describe_images, read_image, DescribedImage, DescribedImages, ReadImage};
 pub use keypoint_layout::KeypointLayout;
@@ -34,7 +40,7 @@ pub use pairs::{global_descriptors, match_images, select_pairs, GlobalDescriptor
 pub use points::{attach_points, MapPoints};
 pub use reconstruct::{group_cameras, reconstruct, KnownPoses, MapCameras, Reconstruction};
 
-use crate::bundle::{BuildConfig, ExtractorRecord, ImageFeatures, MapBundle, MapImage, ModelRecord};
+use crate::bundle::{BuildConfig, ExtractorRecord, ImageFeatures, LineageEntry, LineageOperation, MapBundle, MapImage, ModelRecord};
 use crate::camera::COLMAP_PIXEL_OFFSET;
 use crate::colmap::{ColmapImage, ColmapModel, ColmapPoint, INVALID_POINT3D_ID};
 use crate::depth::DepthPredictor;
@@ -241,7 +247,11 @@ pub fn assemble_bundle(
         global_descriptors,
         codebook: global.codebook,
         network_calibration: Default::default(),
+        lineage: Vec::new(),
     };
+    let mut build = LineageEntry::now(LineageOperation::Build, None);
+    build.images_added = bundle.images.iter().map(|im| im.name.clone()).collect();
+    bundle.lineage.push(build);
     bundle.network_calibration = calibrate_networks(&bundle, &keypoint_depths);
     Ok(bundle)
 }
