@@ -14,8 +14,11 @@ in a small exchange format; this script turns them into a COLMAP model:
    matches in the database): COLMAP's two-view RANSAC, or at known poses an
    epipolar check of each match (mode "triangulate")
 3. either incremental SfM (mode "incremental": the largest reconstruction is
-   kept) or triangulation at fixed, known poses and intrinsics (mode
-   "triangulate");
+   kept), triangulation at fixed, known poses and intrinsics (mode
+   "triangulate"), or the incremental SfM of an existing model continued with
+   new images (mode "extend", `mapper update`: the model at existing_model is
+   the start, its images' poses and cameras are held fixed, the images it
+   does not have are registered and their points triangulated);
 4. the model in COLMAP binary format (cameras.bin, images.bin, points3D.bin,
    rigs.bin, frames.bin) under output_path, checked after writing: every image
    keeps its given image_id and camera_id, and its points2D are its keypoint
@@ -25,7 +28,10 @@ in a small exchange format; this script turns them into a COLMAP model:
 Input, all paths relative to WORK_DIR -- sfm_input.json:
 
     {"run_id": "any string, echoed in the output",
-     "mode": "incremental" | "triangulate",
+     "mode": "incremental" | "triangulate" | "extend",
+     "existing_model": "existing" (mode "extend" only: a COLMAP model, text or
+                       binary, with the same image and camera ids, whose points2D
+                       are the images' keypoint files in order),
      "database_path": "database.db", "output_path": "model", "image_path": "images",
      "cameras": [{"camera_id": 1, "model": "SIMPLE_RADIAL", "width": 1024, "height": 768,
                   "params": [f, cx, cy, k], "has_prior_focal_length": false}],
@@ -133,8 +139,13 @@ def load_input(work_dir):
         raise SfmError("sfm_input.json must hold a JSON object")
 
     mode = _req(cfg, "mode", "the input")
-    if mode not in ("incremental", "triangulate"):
-        raise SfmError("sfm_input.json: mode must be 'incremental' or 'triangulate', got %r" % mode)
+    if mode not in ("incremental", "triangulate", "extend"):
+        raise SfmError("sfm_input.json: mode must be 'incremental', 'triangulate' or 'extend', got %r" % mode)
+    existing_model = None
+    if mode == "extend":
+        existing_model = _inside(work_dir, _req(cfg, "existing_model", "the input (mode 'extend')"), "existing_model")
+        if not os.path.isdir(existing_model):
+            raise SfmError("sfm_input.json: existing_model %s is not a directory" % existing_model)
 
     opts = dict(DEFAULT_OPTIONS)
     user_opts = cfg.get("options") or {}
@@ -232,6 +243,7 @@ def load_input(work_dir):
                           num_matches=_as_int(_req(p, "num_matches", what), what + ".num_matches")))
 
     return dict(mode=mode, cameras=cameras, images=images, pairs=pairs, options=opts,
+                existing_model=existing_model,
                 database_path=_inside(work_dir, cfg.get("database_path", "database.db"), "database_path"),
                 output_path=_inside(work_dir, cfg.get("output_path", "model"), "output_path"),
                 image_path=_inside(work_dir, cfg.get("image_path", "images"), "image_path"))
@@ -502,6 +514,39 @@ def run_triangulate(pycolmap, inp, out_dir):
     return rec
 
 
+def run_extend(pycolmap, inp, scratch):
+    """The existing model continued with the images it does not have: its frames
+    (poses) and its cameras stay fixed in bundle adjustment, so the map's frame
+    does not move; new images are registered against its points and new points
+    triangulated."""
+    existing = pycolmap.Reconstruction(inp["existing_model"])
+    old_ids = set(existing.reg_image_ids())
+    for iid in old_ids:
+        want = inp["images"].get(iid)
+        if want is None or want["name"] != existing.images[iid].name:
+            raise SfmError("existing model: image %d (%s) is not the input's image %d"
+                           % (iid, existing.images[iid].name, iid))
+    o = pipeline_options(pycolmap, inp)
+    o.fix_existing_frames = True
+    # The map's cameras stay as they are; a new image's own camera may be refined
+    # when the options ask for it (its focal is a guess).
+    o.constant_cameras = set(existing.images[iid].camera_id for iid in old_ids)
+    o.multiple_models = False
+    recs = pycolmap.incremental_mapping(inp["database_path"], inp["image_path"], scratch, o,
+                                        input_path=inp["existing_model"])
+    if not recs:
+        raise SfmError("continuing the existing model gave no reconstruction")
+    rec = max(recs.values(), key=lambda r: len(old_ids & set(r.reg_image_ids())))
+    missing = old_ids - set(rec.reg_image_ids())
+    if missing:
+        raise SfmError("continuing the existing model lost %d of its images (e.g. %s)"
+                       % (len(missing), existing.images[sorted(missing)[0]].name))
+    new = set(rec.reg_image_ids()) - old_ids
+    log("extend: %d of %d new images registered, %d points"
+        % (len(new), len(inp["images"]) - len(old_ids), rec.num_points3D()))
+    return rec
+
+
 def clear_model_files(out_dir):
     for base in MODEL_FILES:
         for ext in (".bin", ".txt"):
@@ -569,6 +614,10 @@ def run(work_dir):
     else:
         n_verified = verify(pycolmap, inp, pairs_written)
     secs["verification"] = time.time() - t
+    if n_verified == 0 and inp["mode"] == "extend":
+        raise SfmError("none of the %d image pairs with a new image passed geometric verification "
+                       "(min_num_matches %d): the new images do not overlap the map"
+                       % (len(inp["pairs"]), inp["options"]["min_num_matches"]))
     if n_verified == 0 and inp["mode"] == "incremental":
         raise SfmError("no reconstruction: none of the %d image pairs passed geometric verification "
                        "(min_num_matches %d); check that the images overlap"
@@ -586,6 +635,8 @@ def run(work_dir):
         t = time.time()
         if inp["mode"] == "incremental":
             rec = run_incremental(pycolmap, inp, scratch)
+        elif inp["mode"] == "extend":
+            rec = run_extend(pycolmap, inp, scratch)
         else:
             rec = run_triangulate(pycolmap, inp, scratch)
         secs["mapping"] = time.time() - t

@@ -9,7 +9,7 @@ use clap::Args;
 use shared::camera::read_intrinsics;
 use shared::features::default_extractor_names;
 use shared::image::file_name;
-use shared::mapping::{self, KnownPoses, MapSettings, MappingModels, PairSelection};
+use shared::mapping::{self, KnownPoses, MapSettings, MappingModels, PairSelection, SfmStart};
 use shared::model_runtime::ModelCatalog;
 use shared::network_cache::NetworkOutputCache;
 use shared::profile::Profile;
@@ -57,23 +57,61 @@ pub struct BuildArgs {
     /// Words of the VLAD codebook (when no global descriptor model is configured).
     #[arg(long, default_value_t = 64)]
     vlad_words: usize,
+    #[command(flatten)]
+    work: WorkArgs,
+}
+
+/// Where a mapping run keeps its work and what it says, for `build` and `update`.
+#[derive(Args, Debug)]
+pub struct WorkArgs {
     /// Cache of the networks' outputs (default: .semloc-cache/network_outputs.sqlite beside the bundle).
     #[arg(long)]
-    cache: Option<PathBuf>,
+    pub cache: Option<PathBuf>,
     /// Keep COLMAP's work folder (database.db, model) here instead of deleting it.
     #[arg(long)]
-    keep_work: Option<PathBuf>,
-    /// Write a JSON summary of the build (seconds per stage, counts) here.
+    pub keep_work: Option<PathBuf>,
+    /// Write a JSON summary of the run (seconds per stage, counts) here.
     #[arg(long)]
-    report: Option<PathBuf>,
+    pub report: Option<PathBuf>,
     /// No progress bars or summary (warnings about left-out input are still printed).
     #[arg(long)]
-    quiet: bool,
+    pub quiet: bool,
+}
+
+impl WorkArgs {
+    /// The network output cache: --cache, else beside the bundle `out`.
+    pub fn open_cache(&self, out: &Path) -> Result<NetworkOutputCache> {
+        Ok(NetworkOutputCache::open(&self.cache.clone().unwrap_or_else(|| folder_of(out).join(".semloc-cache/network_outputs.sqlite")))?)
+    }
+
+    /// COLMAP's work folder for writing `out`: --keep-work, else a temporary folder beside
+    /// `out` (removed when the returned guard is dropped).
+    pub fn work_dir(&self, out: &Path) -> Result<(PathBuf, Option<tempfile::TempDir>)> {
+        if let Some(dir) = &self.keep_work {
+            return Ok((dir.clone(), None));
+        }
+        let dir = folder_of(out);
+        let temporary = tempfile::Builder::new().prefix(&format!(".{}.work-", file_name(out))).tempdir_in(&dir).with_context(|| format!("cannot create a work folder in {}", dir.display()))?;
+        Ok((temporary.path().to_path_buf(), Some(temporary)))
+    }
+
+    /// Writes the run's JSON report when --report asks for it.
+    pub fn write_report(&self, report: &impl serde::Serialize) -> Result<()> {
+        if let Some(path) = &self.report {
+            shared::files::write_atomically(path, serde_json::to_string_pretty(report)?.as_bytes()).with_context(|| format!("cannot write the report {}", path.display()))?;
+        }
+        Ok(())
+    }
+}
+
+/// The folder a file is written into.
+fn folder_of(path: &Path) -> PathBuf {
+    path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new(".")).to_path_buf()
 }
 
 pub fn run(args: BuildArgs) -> Result<()> {
     let mut clock = cli::StageClock::default();
-    let say = |msg: String| if !args.quiet { eprintln!("{msg}") };
+    let say = |msg: String| if !args.work.quiet { eprintln!("{msg}") };
     let mut folder = shared::image::list_images(&args.images)?;
     if !folder.other_files.is_empty() {
         let names: Vec<String> = folder.other_files.iter().map(|p| file_name(p)).collect();
@@ -99,22 +137,11 @@ pub fn run(args: BuildArgs) -> Result<()> {
             args.poses.as_ref().map(|p| shared::geometry::read_poses(p).map(|poses| KnownPoses { file: p.clone(), poses })).transpose()?,
         ),
     };
-    let out_dir = args.out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    let cache = NetworkOutputCache::open(&args.cache.clone().unwrap_or_else(|| out_dir.join(".semloc-cache/network_outputs.sqlite")))?;
+    let cache = args.work.open_cache(&args.out)?;
     say(format!("mapping {} images with {models}", folder.images.len()));
     clock.done("load models");
 
-    let bar = cli::bar(folder.images.len(), "features", args.quiet);
-    let mut on_image = |path: &Path, unreadable: Option<&shared::Error>| {
-        // Lost input is said even with --quiet.
-        if let Some(e) = unreadable {
-            bar.suspend(|| eprintln!("warning: left out of the map: {e}"));
-        }
-        bar.set_message(file_name(path));
-        bar.inc(1);
-    };
-    let mut described = mapping::describe_images(&models, &cache, &folder.images, &intrinsics, &mut on_image)?;
-    bar.finish_and_clear();
+    let mut described = describe_with_progress(&models, &cache, &folder.images, &intrinsics, args.work.quiet)?;
     let unreadable = std::mem::take(&mut described.unreadable);
     if !unreadable.is_empty() {
         eprintln!("warning: {} unreadable images (corrupt or truncated) left out of the map: {}", unreadable.len(), unreadable.join(", "));
@@ -128,26 +155,18 @@ pub fn run(args: BuildArgs) -> Result<()> {
     clock.done("features");
 
     let mut images = described.images;
-    let global = mapping::global_descriptors(&mut images, &models, settings.vlad_words)?;
+    let global = mapping::global_descriptors(&mut images, &models, settings.vlad_words, None)?;
     clock.done("global descriptors");
     let pairs = mapping::select_pairs(settings.pairs, &images);
-    let spinner = cli::spinner("matching", args.quiet);
+    let spinner = cli::spinner("matching", args.work.quiet);
     spinner.set_message(format!("{} pairs x {} extractors", pairs.len(), models.extractors.len()));
     let matches = mapping::match_images(&images, &pairs);
     spinner.finish_and_clear();
     clock.done("matching");
 
-    let temporary_work = tempfile::Builder::new().prefix(&format!(".{}.work-", file_name(&args.out))).tempdir_in(out_dir).with_context(|| format!("cannot create a work folder in {}", out_dir.display()))?;
-    let work_dir = args.keep_work.as_deref().unwrap_or(temporary_work.path());
-    let spinner = cli::spinner("COLMAP", args.quiet);
-    let mut on_line = |line: &str| match line.strip_prefix(HELPER_LINE_PREFIX) {
-        Some(msg) if msg.starts_with("warning:") => spinner.suspend(|| eprintln!("COLMAP {msg}")),
-        Some(msg) if spinner.is_hidden() => say(format!("COLMAP: {msg}")),
-        Some(msg) => spinner.set_message(msg.to_string()),
-        None => {}
-    };
-    let reconstruction = mapping::reconstruct(&images, &pairs, &matches, known_poses.as_ref(), args.refine_intrinsics, work_dir, &mut on_line);
-    spinner.finish_and_clear();
+    let (work_dir, _temporary_work) = args.work.work_dir(&args.out)?;
+    let start = known_poses.as_ref().map_or(SfmStart::Scratch, SfmStart::KnownPoses);
+    let reconstruction = reconstruct_with_progress(&images, &pairs, &matches, start, args.refine_intrinsics, &work_dir, args.work.quiet);
     let reconstruction = reconstruction.context("structure from motion failed; no bundle was written")?;
     clock.done("COLMAP");
 
@@ -158,9 +177,7 @@ pub fn run(args: BuildArgs) -> Result<()> {
     clock.done("write bundle");
 
     let report = mapping::BuildReport::new(&args.out, &bundle, &reconstruction, unreadable, &clock.stages, clock.total_seconds());
-    if let Some(path) = &args.report {
-        shared::files::write_atomically(path, serde_json::to_string_pretty(&report)?.as_bytes()).with_context(|| format!("cannot write the build report {}", path.display()))?;
-    }
+    args.work.write_report(&report)?;
     say(report.to_string());
     say(format!("stage times: {}", clock.summary()));
     Ok(())
@@ -193,4 +210,49 @@ fn reference_model(dir: &Path, folder: &Path, images: &mut Vec<PathBuf>) -> Resu
     }
     *images = kept;
     Ok((intrinsics, KnownPoses { file: dir.to_path_buf(), poses }))
+}
+
+/// [`mapping::describe_images`] with a progress bar; files that are not whole images are
+/// said even when quiet.
+pub(crate) fn describe_with_progress(
+    models: &MappingModels,
+    cache: &NetworkOutputCache,
+    paths: &[PathBuf],
+    intrinsics: &std::collections::BTreeMap<String, shared::camera::Camera>,
+    quiet: bool,
+) -> Result<mapping::DescribedImages> {
+    let bar = cli::bar(paths.len(), "features", quiet);
+    let mut on_image = |path: &Path, unreadable: Option<&shared::Error>| {
+        if let Some(e) = unreadable {
+            bar.suspend(|| eprintln!("warning: left out of the map: {e}"));
+        }
+        bar.set_message(file_name(path));
+        bar.inc(1);
+    };
+    let described = mapping::describe_images(models, cache, paths, intrinsics, &mut on_image);
+    bar.finish_and_clear();
+    Ok(described?)
+}
+
+/// [`mapping::reconstruct`] with a spinner showing the helper's progress lines (printed
+/// instead when stderr is not a terminal, unless quiet; warnings always).
+pub(crate) fn reconstruct_with_progress(
+    images: &[mapping::DescribedImage],
+    pairs: &[(usize, usize)],
+    matches: &[Vec<Vec<shared::matching::Match>>],
+    start: SfmStart<'_>,
+    refine_intrinsics: bool,
+    work_dir: &Path,
+    quiet: bool,
+) -> shared::Result<mapping::Reconstruction> {
+    let spinner = cli::spinner("COLMAP", quiet);
+    let mut on_line = |line: &str| match line.strip_prefix(HELPER_LINE_PREFIX) {
+        Some(msg) if msg.starts_with("warning:") => spinner.suspend(|| eprintln!("COLMAP {msg}")),
+        Some(msg) if spinner.is_hidden() && !quiet => eprintln!("COLMAP: {msg}"),
+        Some(msg) => spinner.set_message(msg.to_string()),
+        None => {}
+    };
+    let reconstruction = mapping::reconstruct(images, pairs, matches, start, refine_intrinsics, work_dir, &mut on_line);
+    spinner.finish_and_clear();
+    reconstruction
 }

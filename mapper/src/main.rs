@@ -5,6 +5,7 @@
 mod align;
 mod build;
 mod inspect;
+mod update;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -22,6 +23,9 @@ struct Cli {
 enum Command {
     /// Extract features, run COLMAP, label the 3D points, write one SQLite bundle.
     Build(Box<build::BuildArgs>),
+    /// Change a map after a scene change without moving it: register new images into it
+    /// (its poses and cameras fixed), retire removed ones and the points only they saw.
+    Update(Box<update::UpdateArgs>),
     /// Bring a map into a surveyed frame: a robust similarity fitted on surveyed cameras or
     /// ground control points, applied to every pose and point (residuals printed and stored).
     Align(align::AlignArgs),
@@ -57,6 +61,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Build(args) => build::run(*args),
         Command::Align(args) => align::run(args),
+        Command::Update(args) => update::run(*args),
         Command::Inspect { bundle, json } => inspect::inspect(&bundle, json),
         Command::ExportPoses { bundle, out } => inspect::export_poses(&bundle, &out),
         Command::ExportColmap { bundle, out } => inspect::export_colmap(&bundle, &out),

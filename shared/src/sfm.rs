@@ -17,6 +17,8 @@ use crate::{Error, Result};
 
 /// The prefix of the helper's own progress lines (the rest of its output is pycolmap's).
 pub const HELPER_LINE_PREFIX: &str = "colmap_sfm: ";
+/// Where mode `extend` finds the model it continues, inside the work folder.
+const EXISTING_MODEL_DIR: &str = "existing";
 /// Lines of the helper's output quoted when it fails without a result.
 const FAILURE_TAIL_LINES: usize = 8;
 
@@ -27,6 +29,9 @@ pub enum SfmMode {
     Incremental,
     /// Points triangulated at fixed, known poses and intrinsics.
     Triangulate,
+    /// An existing reconstruction continued with new images, its poses and cameras held
+    /// fixed (`mapper update`).
+    Extend,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -87,6 +92,8 @@ struct SfmInput<'a> {
     /// Echoed in the output, so that a result left by another run is never taken for this one's.
     run_id: &'a str,
     mode: SfmMode,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    existing_model: Option<&'static str>,
     database_path: &'static str,
     output_path: &'static str,
     image_path: &'static str,
@@ -179,7 +186,8 @@ fn new_run_id() -> String {
 }
 
 /// Writes the keypoint and match files and `sfm_input.json` into `work_dir`.
-fn write_input(work_dir: &Path, run_id: &str, mode: SfmMode, cameras: &[SfmCamera], images: &[SfmImage<'_>], pairs: &[SfmPair], options: &SfmOptions) -> Result<()> {
+#[allow(clippy::too_many_arguments)]
+fn write_input(work_dir: &Path, run_id: &str, mode: SfmMode, existing: Option<&ColmapModel>, cameras: &[SfmCamera], images: &[SfmImage<'_>], pairs: &[SfmPair], options: &SfmOptions) -> Result<()> {
     for sub in ["keypoints", "matches", "images"] {
         let d = work_dir.join(sub);
         std::fs::create_dir_all(&d).map_err(|e| Error::io(&d, e))?;
@@ -210,9 +218,18 @@ fn write_input(work_dir: &Path, run_id: &str, mode: SfmMode, cameras: &[SfmCamer
             has_prior_focal_length: c.has_prior_focal_length,
         })
         .collect();
+    let existing_model = match existing {
+        Some(model) => {
+            let dir = work_dir.join(EXISTING_MODEL_DIR);
+            model.write_text(&dir)?;
+            Some(EXISTING_MODEL_DIR)
+        }
+        None => None,
+    };
     let input = SfmInput {
         run_id,
         mode,
+        existing_model,
         database_path: "database.db",
         output_path: "model",
         image_path: "images",
@@ -253,12 +270,15 @@ fn run_helper(work_dir: &Path, on_line: &mut dyn FnMut(&str)) -> Result<(std::pr
 }
 
 /// Runs SfM in `work_dir` (created if needed) and returns the reconstruction and summary.
+/// Mode [`SfmMode::Extend`] continues `existing` (image ids and keypoint indices as in
+/// `images`), which the other modes do not take.
 /// `on_line` receives the helper's output lines while it runs (its own progress lines
 /// start with [`HELPER_LINE_PREFIX`]).
 #[allow(clippy::too_many_arguments)]
 pub fn run_colmap(
     work_dir: &Path,
     mode: SfmMode,
+    existing: Option<&ColmapModel>,
     cameras: &[SfmCamera],
     images: &[SfmImage<'_>],
     pairs: &[SfmPair],
@@ -272,8 +292,11 @@ pub fn run_colmap(
         Err(e) if e.kind() != std::io::ErrorKind::NotFound => return Err(Error::io(&summary_path, e)),
         _ => {}
     }
+    if (mode == SfmMode::Extend) != existing.is_some() {
+        return Err(Error::Invalid("SfM mode extend, and only it, continues an existing model".into()));
+    }
     let run_id = new_run_id();
-    write_input(work_dir, &run_id, mode, cameras, images, pairs, options)?;
+    write_input(work_dir, &run_id, mode, existing, cameras, images, pairs, options)?;
     let (status, tail) = run_helper(work_dir, on_line)?;
     let summary: Option<SfmSummary> = std::fs::read_to_string(&summary_path)
         .ok()

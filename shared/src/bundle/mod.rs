@@ -70,6 +70,24 @@ pub struct BuildConfig {
     pub images_folder: PathBuf,
 }
 
+impl BuildConfig {
+    /// The extraction settings the map's images were described with (thresholds the
+    /// bundle does not record are the defaults; the extractors' fingerprints say whether
+    /// an extractor built from these describes images as the map's did).
+    pub fn extraction(&self) -> crate::features::ExtractionConfig {
+        crate::features::ExtractionConfig {
+            max_image_size: self.max_image_size,
+            max_keypoints: self.max_keypoints,
+            descriptor_score: self.descriptor_score,
+            descriptor_score_rescaled: self.descriptor_score_rescaled,
+            min_pyramid_scale: self.min_pyramid_scale,
+            pyramid_step: self.pyramid_step,
+            precision: self.precision,
+            ..Default::default()
+        }
+    }
+}
+
 fn default_min_pyramid_scale() -> f32 {
     crate::features::ExtractionConfig::default().min_pyramid_scale
 }
@@ -132,6 +150,10 @@ pub struct LineageEntry {
     pub parent_sha256: Option<String>,
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub images_added: Vec<String>,
+    /// Where the added images were (absolute when it could be resolved): a later update
+    /// describes them again from there.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub images_folder: Option<PathBuf>,
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub images_removed: Vec<String>,
     /// For an alignment: the similarity and its residuals.
@@ -148,6 +170,7 @@ impl LineageEntry {
             tool_version: env!("CARGO_PKG_VERSION").to_string(),
             parent_sha256,
             images_added: Vec::new(),
+            images_folder: None,
             images_removed: Vec::new(),
             alignment: None,
         }
@@ -273,6 +296,20 @@ pub struct MapBundle {
 }
 
 impl MapBundle {
+    /// Where each image of the map is, by name: in the folder of the step that added it
+    /// (the build's, else the latest update's), else in the build's images folder.
+    pub fn image_paths(&self) -> BTreeMap<String, PathBuf> {
+        let mut folder_of: BTreeMap<&str, &std::path::Path> = BTreeMap::new();
+        for step in &self.lineage {
+            if let Some(folder) = &step.images_folder {
+                for name in &step.images_added {
+                    folder_of.insert(name, folder);
+                }
+            }
+        }
+        self.images.iter().map(|im| (im.name.clone(), folder_of.get(im.name.as_str()).copied().unwrap_or(&self.config.images_folder).join(&im.name))).collect()
+    }
+
     /// The scene scale: median distance from a registered camera to the 3D points it
     /// observes (sampled over at most ~20,000 observations). 1 for an empty map.
     pub fn scene_scale(&self) -> f64 {

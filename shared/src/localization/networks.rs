@@ -39,14 +39,10 @@ impl QueryModels {
     pub fn for_map(bundle: &MapBundle, catalog: Option<&ModelCatalog>, config: &LocalizerConfig, with_depth: bool, cache: Option<NetworkOutputCache>) -> Result<Self> {
         let c = &bundle.config;
         let extraction = ExtractionConfig {
-            max_image_size: c.max_image_size,
-            max_keypoints: c.max_keypoints,
-            descriptor_score: c.descriptor_score,
-            descriptor_score_rescaled: c.descriptor_score_rescaled,
             min_pyramid_scale: config.query_min_pyramid_scale.unwrap_or(c.min_pyramid_scale),
             pyramid_step: config.query_pyramid_step.unwrap_or(c.pyramid_step),
             precision: config.network_precision,
-            ..Default::default()
+            ..c.extraction()
         };
         let names: Vec<String> = bundle.extractors.iter().map(|e| e.name.clone()).collect();
         let extractors = build_extractors(&names, catalog, &extraction)?;

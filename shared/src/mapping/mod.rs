@@ -19,7 +19,8 @@
 //!
 //! [`to_colmap`] turns a bundle back into a COLMAP model, with the same
 //! [`KeypointLayout`] as the build. [`fit_alignment`] and [`apply_alignment`] bring a
-//! finished map into a surveyed frame (`mapper align`).
+//! finished map into a surveyed frame (`mapper align`); [`plan_update`], [`kept_model`],
+//! [`new_pairs`], [`keep_anchored`] and [`hold_unchanged`] update a map without moving it (`mapper update`).
 
 mod align;
 mod calibrate;
@@ -28,6 +29,7 @@ mod keypoint_layout;
 mod pairs;
 mod points;
 mod reconstruct;
+mod update;
 
 pub use align::{
     apply_alignment, camera_references, control_point_references, fit_alignment, read_control_observations, read_control_points, Alignment, AlignmentReferences, ControlObservation,
@@ -38,7 +40,8 @@ pub use images::{describe_image, describe_images, read_image, DescribedImage, De
 pub use keypoint_layout::KeypointLayout;
 pub use pairs::{global_descriptors, match_images, select_pairs, GlobalDescriptors, PairSelection, DEFAULT_RETRIEVAL_PAIRS, EXHAUSTIVE_PAIRS_MAX_IMAGES};
 pub use points::{attach_points, MapPoints};
-pub use reconstruct::{group_cameras, reconstruct, KnownPoses, MapCameras, Reconstruction};
+pub use reconstruct::{group_cameras, reconstruct, KnownPoses, MapCameras, Reconstruction, SfmStart};
+pub use update::{hold_unchanged, keep_anchored, kept_model, new_pairs, plan_update, HeldMap, UpdatePlan, MIN_SHARED_POINTS};
 
 use crate::bundle::{BuildConfig, ExtractorRecord, ImageFeatures, LineageEntry, LineageOperation, MapBundle, MapImage, ModelRecord};
 use crate::camera::COLMAP_PIXEL_OFFSET;
@@ -251,6 +254,7 @@ pub fn assemble_bundle(
     };
     let mut build = LineageEntry::now(LineageOperation::Build, None);
     build.images_added = bundle.images.iter().map(|im| im.name.clone()).collect();
+    build.images_folder = Some(bundle.config.images_folder.clone());
     bundle.lineage.push(build);
     bundle.network_calibration = calibrate_networks(&bundle, &keypoint_depths);
     Ok(bundle)

@@ -27,16 +27,23 @@ pub struct GlobalDescriptors {
 
 /// The global descriptor of every image: the configured model's (computed with the
 /// features), else VLAD over the first extractor's descriptors with a codebook learned
-/// from all the images.
-pub fn global_descriptors(images: &mut [DescribedImage], models: &MappingModels, vlad_words: usize) -> Result<GlobalDescriptors> {
+/// from all the images, or with `keep_codebook` (an update keeps its map's, so that the
+/// descriptors of images it does not touch stay valid).
+pub fn global_descriptors(images: &mut [DescribedImage], models: &MappingModels, vlad_words: usize, keep_codebook: Option<&Codebook>) -> Result<GlobalDescriptors> {
     if let Some(g) = &models.global {
         return Ok(GlobalDescriptors { kind: format!("onnx:{}", g.network().name()), codebook: None });
     }
     let extractor = models.extractors.first().ok_or_else(|| Error::Invalid("no local feature extractor to describe images by".into()))?;
     let dim = extractor.descriptor_dim();
-    let all: Vec<f32> = images.iter().flat_map(|im| im.features[0].descriptors.iter().copied()).collect();
-    let words = vlad_words.min(all.len() / dim.max(1)).max(1);
-    let codebook = VladCodebook::train(&all, dim, words, VLAD_ITERATIONS, VLAD_MAX_SAMPLES, 0)?;
+    let codebook = match keep_codebook {
+        Some(c) if c.dim == dim && c.extractor == extractor.name() => VladCodebook { dim, centroids: c.centroids.clone() },
+        Some(c) => return Err(Error::Invalid(format!("the map's VLAD codebook is over {} ({}-d) but the first extractor is {} ({dim}-d)", c.extractor, c.dim, extractor.name()))),
+        None => {
+            let all: Vec<f32> = images.iter().flat_map(|im| im.features[0].descriptors.iter().copied()).collect();
+            let words = vlad_words.min(all.len() / dim.max(1)).max(1);
+            VladCodebook::train(&all, dim, words, VLAD_ITERATIONS, VLAD_MAX_SAMPLES, 0)?
+        }
+    };
     for im in images.iter_mut() {
         im.global = codebook.describe(&im.features[0].descriptors);
     }

@@ -1,5 +1,5 @@
-//! Reconstruction through the pycolmap bridge: incremental SfM, or triangulation at the
-//! surveyed poses of every image.
+//! Reconstruction through the pycolmap bridge: incremental SfM, triangulation at the
+//! surveyed poses of every image, or an existing reconstruction continued with new images.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -11,6 +11,19 @@ use crate::geometry::Pose;
 use crate::matching::Match;
 use crate::sfm::{run_colmap, SfmCamera, SfmImage, SfmMode, SfmOptions, SfmPair, SfmSummary};
 use crate::{Error, Result};
+
+/// What a reconstruction starts from.
+#[derive(Clone, Copy)]
+pub enum SfmStart<'a> {
+    /// Nothing: incremental SfM estimates every pose.
+    Scratch,
+    /// Every image's pose, given: points are triangulated at them.
+    KnownPoses(&'a KnownPoses),
+    /// An existing reconstruction of the first images (image ids are indices + 1, keypoint
+    /// indices as in the images' features), continued with the others; its poses and
+    /// cameras are held fixed.
+    Existing(&'a ColmapModel),
+}
 
 /// Poses given by the user (world-to-camera), and the file they came from.
 pub struct KnownPoses {
@@ -63,7 +76,8 @@ impl Reconstruction {
 }
 
 /// Runs COLMAP in `work_dir` on the images (image ids are indices + 1) and the matched
-/// pairs: triangulation at `known_poses` when given, else incremental SfM. SfM refines
+/// pairs, from `start`: incremental SfM, triangulation at known poses, or an existing
+/// model continued. SfM refines
 /// the focal lengths and distortion when some camera is a guess (EXIF or the default
 /// focal; COLMAP's bundle adjustment refines all cameras or none), or when
 /// `refine_given_intrinsics` asks for it; cameras that all come from the user's
@@ -72,14 +86,33 @@ pub fn reconstruct(
     images: &[DescribedImage],
     pairs: &[(usize, usize)],
     matches: &[Vec<Vec<Match>>],
-    known_poses: Option<&KnownPoses>,
+    start: SfmStart<'_>,
     refine_given_intrinsics: bool,
     work_dir: &Path,
     on_line: &mut dyn FnMut(&str),
 ) -> Result<Reconstruction> {
     let layout = KeypointLayout::new(images.iter().map(|im| im.features.iter().map(|f| f.len()).collect()).collect());
     let cameras = group_cameras(images);
-    let mode = if known_poses.is_some() { SfmMode::Triangulate } else { SfmMode::Incremental };
+    let (mode, known_poses, existing) = match start {
+        SfmStart::Scratch => (SfmMode::Incremental, None, None),
+        SfmStart::KnownPoses(k) => (SfmMode::Triangulate, Some(k), None),
+        SfmStart::Existing(model) => (SfmMode::Extend, None, Some(existing_with_cameras(model, &cameras)?)),
+    };
+    if let Some(model) = existing.as_ref().filter(|m| m.images.len() == images.len()) {
+        // Nothing new to register (an update that only removes images): the model is the map.
+        let errors: Vec<f64> = model.points.values().map(|p| p.error).collect();
+        let summary = SfmSummary {
+            ok: true,
+            run_id: None,
+            error: None,
+            registered_images: model.images.len(),
+            num_points3d: model.points.len(),
+            verified_pairs: 0,
+            mean_reprojection_error: errors.iter().sum::<f64>() / errors.len().max(1) as f64,
+            pycolmap_version: None,
+        };
+        return Ok(Reconstruction { mode, cameras, model: model.clone(), summary });
+    }
     let mut sfm_images = Vec::with_capacity(images.len());
     for (i, im) in images.iter().enumerate() {
         let pose = match known_poses {
@@ -111,12 +144,32 @@ pub fn reconstruct(
     // A calibrated camera given by the user is used as given: refining it is for guesses.
     // (On the synthetic street, SfM moved a given focal of 576 px to 732/764 px and bent
     // the reconstruction by up to 36 deg between neighbouring cameras.)
+    // (Continuing a map, the helper holds the map's cameras fixed whatever this says.)
     let guessed = images.iter().any(|im| im.intrinsics_source != IntrinsicsSource::File);
-    let refine = mode == SfmMode::Incremental && (guessed || refine_given_intrinsics);
+    let refine = mode != SfmMode::Triangulate && (guessed || refine_given_intrinsics);
     let options = SfmOptions { num_threads: rayon::current_num_threads() as i64, refine_focal_length: refine, refine_extra_params: refine, ..Default::default() };
-    let (model, summary) = run_colmap(work_dir, mode, &cameras.cameras, &sfm_images, &sfm_pairs, &options, on_line)?;
+    let (model, summary) = run_colmap(work_dir, mode, existing.as_ref(), &cameras.cameras, &sfm_images, &sfm_pairs, &options, on_line)?;
     if model.images.is_empty() || model.points.is_empty() {
         return Err(Error::Invalid("nothing was reconstructed (no registered image or no 3D point)".into()));
     }
     Ok(Reconstruction { mode, cameras, model, summary })
+}
+
+/// The existing model with the camera ids of `cameras` (the grouping of this run, which
+/// numbers cameras in the order of its images): each image's camera is the one its image
+/// of this run has, and must be the same camera.
+fn existing_with_cameras(model: &ColmapModel, cameras: &MapCameras) -> Result<ColmapModel> {
+    let mut out = model.clone();
+    out.cameras.clear();
+    for (id, im) in out.images.iter_mut() {
+        let index = (*id as usize).checked_sub(1).filter(|&i| i < cameras.of_image.len()).ok_or_else(|| Error::Invalid(format!("the existing model has image id {id}, beyond this run's images")))?;
+        let camera_id = cameras.of_image[index];
+        let camera = &cameras.cameras[camera_id as usize - 1].camera;
+        if model.cameras.get(&im.camera_id) != Some(camera) {
+            return Err(Error::Invalid(format!("image {} has another camera in the existing model than in this run", im.name)));
+        }
+        im.camera_id = camera_id;
+        out.cameras.insert(camera_id, camera.clone());
+    }
+    Ok(out)
 }

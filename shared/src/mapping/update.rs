@@ -1,0 +1,272 @@
+//! Updating a map after a scene change (`mapper update`) without moving it: the images
+//! that stay keep their poses and the map's frame, images removed take the points only
+//! they observed with them, new images are registered into the existing reconstruction
+//! (COLMAP continues it with the old poses and cameras fixed: [`super::SfmStart::Existing`]).
+//!
+//! The stages around the reconstruction, each a pure function:
+//! 1. [`plan_update`]: which images stay, which go, which come (refusing what cannot be);
+//! 2. [`kept_model`]: the old reconstruction without the removed images, numbered as the
+//!    update's images (kept ones first, in the map's order), the points that fewer than
+//!    two kept images observe retired;
+//! 3. [`new_pairs`]: only pairs with a new image are matched;
+//! 4. [`keep_anchored`]: after COLMAP, a new image stays registered only if it is tied to
+//!    the map: it shares at least [`MIN_SHARED_POINTS`] points with the map's images or
+//!    with new images tied to it. (COLMAP registers a group of photos of another place
+//!    among themselves, placed in the map's frame by a handful of chance matches: on a
+//!    synthetic street, photos of Sacre Coeur shared 0-7 points each with the street, its
+//!    own new views 139-276.)
+//! 5. [`hold_unchanged`]: the kept images' poses are the map's, bit for bit, and a point
+//!    whose track did not change keeps its coordinates.
+
+use std::collections::{BTreeMap, BTreeSet};
+
+use super::to_colmap;
+use crate::bundle::MapBundle;
+use crate::colmap::{ColmapModel, ColmapPoint, INVALID_POINT3D_ID};
+use crate::{Error, Result};
+
+/// What an update does to the images of a map.
+#[derive(Clone, Debug, PartialEq)]
+pub struct UpdatePlan {
+    /// Indices into the map's images that stay, in the map's order: image `kept[k]` of the
+    /// map is image `k` of the update.
+    pub kept: Vec<usize>,
+    pub removed: Vec<String>,
+    /// Names of the images added, in order after the kept ones.
+    pub added: Vec<String>,
+}
+
+/// Checks the request against the map: every removed name is a map image, an added name
+/// is not one that stays, and at least one image of the map stays.
+pub fn plan_update(bundle: &MapBundle, remove: &[String], added: &[String]) -> Result<UpdatePlan> {
+    let in_map: BTreeSet<&str> = bundle.images.iter().map(|im| im.name.as_str()).collect();
+    let unknown: Vec<&str> = remove.iter().map(String::as_str).filter(|n| !in_map.contains(n)).collect();
+    if !unknown.is_empty() {
+        return Err(Error::Invalid(format!("cannot remove {}: not images of the map (`mapper inspect` lists them; `mapper export-poses` names the registered ones)", unknown.join(", "))));
+    }
+    let removed: BTreeSet<&str> = remove.iter().map(String::as_str).collect();
+    let kept: Vec<usize> = (0..bundle.images.len()).filter(|&i| !removed.contains(bundle.images[i].name.as_str())).collect();
+    if kept.is_empty() {
+        return Err(Error::Invalid(format!("the update removes all {} images of the map; that is a new map: build it with `mapper build`", bundle.images.len())));
+    }
+    if added.is_empty() && removed.is_empty() {
+        return Err(Error::Invalid("nothing to update: give --add with new images, or images to --remove".into()));
+    }
+    let staying: BTreeSet<&str> = kept.iter().map(|&i| bundle.images[i].name.as_str()).collect();
+    let clashing: Vec<&str> = added.iter().map(String::as_str).filter(|n| staying.contains(n)).collect();
+    if !clashing.is_empty() {
+        return Err(Error::Invalid(format!(
+            "{} already in the map: an image is named once (remove the old one with --remove to replace it, or rename the new file)",
+            clashing.join(", ")
+        )));
+    }
+    let mut seen = BTreeSet::new();
+    if let Some(twice) = added.iter().find(|n| !seen.insert(n.as_str())) {
+        return Err(Error::Invalid(format!("{twice} is added twice")));
+    }
+    Ok(UpdatePlan { kept, removed: removed.into_iter().map(str::to_string).collect(), added: added.to_vec() })
+}
+
+/// The old reconstruction as the update's start (see the module documentation), and how
+/// many of the map's points were retired.
+pub fn kept_model(bundle: &MapBundle, plan: &UpdatePlan) -> (ColmapModel, usize) {
+    let old = to_colmap(bundle);
+    // Old image id (index + 1) to the update's.
+    let renumber: BTreeMap<u32, u32> = plan.kept.iter().enumerate().map(|(k, &i)| (i as u32 + 1, k as u32 + 1)).collect();
+    let mut model = ColmapModel { cameras: old.cameras.clone(), ..Default::default() };
+    for (id, im) in &old.images {
+        if let Some(&new_id) = renumber.get(id) {
+            model.images.insert(new_id, im.clone());
+        }
+    }
+    let mut retired = 0;
+    for (pid, p) in &old.points {
+        let track: Vec<(u32, u32)> = p.track.iter().filter_map(|&(img, k)| renumber.get(&img).map(|&n| (n, k))).collect();
+        let images: BTreeSet<u32> = track.iter().map(|t| t.0).collect();
+        if images.len() < 2 {
+            retired += 1;
+            for &(img, k) in &track {
+                if let Some(im) = model.images.get_mut(&img) {
+                    im.points2d[k as usize].2 = INVALID_POINT3D_ID;
+                }
+            }
+            continue;
+        }
+        model.points.insert(*pid, ColmapPoint { track, ..p.clone() });
+    }
+    (model, retired)
+}
+
+/// The pairs of `all` (indices into the update's images) that involve an image from
+/// `first_new` on.
+pub fn new_pairs(all: &[(usize, usize)], first_new: usize) -> Vec<(usize, usize)> {
+    all.iter().copied().filter(|&(i, j)| i >= first_new || j >= first_new).collect()
+}
+
+/// Points a new image must share with the map (or with new images tied to it) to be
+/// taken as registered into it: COLMAP's own minimum of 2D-3D inliers for registering an
+/// image (`abs_pose_min_num_inliers`).
+pub const MIN_SHARED_POINTS: usize = 30;
+
+/// Removes from `model` the images from id `first_new_id` on that are not tied to the
+/// images before it (see the module documentation), with their observations and the
+/// points left with fewer than two images; returns the ids removed.
+pub fn keep_anchored(model: &mut ColmapModel, first_new_id: u32) -> Vec<u32> {
+    let mut tied: BTreeSet<u32> = model.images.keys().copied().filter(|&id| id < first_new_id).collect();
+    let mut pending: BTreeSet<u32> = model.images.keys().copied().filter(|&id| id >= first_new_id).collect();
+    loop {
+        let mut shared: BTreeMap<u32, usize> = BTreeMap::new();
+        for p in model.points.values() {
+            let images: BTreeSet<u32> = p.track.iter().map(|t| t.0).collect();
+            if images.iter().any(|i| tied.contains(i)) {
+                for i in images.iter().filter(|i| pending.contains(i)) {
+                    *shared.entry(*i).or_default() += 1;
+                }
+            }
+        }
+        let joining: Vec<u32> = shared.into_iter().filter(|&(_, n)| n >= MIN_SHARED_POINTS).map(|(i, _)| i).collect();
+        if joining.is_empty() {
+            break;
+        }
+        for i in joining {
+            pending.remove(&i);
+            tied.insert(i);
+        }
+    }
+    for id in &pending {
+        model.images.remove(id);
+    }
+    model.points.retain(|_, p| {
+        p.track.retain(|t| !pending.contains(&t.0));
+        p.track.iter().map(|t| t.0).collect::<BTreeSet<u32>>().len() >= 2
+    });
+    let alive: BTreeSet<u64> = model.points.keys().copied().collect();
+    for im in model.images.values_mut() {
+        for p in &mut im.points2d {
+            if p.2 != INVALID_POINT3D_ID && !alive.contains(&p.2) {
+                p.2 = INVALID_POINT3D_ID;
+            }
+        }
+    }
+    pending.into_iter().collect()
+}
+
+/// What [`hold_unchanged`] found.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
+pub struct HeldMap {
+    /// The largest change COLMAP made to a kept image's camera centre before it was set
+    /// back (0 when the fixed poses stayed fixed, as they should).
+    pub largest_pose_drift: f64,
+    /// Points of the map whose tracks are unchanged, at their old coordinates.
+    pub points_kept: usize,
+    /// Points whose tracks changed (extended by new images, or merged) or that are new.
+    pub points_changed: usize,
+}
+
+/// Sets the kept images' poses of `model` to those of `start` exactly, and gives each
+/// point with the same track as a point of `start` that point's coordinates and error.
+/// A kept image that COLMAP dropped is an error.
+pub fn hold_unchanged(model: &mut ColmapModel, start: &ColmapModel) -> Result<HeldMap> {
+    let mut held = HeldMap::default();
+    for (id, old) in &start.images {
+        let image = model.images.get_mut(id).ok_or_else(|| Error::Invalid(format!("COLMAP lost the map image {} while continuing the map", old.name)))?;
+        held.largest_pose_drift = held.largest_pose_drift.max(image.pose.position_error(&old.pose));
+        image.pose = old.pose;
+    }
+    let key = |track: &[(u32, u32)]| -> Vec<(u32, u32)> {
+        let mut t = track.to_vec();
+        t.sort_unstable();
+        t
+    };
+    let old_points: BTreeMap<Vec<(u32, u32)>, &ColmapPoint> = start.points.values().map(|p| (key(&p.track), p)).collect();
+    for p in model.points.values_mut() {
+        match old_points.get(&key(&p.track)) {
+            Some(old) => {
+                p.xyz = old.xyz;
+                p.error = old.error;
+                held.points_kept += 1;
+            }
+            None => held.points_changed += 1,
+        }
+    }
+    Ok(held)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::colmap::ColmapImage;
+    use crate::geometry::Pose;
+    use nalgebra::Vector3;
+
+    /// Images 1-2 are the map's; 3 shares `shared3` points with them, 4 shares 40 with 3
+    /// only, 5 shares `shared5` with the map.
+    fn model(shared3: usize, shared5: usize) -> ColmapModel {
+        let mut m = ColmapModel::default();
+        for id in 1..=5u32 {
+            let pose = Pose { translation: Vector3::new(id as f64, 0.0, 0.0), ..Pose::identity() };
+            m.images.insert(id, ColmapImage { name: format!("im{id}"), camera_id: 1, pose, points2d: vec![(0.0, 0.0, INVALID_POINT3D_ID); 200] });
+        }
+        let mut next = 0u64;
+        let mut add = |m: &mut ColmapModel, images: &[u32]| {
+            let k = next as u32;
+            let track = images.iter().map(|&i| (i, k)).collect::<Vec<_>>();
+            for &(i, kp) in &track {
+                m.images.get_mut(&i).unwrap().points2d[kp as usize].2 = next;
+            }
+            m.points.insert(next, ColmapPoint { xyz: Vector3::new(0.0, 0.0, next as f64), rgb: [0; 3], error: 0.5, track });
+            next += 1;
+        };
+        for _ in 0..50 {
+            add(&mut m, &[1, 2]);
+        }
+        for _ in 0..shared3 {
+            add(&mut m, &[1, 3]);
+        }
+        for _ in 0..40 {
+            add(&mut m, &[3, 4]);
+        }
+        for _ in 0..shared5 {
+            add(&mut m, &[2, 5]);
+        }
+        m
+    }
+
+    #[test]
+    fn new_images_are_kept_only_when_tied_to_the_map_directly_or_through_each_other() {
+        let mut m = model(MIN_SHARED_POINTS, MIN_SHARED_POINTS - 1);
+        assert_eq!(keep_anchored(&mut m, 3), [5]);
+        assert_eq!(m.images.keys().copied().collect::<Vec<_>>(), [1, 2, 3, 4], "4 is tied through 3");
+        assert!(m.points.values().all(|p| p.track.iter().all(|t| t.0 != 5)));
+        assert!(m.images[&2].points2d.iter().all(|p| p.2 == INVALID_POINT3D_ID || m.points.contains_key(&p.2)), "no 2D point refers to a removed point");
+        // One point short, the whole group 3-4 is left out.
+        let mut m = model(MIN_SHARED_POINTS - 1, 0);
+        assert_eq!(keep_anchored(&mut m, 3), [3, 4, 5]);
+        assert_eq!(m.points.len(), 50);
+    }
+
+    #[test]
+    fn kept_poses_and_unchanged_points_are_held_and_a_lost_image_is_an_error() {
+        let start = model(MIN_SHARED_POINTS, 0);
+        let mut after = start.clone();
+        after.images.get_mut(&1).unwrap().pose.translation.x += 1e-7;
+        for p in after.points.values_mut() {
+            p.xyz.x += 1e-6;
+        }
+        // Point 0's track grows by an observation of image 4: it may move.
+        after.points.get_mut(&0).unwrap().track.push((4, 199));
+        let held = hold_unchanged(&mut after, &start).unwrap();
+        assert_eq!(after.images[&1].pose, start.images[&1].pose);
+        assert!((held.largest_pose_drift - 1e-7).abs() < 1e-12);
+        assert_eq!((held.points_kept, held.points_changed), (start.points.len() - 1, 1));
+        assert_eq!(after.points[&1].xyz, start.points[&1].xyz);
+        assert_ne!(after.points[&0].xyz, start.points[&0].xyz);
+        after.images.remove(&2);
+        assert!(hold_unchanged(&mut after, &start).unwrap_err().to_string().contains("lost the map image im2"));
+    }
+
+    #[test]
+    fn only_pairs_with_a_new_image_are_matched() {
+        assert_eq!(new_pairs(&[(0, 1), (0, 3), (1, 2), (2, 4), (3, 4)], 3), [(0, 3), (2, 4), (3, 4)]);
+    }
+}
