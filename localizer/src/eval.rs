@@ -119,7 +119,8 @@ pub fn run(a: EvalArgs<'_>) -> Result<()> {
         writeln!(out, "({m:.2} {unit}, {d:.1} deg): {r}%")?;
     }
     let total = runs[0].total;
-    writeln!(out, "median errors: {position} {unit}, {rotation} deg; {missing} of {total} missing")?;
+    let largest = over(&|e| e.max_position_error_m, 4);
+    writeln!(out, "median errors: {position} {unit}, {rotation} deg (largest position error {largest} {unit}); {missing} of {total} missing")?;
     if let Some(a) = alignment {
         writeln!(
             out,

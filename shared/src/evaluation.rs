@@ -65,6 +65,8 @@ pub struct PoseEvaluation {
     /// Over the localized queries that have ground truth; NaN when none.
     pub median_position_error_m: f64,
     pub median_rotation_error_deg: f64,
+    /// The largest position error of a localized query; NaN when none.
+    pub max_position_error_m: f64,
     /// Ground-truth queries without an estimate (they count as failures).
     pub missing: usize,
     pub total: usize,
@@ -120,6 +122,7 @@ pub fn evaluate_poses(estimates: &BTreeMap<String, Pose>, ground_truth: &BTreeMa
         recall,
         median_position_error_m: median(errors.values().map(|e| e.0).collect()),
         median_rotation_error_deg: median(errors.values().map(|e| e.1).collect()),
+        max_position_error_m: errors.values().map(|e| e.0).fold(f64::NAN, f64::max),
         missing: total - errors.len(),
         total,
         errors,
@@ -145,6 +148,7 @@ mod tests {
         assert!((ev.recall[0].fraction - 1.0 / 3.0).abs() < 1e-12);
         assert!((ev.recall[1].fraction - 2.0 / 3.0).abs() < 1e-12);
         assert!((ev.median_position_error_m - 0.15).abs() < 1e-12);
+        assert!((ev.max_position_error_m - 0.3).abs() < 1e-12);
         assert!(parse_thresholds("0.25;2").is_none());
         assert!(parse_thresholds("a,b").is_none());
     }
