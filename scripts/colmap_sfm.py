@@ -528,6 +528,10 @@ def run_extend(pycolmap, inp, scratch):
                            % (iid, existing.images[iid].name, iid))
     o = pipeline_options(pycolmap, inp)
     o.fix_existing_frames = True
+    # Map images with no pair to a new image have no correspondences in the database;
+    # COLMAP must load them anyway, or continuing the model fails on their points
+    # (IndexError: unordered_map::at).
+    o.load_all_images = True
     # The map's cameras stay as they are; a new image's own camera may be refined
     # when the options ask for it (its focal is a guess).
     o.constant_cameras = set(existing.images[iid].camera_id for iid in old_ids)

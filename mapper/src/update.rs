@@ -63,6 +63,8 @@ struct UpdateReport {
     points_after: usize,
     held: mapping::HeldMap,
     pairs_matched: usize,
+    /// Map images in at least one of those pairs (the others only carry their points).
+    map_images_paired: usize,
     stage_seconds: BTreeMap<String, f64>,
     total_seconds: f64,
 }
@@ -194,6 +196,7 @@ pub fn run(args: UpdateArgs) -> Result<()> {
         points_after: bundle.points.len(),
         held,
         pairs_matched: pairs.len(),
+        map_images_paired: pairs.iter().flat_map(|&(i, j)| [i, j]).filter(|&i| i < first_new).collect::<std::collections::BTreeSet<usize>>().len(),
         stage_seconds: clock.stages.iter().map(|(n, t)| (n.to_string(), *t)).collect(),
         total_seconds: clock.total_seconds(),
     };
@@ -202,7 +205,7 @@ pub fn run(args: UpdateArgs) -> Result<()> {
         eprintln!("warning: {} new images could not be registered (kept unregistered): {}", report.images_not_registered.len(), report.images_not_registered.join(", "));
     }
     say(format!(
-        "wrote {}: {} images kept at their poses (largest drift before holding {:.2e}), {} added, {} removed; points {} -> {} ({} retired, {} kept as they were, {} new or extended)",
+        "wrote {}: {} images kept at their poses (largest drift before holding {:.2e}), {} added, {} removed; points {} -> {} ({} retired, {} kept as they were, {} put back after COLMAP dropped them, {} new or extended)",
         out.display(),
         report.images_kept,
         report.held.largest_pose_drift,
@@ -212,6 +215,7 @@ pub fn run(args: UpdateArgs) -> Result<()> {
         report.points_after,
         report.points_retired,
         report.held.points_kept,
+        report.held.points_restored,
         report.held.points_changed
     ));
     say(format!("stage times: {}", clock.summary()));

@@ -40,8 +40,11 @@ fn an_update_registers_new_views_without_moving_the_map_and_removes_images() {
     copy_images(&scene.join("mapping"), &new_dir, new_names);
     let intrinsics = scene.join("intrinsics.txt");
     let map = dir.path().join("map.db");
-    let o = run("mapper", &["build", "--images", s(&old_dir), "--out", s(&map), "--features", "classic", "--intrinsics", s(&intrinsics), "--poses", s(&scene.join("mapping_poses.txt")), "--quiet"]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    let build = |map: &Path, pairs: &str| {
+        let o = run("mapper", &["build", "--images", s(&old_dir), "--out", s(map), "--features", "classic", "--intrinsics", s(&intrinsics), "--poses", s(&scene.join("mapping_poses.txt")), "--pairs", pairs, "--quiet"]);
+        assert!(o.status.success(), "{}", stderr(&o));
+    };
+    build(&map, "exhaustive");
     let original = std::fs::read(&map).unwrap();
 
     let updated = dir.path().join("updated.db");
@@ -115,6 +118,18 @@ fn an_update_registers_new_views_without_moving_the_map_and_removes_images() {
         assert!(!o.status.success() && stderr(&o).contains(why) && stderr(&o).contains("not changed"), "{why}: {}", stderr(&o));
         assert_eq!(std::fs::read(&updated).unwrap(), kept);
     }
+
+    // With pairs by retrieval, some map images have no pair with a new image (COLMAP once
+    // failed to continue a model with such images); the update still holds the map.
+    let map3 = dir.path().join("map3.db");
+    build(&map3, "retrieval:3");
+    let report3 = dir.path().join("update3.json");
+    let o = run("mapper", &["update", s(&map3), "--add", s(&new_dir), "--intrinsics", s(&intrinsics), "--out", s(&dir.path().join("updated3.db")), "--report", s(&report3), "--quiet"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let report3: serde_json::Value = serde_json::from_slice(&std::fs::read(&report3).unwrap()).unwrap();
+    assert!(report3["map_images_paired"].as_u64().unwrap() < 8 && report3["images_not_registered"].as_array().unwrap().is_empty(), "{report3}");
+    let (before3, after3) = (MapBundle::open(&map3).unwrap(), MapBundle::open(&dir.path().join("updated3.db")).unwrap());
+    assert!(before3.images.iter().zip(&after3.images).all(|(a, b)| a.pose == b.pose));
 }
 
 #[test]

@@ -161,11 +161,16 @@ pub struct HeldMap {
     pub points_kept: usize,
     /// Points whose tracks changed (extended by new images, or merged) or that are new.
     pub points_changed: usize,
+    /// Points of the map that COLMAP's filters dropped while continuing it (for example
+    /// under its 1.5 deg triangulation angle, which a map triangulated at known poses
+    /// need not meet), put back as they were: no keypoint of theirs went to another point.
+    pub points_restored: usize,
 }
 
-/// Sets the kept images' poses of `model` to those of `start` exactly, and gives each
-/// point with the same track as a point of `start` that point's coordinates and error.
-/// A kept image that COLMAP dropped is an error.
+/// Sets the kept images' poses of `model` to those of `start` exactly, gives each point
+/// with the same track as a point of `start` that point's coordinates and error, and
+/// puts back the points of `start` that COLMAP dropped whose keypoints no other point
+/// took. A kept image that COLMAP dropped is an error.
 pub fn hold_unchanged(model: &mut ColmapModel, start: &ColmapModel) -> Result<HeldMap> {
     let mut held = HeldMap::default();
     for (id, old) in &start.images {
@@ -179,8 +184,11 @@ pub fn hold_unchanged(model: &mut ColmapModel, start: &ColmapModel) -> Result<He
         t
     };
     let old_points: BTreeMap<Vec<(u32, u32)>, &ColmapPoint> = start.points.values().map(|p| (key(&p.track), p)).collect();
+    let mut present: BTreeSet<Vec<(u32, u32)>> = BTreeSet::new();
+    let mut taken: BTreeSet<(u32, u32)> = BTreeSet::new();
     for p in model.points.values_mut() {
-        match old_points.get(&key(&p.track)) {
+        let k = key(&p.track);
+        match old_points.get(&k) {
             Some(old) => {
                 p.xyz = old.xyz;
                 p.error = old.error;
@@ -188,6 +196,22 @@ pub fn hold_unchanged(model: &mut ColmapModel, start: &ColmapModel) -> Result<He
             }
             None => held.points_changed += 1,
         }
+        taken.extend(k.iter().copied());
+        present.insert(k);
+    }
+    let mut next_id = model.points.keys().next_back().map_or(0, |&id| id + 1);
+    for (k, old) in &old_points {
+        if present.contains(k) || k.iter().any(|t| taken.contains(t)) {
+            continue;
+        }
+        for &(image, index) in k {
+            if let Some(p) = model.images.get_mut(&image).and_then(|im| im.points2d.get_mut(index as usize)) {
+                p.2 = next_id;
+            }
+        }
+        model.points.insert(next_id, (*old).clone());
+        next_id += 1;
+        held.points_restored += 1;
     }
     Ok(held)
 }
@@ -261,6 +285,15 @@ mod tests {
         assert_eq!((held.points_kept, held.points_changed), (start.points.len() - 1, 1));
         assert_eq!(after.points[&1].xyz, start.points[&1].xyz);
         assert_ne!(after.points[&0].xyz, start.points[&0].xyz);
+        // A point COLMAP dropped comes back, unless one of its keypoints went elsewhere.
+        let mut dropped = start.clone();
+        dropped.points.remove(&1);
+        let moved = dropped.points.remove(&2).unwrap();
+        dropped.points.insert(1000, ColmapPoint { track: vec![moved.track[0], (5, 150)], ..moved });
+        let held = hold_unchanged(&mut dropped, &start).unwrap();
+        assert_eq!(held.points_restored, 1);
+        assert!(dropped.points.values().any(|p| p.track == start.points[&1].track && p.xyz == start.points[&1].xyz));
+        assert!(!dropped.points.values().any(|p| p.track == start.points[&2].track));
         after.images.remove(&2);
         assert!(hold_unchanged(&mut after, &start).unwrap_err().to_string().contains("lost the map image im2"));
     }
