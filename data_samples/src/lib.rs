@@ -24,7 +24,7 @@ pub mod texture;
 pub use camera::{Camera, Placement};
 pub use label_noise::LabelConfusion;
 pub use render::{labels, render, render_ss, Rendered, World};
-pub use scene::{build_scene, mapping_cameras, query_cameras, Car, CarSet, CameraPlan, Lighting, Scene};
+pub use scene::{build_scene, change_scene, mapping_cameras, query_cameras, survey_cameras, Car, CarSet, CameraPlan, Lighting, Scene, SceneChange};
 
 use anyhow::{Context, Result};
 use rayon::prelude::*;
@@ -47,11 +47,15 @@ pub struct Options {
     pub depth_preview: bool,
     /// Also write `labels_color/<stem>.png` Cityscapes-coloured label previews.
     pub label_preview: bool,
+    /// 1: the map's survey. 2 or more: a later survey of the same street, two facades
+    /// repainted ([`scene::change_scene`], listed in `changes.json`), walked from other
+    /// viewpoints (`mapping/surveyS_NNN.png`) and queried anew.
+    pub survey: u32,
 }
 
 impl Default for Options {
     fn default() -> Self {
-        Options { seed: 7, width: 640, height: 480, mapping: 12, queries: 8, supersample: 2, depth_preview: true, label_preview: false }
+        Options { seed: 7, width: 640, height: 480, mapping: 12, queries: 8, supersample: 2, depth_preview: true, label_preview: false, survey: 1 }
     }
 }
 
@@ -70,7 +74,7 @@ pub struct Summary {
 /// Mapping and query cameras of a scene for the given options.
 pub fn cameras(scene: &Scene, opts: &Options) -> (Vec<(Placement, Camera)>, Vec<(Placement, Camera)>) {
     let plan = CameraPlan { width: opts.width, height: opts.height, mapping: opts.mapping, queries: opts.queries };
-    let map = mapping_cameras(scene, &plan);
+    let map = survey_cameras(scene, &plan, opts.survey);
     let qry = query_cameras(scene, &plan, &map);
     (map, qry)
 }
@@ -170,7 +174,7 @@ fn clear_old(dir: &Path) -> Result<()> {
         for e in rd.flatten() {
             let name = e.file_name();
             let name = name.to_string_lossy();
-            if (name.starts_with("map_") || name.starts_with("query_")) && e.path().is_file() {
+            if (name.starts_with("map_") || name.starts_with("query_") || name.starts_with("survey")) && e.path().is_file() {
                 std::fs::remove_file(e.path())?;
             }
         }
@@ -215,15 +219,23 @@ pub fn generate(out_dir: &Path, opts: &Options) -> Result<Summary> {
         std::fs::create_dir_all(out_dir.join("labels_color"))?;
         clear_old(&out_dir.join("labels_color"))?;
     }
-    let scene = build_scene(opts.seed);
+    let mut scene = build_scene(opts.seed);
     let (map, qry) = cameras(&scene, opts);
+    // Repainting changes no obstacle, so the walks are the same before and after.
+    let changes = if opts.survey > 1 {
+        let (first_walk, _) = cameras(&scene, &Options { survey: 1, ..opts.clone() });
+        change_scene(&mut scene, &first_walk, &map)
+    } else {
+        Vec::new()
+    };
     anyhow::ensure!(qry.len() == opts.queries, "could only place {} of {} query cameras", qry.len(), opts.queries);
     let map_light = Lighting::mapping();
     let qry_light = Lighting::query();
 
     let jobs: Vec<(&Placement, &Camera, &str, &Lighting, CarSet)> = map
         .iter()
-        .map(|(p, c)| (p, c, "mapping", &map_light, CarSet::Mapping))
+        // A later survey finds the cars moved as the queries do.
+        .map(|(p, c)| (p, c, "mapping", &map_light, if opts.survey > 1 { CarSet::Query } else { CarSet::Mapping }))
         .chain(qry.iter().map(|(p, c)| (p, c, "queries", &qry_light, CarSet::Query)))
         .collect();
     let t_render = Instant::now();
@@ -259,6 +271,12 @@ pub fn generate(out_dir: &Path, opts: &Options) -> Result<Summary> {
     std::fs::write(out_dir.join("intrinsics.txt"), mi)?;
     std::fs::write(out_dir.join("queries_poses.txt"), qp)?;
     std::fs::write(out_dir.join("queries_intrinsics.txt"), qi)?;
+    let changes_path = out_dir.join("changes.json");
+    if opts.survey > 1 {
+        std::fs::write(&changes_path, serde_json::to_string_pretty(&serde_json::json!({ "survey": opts.survey, "changes": changes, "cars": "moved: the mapping images of this survey show the queries' cars" }))? + "\n")?;
+    } else if changes_path.exists() {
+        std::fs::remove_file(&changes_path)?;
+    }
 
     let (fx, fy, cx, cy) = Camera::default_intrinsics(opts.width, opts.height);
     let sj = SceneJson {

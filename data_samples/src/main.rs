@@ -32,6 +32,10 @@ struct Args {
     /// Also write labels_color/<stem>.png (Cityscapes palette) previews.
     #[arg(long)]
     label_preview: bool,
+    /// 2 (or more): a later survey of the same street, with two facades repainted (listed
+    /// in changes.json), walked from other viewpoints (mapping/survey2_NNN.png).
+    #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
+    survey: u32,
 }
 
 fn main() -> anyhow::Result<()> {
@@ -45,6 +49,7 @@ fn main() -> anyhow::Result<()> {
         supersample: a.supersample.max(1),
         depth_preview: !a.no_depth_preview,
         label_preview: a.label_preview,
+        survey: a.survey,
     };
     let s = data_samples::generate(&a.out, &opts)?;
     println!(

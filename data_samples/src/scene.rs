@@ -473,6 +473,62 @@ pub fn build_scene(seed: u64) -> Scene {
     Scene { seed, buildings, trees, mapping_cars, query_cars, manholes }
 }
 
+/// A change of the street between surveys, for ground truth.
+#[derive(Clone, Debug, Serialize, PartialEq)]
+pub struct SceneChange {
+    /// Index into [`Scene::buildings`].
+    pub building: usize,
+    pub what: &'static str,
+    pub front: Front,
+    /// The facade's extent along the street (X, metres) and its side (+1 left, -1 right).
+    pub x_range: [f64; 2],
+    pub side: f64,
+}
+
+/// The facade centre (3 m up) of building `b` projects into at least two of `views`.
+fn facade_seen(b: &Building, views: &[(Placement, Camera)]) -> bool {
+    let y = match b.front {
+        Front::NegY => b.min[1],
+        Front::PosY => b.max[1],
+        Front::NegX => b.min[1].max(-5.0).min(5.0),
+        Front::PosX => b.max[1].max(-5.0).min(5.0),
+    };
+    let centre = V3::new((b.min[0] + b.max[0]) / 2.0, y, 3.0);
+    let inside = |cam: &Camera| cam.project(&centre).is_some_and(|(u, v, _)| u >= 0.0 && v >= 0.0 && u < cam.width as f64 && v < cam.height as f64);
+    views.iter().filter(|(_, cam)| inside(cam)).count() >= 2
+}
+
+/// The street at a later survey: two facades of the side rows (one on each side) that
+/// both walks see (the centre in at least two views of each of `before` and `after`)
+/// repainted, with a new wall, trim, windows and shop front on the same box; everything
+/// else as it was. Deterministic in the seed and the walks.
+pub fn change_scene(scene: &mut Scene, before: &[(Placement, Camera)], after: &[(Placement, Camera)]) -> Vec<SceneChange> {
+    let mut rng = ChaCha8Rng::seed_from_u64(scene.seed ^ 0x0063_6861_6e67_6564);
+    let mut changes = Vec::new();
+    for front in [Front::NegY, Front::PosY] {
+        let candidates: Vec<usize> = (0..scene.buildings.len())
+            .filter(|&b| {
+                let x = &scene.buildings[b];
+                x.front == front && x.max[1] - x.min[1] <= 13.0 && facade_seen(x, before) && facade_seen(x, after)
+            })
+            .collect();
+        if candidates.is_empty() {
+            continue;
+        }
+        let b = candidates[rng.random_range(0..candidates.len())];
+        let old = scene.buildings[b].clone();
+        // Redraw until the wall itself looks different (kind or colour).
+        let mut new = make_building(&mut rng, old.min, old.max, old.front);
+        while new.kind == old.kind && (0..3).map(|k| (new.wall[k] - old.wall[k]).abs()).sum::<f64>() < 0.15 {
+            new = make_building(&mut rng, old.min, old.max, old.front);
+        }
+        scene.buildings[b] = new;
+        let side = if front == Front::NegY { 1.0 } else { -1.0 };
+        changes.push(SceneChange { building: b, what: "repainted", front, x_range: [old.min[0], old.max[0]], side });
+    }
+    changes
+}
+
 /// Parameters of the camera paths.
 #[derive(Clone, Debug)]
 pub struct CameraPlan {
@@ -523,7 +579,14 @@ fn lane_y(lane: i32, jitter: f64) -> f64 {
 /// Mapping cameras: a walk along the street with smoothly varying lateral position,
 /// yaw (within +-40 degrees of the street direction), pitch and roll.
 pub fn mapping_cameras(scene: &Scene, plan: &CameraPlan) -> Vec<(Placement, Camera)> {
-    let mut rng = ChaCha8Rng::seed_from_u64(scene.seed ^ 0x006d_6170_7069_6e67);
+    survey_cameras(scene, plan, 1)
+}
+
+/// The mapping walk of survey `survey` (1 for the map's own, `map_NNN.png`; a later
+/// survey walks the same street from other viewpoints, `surveyS_NNN.png`).
+pub fn survey_cameras(scene: &Scene, plan: &CameraPlan, survey: u32) -> Vec<(Placement, Camera)> {
+    let salt = if survey <= 1 { 0 } else { 0x0073_7572_7665_7900 + survey as u64 };
+    let mut rng = ChaCha8Rng::seed_from_u64(scene.seed ^ 0x006d_6170_7069_6e67 ^ salt);
     let n = plan.mapping;
     let length = (2.5 * (n.max(2) - 1) as f64).min(34.0);
     let step = if n > 1 { length / (n - 1) as f64 } else { 0.0 };
@@ -540,7 +603,7 @@ pub fn mapping_cameras(scene: &Scene, plan: &CameraPlan) -> Vec<(Placement, Came
         let yaw = (-(lane as f64) * 10.0 + 30.0 * (ph_yaw + 0.55 * fi).sin() + rng.random_range(-4.0..4.0)).clamp(-40.0, 40.0);
         let pitch = 3.0 + 3.5 * (0.7 * fi + 1.0).sin() + rng.random_range(-1.0..1.0);
         let roll = rng.random_range(-1.5..1.5);
-        let name = format!("map_{i:03}.png");
+        let name = if survey <= 1 { format!("map_{i:03}.png") } else { format!("survey{survey}_{i:03}.png") };
         let cam = Camera::look(plan.width, plan.height, p, yaw, pitch, roll);
         out.push((Placement { name, position: p.into(), yaw_deg: yaw, pitch_deg: pitch, roll_deg: roll }, cam));
     }

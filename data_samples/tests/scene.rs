@@ -382,3 +382,42 @@ fn images_have_texture_everywhere_but_the_sky() {
     eprintln!("flat blocks {flat} of {blocks}");
     assert!((flat as f64) < 0.2 * blocks as f64, "{flat} of {blocks} blocks are flat");
 }
+
+#[test]
+fn a_later_survey_repaints_two_facades_and_walks_other_viewpoints() {
+    let original = build_scene(7);
+    let mut changed = build_scene(7);
+    let o = Options { survey: 2, ..Options::default() };
+    let (survey1, _) = cameras(&original, &Options::default());
+    let (survey2, _) = cameras(&original, &o);
+    let changes = change_scene(&mut changed, &survey1, &survey2);
+    assert_eq!(changes.len(), 2, "{changes:?}");
+    assert!(changes.iter().any(|c| c.side > 0.0) && changes.iter().any(|c| c.side < 0.0), "one facade on each side");
+    for (b, (x, y)) in original.buildings.iter().zip(&changed.buildings).enumerate() {
+        assert_eq!((x.min, x.max, x.front), (y.min, y.max, y.front), "building {b} keeps its box");
+        let repainted = changes.iter().any(|c| c.building == b);
+        let same = x.wall == y.wall && x.kind == y.kind && x.seed == y.seed;
+        assert_eq!(same, !repainted, "building {b}");
+    }
+    // Each repainted facade faces both walks: its centre projects into views of each.
+    for c in &changes {
+        let b = &changed.buildings[c.building];
+        let y = if c.side > 0.0 { b.min[1] } else { b.max[1] };
+        let centre = V3::new((b.min[0] + b.max[0]) / 2.0, y, 3.0);
+        for (survey, views) in [(1, &survey1), (2, &survey2)] {
+            let seen = views.iter().any(|(_, cam)| cam.project(&centre).is_some_and(|(u, v, z)| z > 0.0 && u >= 0.0 && v >= 0.0 && u < cam.width as f64 && v < cam.height as f64));
+            assert!(seen, "building {} is seen by no view of survey {survey}", c.building);
+        }
+    }
+    assert!(survey2.iter().all(|(p, _)| p.name.starts_with("survey2_")));
+    assert!(survey1.iter().zip(&survey2).all(|((a, _), (b, _))| a.position != b.position), "other viewpoints");
+
+    let (_t, dir) = tmpdir("survey2");
+    generate(&dir, &Options { survey: 2, ..small() }).unwrap();
+    let json: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("changes.json")).unwrap()).unwrap();
+    assert_eq!(json["changes"].as_array().unwrap().len(), 2, "{json}");
+    assert!(std::fs::read_dir(dir.join("mapping")).unwrap().all(|e| e.unwrap().file_name().to_string_lossy().starts_with("survey2_")));
+    // A later run of survey 1 into the same folder leaves no ground truth of changes behind.
+    generate(&dir, &small()).unwrap();
+    assert!(!dir.join("changes.json").exists());
+}
