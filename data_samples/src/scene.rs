@@ -490,8 +490,8 @@ fn facade_seen(b: &Building, views: &[(Placement, Camera)]) -> bool {
     let y = match b.front {
         Front::NegY => b.min[1],
         Front::PosY => b.max[1],
-        Front::NegX => b.min[1].max(-5.0).min(5.0),
-        Front::PosX => b.max[1].max(-5.0).min(5.0),
+        Front::NegX => b.min[1].clamp(-5.0, 5.0),
+        Front::PosX => b.max[1].clamp(-5.0, 5.0),
     };
     let centre = V3::new((b.min[0] + b.max[0]) / 2.0, y, 3.0);
     let inside = |cam: &Camera| cam.project(&centre).is_some_and(|(u, v, _)| u >= 0.0 && v >= 0.0 && u < cam.width as f64 && v < cam.height as f64);
