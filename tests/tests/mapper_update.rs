@@ -150,3 +150,27 @@ fn an_update_with_photos_of_another_place_leaves_the_map_unchanged() {
     assert!(!o.status.success() && e.contains("none of the 4 new images could be registered") && e.contains("not changed"), "{e}");
     assert_eq!(std::fs::read(&map).unwrap(), original);
 }
+
+#[test]
+fn a_later_survey_with_repainted_facades_and_moved_cars_registers_into_the_map() {
+    let dir = temp_dir("update-survey2");
+    let (first, second) = (dir.path().join("survey1"), dir.path().join("survey2"));
+    synthetic_scene(&first, &["--seed", "7", "--no-depth-preview"]);
+    synthetic_scene(&second, &["--seed", "7", "--survey", "2", "--no-depth-preview"]);
+    let map = dir.path().join("map.db");
+    let o = run("mapper", &["build", "--images", s(&first.join("mapping")), "--out", s(&map), "--features", "classic", "--intrinsics", s(&first.join("intrinsics.txt")), "--poses", s(&first.join("mapping_poses.txt")), "--quiet"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let updated = dir.path().join("updated.db");
+    let o = run("mapper", &["update", s(&map), "--add", s(&second.join("mapping")), "--intrinsics", s(&second.join("intrinsics.txt")), "--out", s(&updated), "--quiet"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let (before, after) = (MapBundle::open(&map).unwrap(), MapBundle::open(&updated).unwrap());
+    assert!(before.images.iter().zip(&after.images).all(|(a, b)| a.pose == b.pose), "the map did not move");
+    let truth = read_poses(&second.join("mapping_poses.txt")).unwrap();
+    assert_eq!(after.images.len(), before.images.len() + truth.len());
+    for im in &after.images[before.images.len()..] {
+        let pose = im.pose.unwrap_or_else(|| panic!("{} was not registered", im.name));
+        let (dp, dr) = (pose.position_error(&truth[&im.name]), pose.rotation_error_deg(&truth[&im.name]));
+        println!("{}: {dp:.4} m, {dr:.3} deg from the survey", im.name);
+        assert!(dp < 0.1 && dr < 1.0, "{}: {dp} m, {dr} deg", im.name);
+    }
+}
