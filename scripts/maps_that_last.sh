@@ -16,6 +16,8 @@
 #   scripts/maps_that_last.sh [WORK_DIR]   (default ./maps_that_last)
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+# shellcheck source=split_images.sh
+source "$root/scripts/split_images.sh"
 work="$(mkdir -p "${1:-$root/maps_that_last}" && cd "${1:-$root/maps_that_last}" && pwd)"
 scene="${SEMLOC_SHARED_DIR:-$root/../shared}/data/strecha/Herz-Jesus-P25"
 models="${SEMLOC_SHARED_DIR:-$root/../shared}/models"
@@ -24,15 +26,12 @@ localizer="$root/target/release/localizer"
 [ -x "$mapper" ] || { echo "maps_that_last: build first (scripts/setup.sh)" >&2; exit 1; }
 cd "$work"
 
-new="0002.jpg 0007.jpg 0012.jpg 0017.jpg 0022.jpg"
 surveyed5="0000.jpg 0006.jpg 0012.jpg 0018.jpg 0024.jpg"
-rm -rf all25 old20 new5
-mkdir -p all25 old20 new5
-for f in "$scene"/images/*.jpg; do
-  n="$(basename "$f")"
-  ln -s "$f" "all25/$n"
-  if [[ " $new " == *" $n "* ]]; then ln -s "$f" "new5/$n"; else ln -s "$f" "old20/$n"; fi
-done
+# The 5 new photos are those whose index % 5 == 2 (0002, 0007, 0012, 0017, 0022).
+split_images "$scene/images" old20 new5 5 2 "$scene/poses.txt" new5_gt.txt
+new="$(ls new5 | tr '\n' ' ' | sed 's/ $//')"
+rm -rf all25 && mkdir -p all25
+for f in "$scene"/images/*.jpg; do ln -s "$f" all25/; done
 pick() { grep -E "^($(echo "$1" | tr ' ' '|' | sed 's/\./\\./g')) " "$2"; }
 drop() { grep -v -E "^($(echo "$1" | tr ' ' '|' | sed 's/\./\\./g')) " "$2"; }
 build() { "$mapper" build --images "$1" --intrinsics "$scene/intrinsics.txt" --models "$models" --out "$2" --report "$2.json" --quiet; }
@@ -66,7 +65,6 @@ build old20 old20.db
 "$mapper" export-poses updated.db --out updated_poses.txt
 echo "kept poses identical: $(comm -12 <(sort old20_poses.txt) <(sort updated_poses.txt) | wc -l) of $(wc -l < old20_poses.txt) lines"
 drop "$new" "$scene/poses.txt" > old20_gt.txt
-pick "$new" "$scene/poses.txt" > new5_gt.txt
 for map in updated all25; do
   "$mapper" align "$map.db" --poses old20_gt.txt --out "${map}_surveyed.db" > /dev/null
   "$mapper" export-poses "${map}_surveyed.db" --out "${map}_surveyed_poses.txt"

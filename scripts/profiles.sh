@@ -14,6 +14,8 @@
 #   scripts/profiles.sh [OUT_DIR]     (default: ./profiles; about 20 minutes here)
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+# shellcheck source=split_images.sh
+source "$root/scripts/split_images.sh"
 out="${1:-$root/profiles}"
 shared_models="${SEMLOC_MODELS:-$root/../shared/models}"
 scene="$root/../shared/data/strecha/Herz-Jesus-P25"
@@ -29,18 +31,7 @@ if [ ! -f "$models/models.toml" ]; then
     --images "$root/../shared/data/sacre_coeur" > "$out/quantize.txt" 2> "$out/quantize.log"
 fi
 
-rm -rf "$out/db" "$out/query" && mkdir -p "$out/db" "$out/query"
-: > "$out/query_poses.txt"
-i=0
-for img in $(ls "$scene/images" | sort); do
-  if [ $((i % 5)) = 2 ]; then
-    ln -s "$scene/images/$img" "$out/query/"
-    grep "^$img " "$scene/poses.txt" >> "$out/query_poses.txt"
-  else
-    ln -s "$scene/images/$img" "$out/db/"
-  fi
-  i=$((i + 1))
-done
+split_images "$scene/images" "$out/db" "$out/query" 5 2 "$scene/poses.txt" "$out/query_poses.txt"
 
 build() {  # build PROFILE SIZE MAP: a map from an empty cache, its report beside it
   rm -f "$out/cache_$1_$2.sqlite"

@@ -21,6 +21,8 @@ set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 # shellcheck source=configs.sh
 source "$root/scripts/configs.sh"
+# shellcheck source=split_images.sh
+source "$root/scripts/split_images.sh"
 work="${1:-$root/strecha}"
 shift || true
 size=1024
@@ -58,18 +60,7 @@ for scene in "${scenes[@]}"; do
   src="$data/$scene"
   [ -d "$src/images" ] || { echo "strecha.sh: no scene $src" >&2; exit 2; }
   dir="$work/$scene"
-  rm -rf "$dir/db" "$dir/query" && mkdir -p "$dir/db" "$dir/query"
-  : > "$dir/query_poses.txt"
-  i=0
-  for img in $(ls "$src/images" | sort); do
-    if [ $((i % 3)) = 1 ]; then
-      ln -s "$src/images/$img" "$dir/query/"
-      grep "^$img " "$src/poses.txt" >> "$dir/query_poses.txt"
-    else
-      ln -s "$src/images/$img" "$dir/db/"
-    fi
-    i=$((i + 1))
-  done
+  split_images "$src/images" "$dir/db" "$dir/query" 3 1 "$src/poses.txt" "$dir/query_poses.txt"
   # shellcheck disable=SC2086
   "$bin/mapper" build --images "$dir/db" --out "$dir/map_$tag.db" --models "$models" --features "$features" \
     --max-image-size "$size" --intrinsics "$src/intrinsics.txt" --poses "$src/poses.txt" \

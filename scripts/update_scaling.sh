@@ -10,21 +10,17 @@
 #   scripts/update_scaling.sh [WORK_DIR]   (default ./update_scaling)
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+# shellcheck source=split_images.sh
+source "$root/scripts/split_images.sh"
 work="$(mkdir -p "${1:-$root/update_scaling}" && cd "${1:-$root/update_scaling}" && pwd)"
 bin="$root/target/release"
 [ -x "$bin/mapper" ] || { echo "update_scaling: build first (scripts/setup.sh)" >&2; exit 1; }
 cd "$work"
 
 [ -f scene/intrinsics.txt ] || "$bin/make-scene" --out scene --seed 7 --mapping 210 --queries 8 --no-depth-preview
-rm -rf old200 new10 all210
-mkdir -p old200 new10 all210
-k=0
-for f in scene/mapping/*.png; do
-  n="$(basename "$f")"
-  ln -s "$work/$f" "all210/$n"
-  if [ $((k % 21)) -eq 10 ]; then ln -s "$work/$f" "new10/$n"; else ln -s "$work/$f" "old200/$n"; fi
-  k=$((k + 1))
-done
+split_images "$work/scene/mapping" old200 new10 21 10
+rm -rf all210 && mkdir -p all210
+for f in "$work"/scene/mapping/*.png; do ln -s "$f" all210/; done
 build() { "$bin/mapper" build --images "$1" --features classic --intrinsics scene/intrinsics.txt --out "$2" --report "$2.json" --quiet; }
 seconds() { grep -o "\"$2\": [0-9.]*" "$1" | head -n1 | awk '{printf "%.1f", $2}'; }
 
