@@ -68,7 +68,7 @@ pub fn run(args: AlignArgs) -> Result<()> {
         "aligned {} to {} surveyed {} ({inliers} inliers within {:.4}; references span {:.4}): scale {:.6}, wrote {}",
         args.bundle.display(),
         record.residuals.len(),
-        record.reference.replace('_', " "),
+        record.reference,
         record.inlier_threshold,
         record.reference_extent,
         record.scale,

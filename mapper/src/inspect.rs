@@ -110,7 +110,7 @@ fn write_lineage(out: &mut impl Write, lineage: &[shared::bundle::LineageEntry])
         if let Some(a) = &step.alignment {
             let inliers = a.residuals.iter().filter(|r| r.inlier).collect::<Vec<_>>();
             let worst = inliers.iter().map(|r| r.residual).fold(0.0, f64::max);
-            line += &format!(", to {} {} ({} of {} inliers, largest inlier residual {worst:.4}, scale {:.6})", a.residuals.len(), a.reference.replace('_', " "), inliers.len(), a.residuals.len(), a.scale);
+            line += &format!(", to {} {} ({} of {} inliers, largest inlier residual {worst:.4}, scale {:.6})", a.residuals.len(), a.reference, inliers.len(), a.residuals.len(), a.scale);
         }
         writeln!(out, "{line}")?;
     }

@@ -9,7 +9,7 @@ use std::path::PathBuf;
 use anyhow::{bail, ensure, Context, Result};
 use clap::Args;
 
-use shared::bundle::{LineageEntry, LineageOperation, MapBundle, ModelRecord};
+use shared::bundle::{LineageEntry, LineageOperation, MapBundle};
 use shared::camera::{read_intrinsics, Camera};
 use shared::cli;
 use shared::image::file_name;
@@ -110,7 +110,7 @@ pub fn run(args: UpdateArgs) -> Result<()> {
     let catalog = ModelCatalog::resolve_dir(args.models.as_deref()).map(|d| ModelCatalog::load(&d)).transpose()?;
     let settings = MapSettings { images_folder: old.config.images_folder.clone(), extraction: old.config.extraction(), pairs: old.config.pairs.parse::<PairSelection>().map_err(anyhow::Error::msg)?, vlad_words: old.config.vlad_words };
     let models = MappingModels::load(catalog.as_ref(), &old.config.extractors, &settings.extraction)?;
-    check_same_models(&old, &models)?;
+    mapping::check_same_models(&old, &models)?;
     let out = args.out.clone().unwrap_or_else(|| args.bundle.clone());
     let cache = args.work.open_cache(&out)?;
     clock.done("load models");
@@ -219,30 +219,5 @@ pub fn run(args: UpdateArgs) -> Result<()> {
         report.held.points_changed
     ));
     say(format!("stage times: {}", clock.summary()));
-    Ok(())
-}
-
-/// The networks of the update describe images as the map's did: the same extractors
-/// (fingerprints: model file and settings) and the same segmentation, depth and global
-/// descriptor models.
-fn check_same_models(old: &MapBundle, models: &MappingModels) -> Result<()> {
-    for (e, rec) in models.extractors.iter().zip(&old.extractors) {
-        ensure!(
-            e.fingerprint() == rec.fingerprint,
-            "extractor {} is not the one the map was built with (another model file, variant or settings): pass the models directory the map was built with",
-            rec.name
-        );
-    }
-    let key = |r: &ModelRecord| (r.task.clone(), r.name.clone(), r.sha256.clone(), r.variant.as_ref().map(|v| v.sha256.clone()));
-    let mut want: Vec<_> = old.models.iter().map(key).collect();
-    let mut have: Vec<_> = models.records.iter().map(key).collect();
-    want.sort();
-    have.sort();
-    ensure!(
-        want == have,
-        "the models directory does not hold the networks the map was built with (map: {}; here: {}): pass the models directory the map was built with",
-        old.models.iter().map(ModelRecord::describe).collect::<Vec<_>>().join(", "),
-        models.records.iter().map(ModelRecord::describe).collect::<Vec<_>>().join(", ")
-    );
     Ok(())
 }

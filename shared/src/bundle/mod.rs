@@ -189,9 +189,7 @@ pub enum LineageOperation {
 /// references it was fitted on and how well each agrees after it.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct AlignmentRecord {
-    /// `cameras` (surveyed camera poses) or `control_points` (surveyed 3D points with their
-    /// pixel observations).
-    pub reference: String,
+    pub reference: AlignmentReference,
     /// The file(s) the references came from.
     pub files: Vec<PathBuf>,
     pub scale: f64,
@@ -203,6 +201,27 @@ pub struct AlignmentRecord {
     /// The bounding-box diagonal of the references in the target frame.
     pub reference_extent: f64,
     pub residuals: Vec<AlignmentResidual>,
+}
+
+/// What an alignment was fitted on.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum AlignmentReference {
+    /// Surveyed camera poses (their centres).
+    #[default]
+    Cameras,
+    /// Surveyed 3D points with their pixel observations.
+    ControlPoints,
+}
+
+impl std::fmt::Display for AlignmentReference {
+    /// `cameras` or `control points`, for messages.
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            AlignmentReference::Cameras => "cameras",
+            AlignmentReference::ControlPoints => "control points",
+        })
+    }
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 
 use nalgebra::Vector3;
 
-use crate::bundle::{AlignmentRecord, AlignmentResidual, LineageEntry, LineageOperation, MapBundle};
+use crate::bundle::{AlignmentRecord, AlignmentReference, AlignmentResidual, LineageEntry, LineageOperation, MapBundle};
 use crate::estimators::{estimate_similarity, RansacOptions};
 use crate::geometry::{triangulate, Pose, Similarity};
 use crate::{Error, Result};
@@ -69,8 +69,7 @@ fn parse_numbers(fields: &[String]) -> Option<Vec<f64>> {
 /// Named positions known in both frames: the map's (`from`) and the survey's (`to`).
 #[derive(Clone, Debug, Default)]
 pub struct AlignmentReferences {
-    /// `cameras` or `control_points`.
-    pub kind: &'static str,
+    pub kind: AlignmentReference,
     pub files: Vec<PathBuf>,
     pub names: Vec<String>,
     pub from: Vec<Vector3<f64>>,
@@ -81,7 +80,7 @@ pub struct AlignmentReferences {
 
 /// The centres of the map's registered images that `surveyed` names.
 pub fn camera_references(bundle: &MapBundle, surveyed: &BTreeMap<String, Pose>, file: &Path) -> AlignmentReferences {
-    let mut refs = AlignmentReferences { kind: "cameras", files: vec![file.to_path_buf()], ..Default::default() };
+    let mut refs = AlignmentReferences { kind: AlignmentReference::Cameras, files: vec![file.to_path_buf()], ..Default::default() };
     let in_map: BTreeMap<&str, Option<Pose>> = bundle.images.iter().map(|im| (im.name.as_str(), im.pose)).collect();
     for (name, pose) in surveyed {
         match in_map.get(name.as_str()) {
@@ -100,7 +99,7 @@ pub fn camera_references(bundle: &MapBundle, surveyed: &BTreeMap<String, Pose>, 
 /// The control points triangulated in the map from their observations in registered
 /// images (at least two each).
 pub fn control_point_references(bundle: &MapBundle, points: &BTreeMap<String, Vector3<f64>>, observations: &[ControlObservation], files: &[PathBuf]) -> AlignmentReferences {
-    let mut refs = AlignmentReferences { kind: "control_points", files: files.to_vec(), ..Default::default() };
+    let mut refs = AlignmentReferences { kind: AlignmentReference::ControlPoints, files: files.to_vec(), ..Default::default() };
     let images: BTreeMap<&str, &crate::bundle::MapImage> = bundle.images.iter().map(|im| (im.name.as_str(), im)).collect();
     let mut views: BTreeMap<&str, Vec<(Pose, nalgebra::Vector2<f64>)>> = BTreeMap::new();
     let mut problems: BTreeMap<&str, Vec<String>> = BTreeMap::new();
@@ -163,24 +162,24 @@ pub fn fit_alignment(refs: &AlignmentReferences, inlier_threshold: Option<f64>) 
     if refs.names.len() < MIN_ALIGNMENT_REFERENCES {
         return Err(Error::Invalid(format!(
             "an alignment needs at least {MIN_ALIGNMENT_REFERENCES} {} known in both the map and the survey, but only {} are usable{unusable}",
-            refs.kind.replace('_', " "),
+            refs.kind,
             refs.names.len()
         )));
     }
     let reference_extent = extent(&refs.to);
     let threshold = inlier_threshold.unwrap_or(DEFAULT_INLIER_FRACTION * reference_extent);
     if !(threshold > 0.0 && threshold.is_finite()) {
-        return Err(Error::Invalid(format!("the {} all lie at one surveyed position; an alignment needs them spread out", refs.kind.replace('_', " "))));
+        return Err(Error::Invalid(format!("the {} all lie at one surveyed position; an alignment needs them spread out", refs.kind)));
     }
     let opts = RansacOptions { max_error_px: threshold, ..Default::default() };
     let report = estimate_similarity(&refs.from, &refs.to, &opts).ok_or_else(|| {
-        Error::Invalid(format!("the {} {} lie on a line (or at one point) in the map or the survey: a similarity needs 3 not on a line", refs.names.len(), refs.kind.replace('_', " ")))
+        Error::Invalid(format!("the {} {} lie on a line (or at one point) in the map or the survey: a similarity needs 3 not on a line", refs.names.len(), refs.kind))
     })?;
     if report.num_inliers < MIN_ALIGNMENT_REFERENCES {
         return Err(Error::Invalid(format!(
             "no similarity brings {MIN_ALIGNMENT_REFERENCES} of the {} {} within {threshold:.4} of their surveyed positions (best: {}); check the names and units, or pass a larger --max-error",
             refs.names.len(),
-            refs.kind.replace('_', " "),
+            refs.kind,
             report.num_inliers
         )));
     }
@@ -194,7 +193,7 @@ pub fn fit_alignment(refs: &AlignmentReferences, inlier_threshold: Option<f64>) 
         .collect();
     let q = sim.rotation.quaternion();
     let record = AlignmentRecord {
-        reference: refs.kind.to_string(),
+        reference: refs.kind,
         files: refs.files.clone(),
         scale: sim.scale,
         rotation: [q.w, q.i, q.j, q.k],
@@ -230,7 +229,7 @@ mod tests {
 
     fn refs(from: Vec<Vector3<f64>>, sim: &Similarity) -> AlignmentReferences {
         let to = from.iter().map(|p| sim.apply(p)).collect();
-        AlignmentReferences { kind: "cameras", names: (0..from.len()).map(|k| format!("c{k}")).collect(), from, to, ..Default::default() }
+        AlignmentReferences { kind: AlignmentReference::Cameras, names: (0..from.len()).map(|k| format!("c{k}")).collect(), from, to, ..Default::default() }
     }
 
     #[test]

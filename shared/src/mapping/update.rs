@@ -20,8 +20,8 @@
 
 use std::collections::{BTreeMap, BTreeSet};
 
-use super::to_colmap;
-use crate::bundle::MapBundle;
+use super::{to_colmap, MappingModels};
+use crate::bundle::{MapBundle, ModelRecord};
 use crate::colmap::{ColmapModel, ColmapPoint, INVALID_POINT3D_ID};
 use crate::{Error, Result};
 
@@ -65,6 +65,34 @@ pub fn plan_update(bundle: &MapBundle, remove: &[String], added: &[String]) -> R
         return Err(Error::Invalid(format!("{twice} is added twice")));
     }
     Ok(UpdatePlan { kept, removed: removed.into_iter().map(str::to_string).collect(), added: added.to_vec() })
+}
+
+/// The networks of an update describe images as the map's did: the same extractors
+/// (fingerprints: model file and settings, since the map's own images are described again
+/// from the cache) and the same segmentation, depth and global descriptor models.
+pub fn check_same_models(bundle: &MapBundle, models: &MappingModels) -> Result<()> {
+    for (e, rec) in models.extractors.iter().zip(&bundle.extractors) {
+        if e.fingerprint() != rec.fingerprint {
+            return Err(Error::Invalid(format!(
+                "extractor {} is not the one the map was built with (another model file, variant or settings): pass the models directory the map was built with",
+                rec.name
+            )));
+        }
+    }
+    let key = |r: &ModelRecord| (r.task.clone(), r.name.clone(), r.sha256.clone(), r.variant.as_ref().map(|v| v.sha256.clone()));
+    let mut want: Vec<_> = bundle.models.iter().map(key).collect();
+    let mut have: Vec<_> = models.records.iter().map(key).collect();
+    want.sort();
+    have.sort();
+    if want != have {
+        let describe = |records: &[ModelRecord]| records.iter().map(ModelRecord::describe).collect::<Vec<_>>().join(", ");
+        return Err(Error::Invalid(format!(
+            "the models directory does not hold the networks the map was built with (map: {}; here: {}): pass the models directory the map was built with",
+            describe(&bundle.models),
+            describe(&models.records)
+        )));
+    }
+    Ok(())
 }
 
 /// The old reconstruction as the update's start (see the module documentation), and how
