@@ -47,8 +47,8 @@ pub struct Options {
     pub depth_preview: bool,
     /// Also write `labels_color/<stem>.png` Cityscapes-coloured label previews.
     pub label_preview: bool,
-    /// 1: the map's survey. 2 or more: a later survey of the same street, two facades
-    /// repainted ([`scene::change_scene`], listed in `changes.json`), walked from other
+    /// 1: the map's survey. 2 or more: a later survey of the same street, up to two
+    /// facades (one per side) repainted ([`scene::change_scene`], listed in `changes.json`), walked from other
     /// viewpoints (`mapping/surveyS_NNN.png`) and queried anew.
     pub survey: u32,
 }

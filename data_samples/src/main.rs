@@ -32,8 +32,8 @@ struct Args {
     /// Also write labels_color/<stem>.png (Cityscapes palette) previews.
     #[arg(long)]
     label_preview: bool,
-    /// 2 (or more): a later survey of the same street, with two facades repainted (listed
-    /// in changes.json), walked from other viewpoints (mapping/survey2_NNN.png).
+    /// 2 (or more): a later survey of the same street, with up to two facades repainted
+    /// (one per side that both walks see well; listed in changes.json), walked from other viewpoints (mapping/survey2_NNN.png).
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
     survey: u32,
 }

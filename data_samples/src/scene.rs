@@ -485,22 +485,30 @@ pub struct SceneChange {
     pub side: f64,
 }
 
-/// The facade centre (3 m up) of building `b` projects into at least two of `views`.
+/// The facade centre (3 m up) of building `b` is seen well by at least two of `views`:
+/// inside the image, within 35 m, at most 70 deg from the facade's normal. (Inside the
+/// image alone let a facade that one walk sees only at a grazing angle along its own
+/// sidewalk be changed: its first survey had no 3D point on it, so the change could not
+/// be seen.)
 fn facade_seen(b: &Building, views: &[(Placement, Camera)]) -> bool {
-    let y = match b.front {
-        Front::NegY => b.min[1],
-        Front::PosY => b.max[1],
-        Front::NegX => b.min[1].clamp(-5.0, 5.0),
-        Front::PosX => b.max[1].clamp(-5.0, 5.0),
+    let (y, normal_y) = match b.front {
+        Front::NegY => (b.min[1], -1.0),
+        Front::PosY => (b.max[1], 1.0),
+        Front::NegX => (b.min[1].clamp(-5.0, 5.0), 0.0),
+        Front::PosX => (b.max[1].clamp(-5.0, 5.0), 0.0),
     };
     let centre = V3::new((b.min[0] + b.max[0]) / 2.0, y, 3.0);
-    let inside = |cam: &Camera| cam.project(&centre).is_some_and(|(u, v, _)| u >= 0.0 && v >= 0.0 && u < cam.width as f64 && v < cam.height as f64);
-    views.iter().filter(|(_, cam)| inside(cam)).count() >= 2
+    let seen_well = |(placement, cam): &(Placement, Camera)| {
+        let ray = V3::from(placement.position) - centre;
+        let inside = cam.project(&centre).is_some_and(|(u, v, _)| u >= 0.0 && v >= 0.0 && u < cam.width as f64 && v < cam.height as f64);
+        inside && ray.norm() <= 35.0 && normal_y * ray.y >= 0.342 * ray.norm()
+    };
+    views.iter().filter(|v| seen_well(v)).count() >= 2
 }
 
-/// The street at a later survey: two facades of the side rows (one on each side) that
-/// both walks see (the centre in at least two views of each of `before` and `after`)
-/// repainted, with a new wall, trim, windows and shop front on the same box; everything
+/// The street at a later survey: up to two facades of the side rows (one on each side,
+/// where a facade qualifies) that both walks see well ([`facade_seen`] for two views of
+/// each of `before` and `after`) repainted, with a new wall, trim, windows and shop front on the same box; everything
 /// else as it was. Deterministic in the seed and the walks.
 pub fn change_scene(scene: &mut Scene, before: &[(Placement, Camera)], after: &[(Placement, Camera)]) -> Vec<SceneChange> {
     let mut rng = ChaCha8Rng::seed_from_u64(scene.seed ^ 0x0063_6861_6e67_6564);

@@ -4,6 +4,7 @@
 
 mod align;
 mod build;
+mod changes;
 mod inspect;
 mod update;
 
@@ -26,6 +27,10 @@ enum Command {
     /// Change a map after a scene change without moving it: register new images into it
     /// (its poses and cameras fixed), retire removed ones and the points only they saw.
     Update(Box<update::UpdateArgs>),
+    /// Which parts of a map's scene a later map of the same place sees no more: per old
+    /// view the fraction of its points the new views should see but do not, changed areas,
+    /// a JSON report and pictures.
+    Changes(changes::ChangesArgs),
     /// Bring a map into a surveyed frame: a robust similarity fitted on surveyed cameras or
     /// ground control points, applied to every pose and point (residuals printed and stored).
     Align(align::AlignArgs),
@@ -61,6 +66,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::Build(args) => build::run(*args),
         Command::Align(args) => align::run(args),
+        Command::Changes(args) => changes::run(args),
         Command::Update(args) => update::run(*args),
         Command::Inspect { bundle, json } => inspect::inspect(&bundle, json),
         Command::ExportPoses { bundle, out } => inspect::export_poses(&bundle, &out),

@@ -44,6 +44,10 @@ pub struct UpdateArgs {
     /// `name MODEL width height params...` for new images, used as given.
     #[arg(long)]
     intrinsics: Option<PathBuf>,
+    /// Write what changed (changes.json and a picture per changed view, as `mapper
+    /// changes`) to this folder.
+    #[arg(long)]
+    changes: Option<PathBuf>,
     #[command(flatten)]
     work: WorkArgs,
 }
@@ -65,6 +69,9 @@ struct UpdateReport {
     pairs_matched: usize,
     /// Map images in at least one of those pairs (the others only carry their points).
     map_images_paired: usize,
+    /// What the new images no longer see of the map (`mapper changes`), when images were added.
+    changed_areas: Option<usize>,
+    changed_views: Vec<String>,
     stage_seconds: BTreeMap<String, f64>,
     total_seconds: f64,
 }
@@ -184,6 +191,19 @@ pub fn run(args: UpdateArgs) -> Result<()> {
     bundle.write(&out).with_context(|| format!("cannot write the updated bundle {}", out.display()))?;
     clock.done("write bundle");
 
+    // What changed: only with new registered images to ask.
+    let changes = if bundle.images[first_new..].iter().any(|im| im.pose.is_some()) {
+        let report = mapping::scene_changes(&old, &bundle, &mapping::ChangeSettings::default()).context("cannot tell what changed")?;
+        if let Some(dir) = &args.changes {
+            crate::changes::write_changes(&report, &old, dir)?;
+        }
+        say(crate::changes::summary(&report).trim_end().to_string());
+        Some(report)
+    } else {
+        None
+    };
+    clock.done("changes");
+
     let report = UpdateReport {
         bundle: out.clone(),
         parent_sha256,
@@ -197,6 +217,8 @@ pub fn run(args: UpdateArgs) -> Result<()> {
         held,
         pairs_matched: pairs.len(),
         map_images_paired: pairs.iter().flat_map(|&(i, j)| [i, j]).filter(|&i| i < first_new).collect::<std::collections::BTreeSet<usize>>().len(),
+        changed_areas: changes.as_ref().map(|c| c.areas.len()),
+        changed_views: changes.as_ref().map(|c| c.changed_views().map(|v| v.name.clone()).collect()).unwrap_or_default(),
         stage_seconds: clock.stages.iter().map(|(n, t)| (n.to_string(), *t)).collect(),
         total_seconds: clock.total_seconds(),
     };

@@ -23,6 +23,11 @@ pub fn load_rgb(path: &Path) -> Result<RgbImage> {
     decode_rgb(&bytes).map_err(fail)
 }
 
+/// Writes `image` as a PNG file, atomically ([`crate::files::write_atomically_with`]).
+pub fn save_png(image: &RgbImage, path: &Path) -> Result<()> {
+    crate::files::write_atomically_with(path, |tmp| image.save_with_format(tmp, ImageFormat::Png).map_err(|e| Error::Invalid(format!("cannot write {}: {e}", tmp.display()))))
+}
+
 /// [`load_rgb`] on the bytes of an image file.
 pub fn decode_rgb(bytes: &[u8]) -> std::result::Result<RgbImage, String> {
     let reader = ImageReader::new(std::io::Cursor::new(bytes)).with_guessed_format().map_err(|e| e.to_string())?;

@@ -75,6 +75,20 @@ pub fn depth_figure(query: &RgbImage, depth: &DepthMap, points: &[((f32, f32), R
     canvas
 }
 
+/// An image with points drawn on it in their colours (as a map image with the points
+/// that vanished in red and the kept ones in cyan, `mapper changes`), red drawn last
+/// so that the change stands out.
+pub fn points_figure(image: &RgbImage, points: &[((f32, f32), Rgb<u8>)]) -> RgbImage {
+    let mut canvas = image.clone();
+    let radius = (image.width().max(image.height()) / 320).max(2) as i32;
+    let mut ordered: Vec<&((f32, f32), Rgb<u8>)> = points.iter().collect();
+    ordered.sort_by_key(|p| p.1 == RED);
+    for ((x, y), colour) in ordered {
+        draw_filled_circle_mut(&mut canvas, (x.round() as i32, y.round() as i32), radius, *colour);
+    }
+    canvas
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -96,3 +110,4 @@ mod tests {
         assert_eq!(*fig.get_pixel(150, 25), CYAN);
     }
 }
+

@@ -20,10 +20,12 @@
 //! [`to_colmap`] turns a bundle back into a COLMAP model, with the same
 //! [`KeypointLayout`] as the build. [`fit_alignment`] and [`apply_alignment`] bring a
 //! finished map into a surveyed frame (`mapper align`); [`plan_update`], [`check_same_models`], [`kept_model`],
-//! [`new_pairs`], [`keep_anchored`] and [`hold_unchanged`] update a map without moving it (`mapper update`).
+//! [`new_pairs`], [`keep_anchored`] and [`hold_unchanged`] update a map without moving it (`mapper update`); [`scene_changes`] finds
+//! what changed between two maps of one place (`mapper changes`).
 
 mod align;
 mod calibrate;
+mod changes;
 mod images;
 mod keypoint_layout;
 mod pairs;
@@ -36,6 +38,7 @@ pub use align::{
     DEFAULT_INLIER_FRACTION, MIN_ALIGNMENT_REFERENCES,
 };
 pub use calibrate::calibrate_networks;
+pub use changes::{scene_changes, ChangeReport, ChangeSettings, ChangedArea, PointFate, ViewChange};
 pub use images::{describe_image, describe_images, read_image, DescribedImage, DescribedImages, ReadImage};
 pub use keypoint_layout::KeypointLayout;
 pub use pairs::{global_descriptors, match_images, select_pairs, GlobalDescriptors, PairSelection, DEFAULT_RETRIEVAL_PAIRS, EXHAUSTIVE_PAIRS_MAX_IMAGES};
