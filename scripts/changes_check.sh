@@ -71,6 +71,5 @@ for set in strecha/Herz-Jesus-P25 strecha/fountain-P11 sacre_coeur; do
   "$bin/mapper" build --images "$name/map_images" "${intrinsics[@]}" --models "$models" --out "$name/map.db" --cache "$name/cache.db" --quiet
   "$bin/mapper" update "$name/map.db" --add "$name/new_images" "${intrinsics[@]}" --models "$models" --out "$name/updated.db" --cache "$name/cache.db" --changes "$name/changes" --quiet
   echo "### $name"
-  "$bin/mapper" changes "$name/map.db" "$name/updated.db" | head -n 1
-  echo "changed areas: $(grep -c '"vanished_fraction"' "$name/changes/changes.json" || true) lines; $(ls "$name/changes" | grep -c _changes.png || true) changed views"
+  "$bin/mapper" changes "$name/map.db" "$name/updated.db" | grep -E "^(compared|[0-9]+ changed areas|changed area)"
 done

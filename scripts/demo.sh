@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# The main job on a fresh machine: set up, generate the synthetic street scene, build its
-# map with whatever models are available (the built-in `classic` extractor if none),
-# and print the bundle's statistics.
+# The main job on a fresh machine, both tools: set up, generate the synthetic street scene,
+# build its map (mapper, with whatever models are available; the built-in `classic`
+# extractor if none), inspect it, localize its held-out queries (localizer), evaluate them
+# against the scene's ground truth and write the pictures of every query.
 #
 #   scripts/demo.sh [WORK_DIR]      (default: ./demo)
 #
@@ -22,12 +23,24 @@ echo "demo: generating the synthetic scene in $work/scene"
 "$bin/make-scene" --out "$work/scene"
 
 args=(build --images "$work/scene/mapping" --out "$work/scene_map.db" --intrinsics "$work/scene/intrinsics.txt")
+query_args=()
 if [ -n "$models" ]; then
   echo "demo: models from $models"
-  args+=(--models "$models" --features r2d2,disk --max-image-size 640)
+  args+=(--models "$models")
+  query_args+=(--models "$models")
 else
   echo "demo: no models directory; using the built-in classic extractor"
   args+=(--features classic)
 fi
 "$bin/mapper" "${args[@]}"
 "$bin/mapper" inspect "$work/scene_map.db"
+
+echo
+echo "demo: localizing the $(ls "$work/scene/queries" | wc -l) held-out queries"
+"$bin/localizer" query --map "$work/scene_map.db" --images "$work/scene/queries" --intrinsics "$work/scene/queries_intrinsics.txt" \
+  ${query_args[@]+"${query_args[@]}"} --out "$work/query_poses.txt" --report "$work/query_report.json" --viz "$work/viz"
+echo "demo: poses in $work/query_poses.txt, per-query report in $work/query_report.json"
+echo "demo: pictures in $work/viz (<query>_scc.png: matches kept in cyan, removed by SCC in red; <query>_dcv.png: depth with DCV's verdicts)"
+echo
+echo "demo: the queries against the scene's ground truth (recall within metres, degrees)"
+"$bin/localizer" eval --poses "$work/query_poses.txt" --gt "$work/scene/queries_poses.txt" --thresholds "0.05,0.5;0.25,2;0.5,5"

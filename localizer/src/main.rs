@@ -3,6 +3,7 @@
 //!
 mod eval;
 mod query;
+mod serve;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -20,6 +21,9 @@ struct Cli {
 enum Command {
     /// Localize query images against a map bundle (retrieval, SCW, SCC, clustering, weighted RANSAC, DCV).
     Query(query::QueryArgs),
+    /// Serve localization over HTTP with the map and networks loaded once: POST /localize
+    /// (an image; JSON answer), GET /health, GET /metrics (Prometheus).
+    Serve(Box<serve::ServeArgs>),
     /// Fraction of ground-truth queries localized within (metres, degrees) thresholds.
     Eval {
         /// Estimated poses, `name qw qx qy qz tx ty tz` (world-to-camera). Several files
@@ -55,6 +59,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Query(args) => query::run(args),
+        Command::Serve(args) => serve::run(*args),
         Command::Eval { poses, gt, thresholds, json, row, align_to_map, relative } => eval::run(eval::EvalArgs {
             poses: &poses,
             gt: &gt,

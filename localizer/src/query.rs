@@ -15,36 +15,25 @@ use shared::model_runtime::{sha256_hex, ModelCatalog};
 use shared::network_cache::NetworkOutputCache;
 use shared::profile::Profile;
 
+/// The map, the networks and the settings a query runs with (`localizer query` and
+/// `localizer serve` alike).
 #[derive(Args, Debug)]
-pub struct QueryArgs {
+pub struct PipelineArgs {
     /// The map bundle built by `mapper build`.
     #[arg(long)]
     map: PathBuf,
-    /// A folder of query images, or image files.
-    #[arg(long, num_args = 1.., required = true)]
-    images: Vec<PathBuf>,
-    /// Poses of the localized queries, `name qw qx qy qz tx ty tz` (world-to-camera).
-    #[arg(long)]
-    out: PathBuf,
     /// `name MODEL width height params...` per query (else EXIF, else a default focal).
     #[arg(long)]
     intrinsics: Option<PathBuf>,
     /// Models directory (else SEMLOC_MODELS); needs the map's extractor models.
     #[arg(long)]
     models: Option<PathBuf>,
-    /// Per-query JSON report.
-    #[arg(long)]
-    report: Option<PathBuf>,
     /// Database images retrieved per query.
     #[arg(long)]
     top_k: Option<usize>,
     /// Stages to switch off (comma-separated).
     #[arg(long, value_delimiter = ',')]
     disable: Vec<Stage>,
-    /// Write pictures here: matches kept (cyan) and rejected by SCC (red) against the best
-    /// candidate, and the depth map beside the inliers coloured by DCV.
-    #[arg(long)]
-    viz: Option<PathBuf>,
     /// `accurate` (float networks, R2D2's full pyramid) or `fast` (the INT8 variants of
     /// the models directory, R2D2's pyramid only down to 0.7 of the query); --config and --set
     /// apply on top.
@@ -53,16 +42,41 @@ pub struct QueryArgs {
     /// TOML file with pipeline thresholds (see LocalizerConfig).
     #[arg(long)]
     config: Option<PathBuf>,
+    /// Override one threshold, `name=value` (the LocalizerConfig field names, e.g.
+    /// `--set dcv_threshold=2.5 --set scw_alpha2=2`); applied after --config.
+    #[arg(long = "set", value_name = "NAME=VALUE")]
+    overrides: Vec<String>,
+}
+
+impl PipelineArgs {
+    pub fn map_path(&self) -> &Path {
+        &self.map
+    }
+}
+
+#[derive(Args, Debug)]
+pub struct QueryArgs {
+    #[command(flatten)]
+    pipeline: PipelineArgs,
+    /// A folder of query images, or image files.
+    #[arg(long, num_args = 1.., required = true)]
+    images: Vec<PathBuf>,
+    /// Poses of the localized queries, `name qw qx qy qz tx ty tz` (world-to-camera).
+    #[arg(long)]
+    out: PathBuf,
+    /// Per-query JSON report.
+    #[arg(long)]
+    report: Option<PathBuf>,
+    /// Write pictures here: matches kept (cyan) and rejected by SCC (red) against the best
+    /// candidate, and the depth map beside the inliers coloured by DCV.
+    #[arg(long)]
+    viz: Option<PathBuf>,
     /// Cache of the networks' outputs (features, keypoint labels, depth, global
     /// descriptors), keyed by each query file's content: re-running the same queries with
     /// other settings (--set, --disable, --top-k) then runs no network. Off by default, so
     /// that timings are the networks' own.
     #[arg(long, value_name = "FILE")]
     cache: Option<PathBuf>,
-    /// Override one threshold, `name=value` (the LocalizerConfig field names, e.g.
-    /// `--set dcv_threshold=2.5 --set scw_alpha2=2`); applied after --config.
-    #[arg(long = "set", value_name = "NAME=VALUE")]
-    overrides: Vec<String>,
     #[arg(long)]
     quiet: bool,
 }
@@ -95,7 +109,7 @@ fn write_viz(dir: &Path, name: &str, query: &image::RgbImage, map: &MapIndex, de
     let stem = Path::new(name).file_stem().map(|s| s.to_string_lossy().replace('/', "_")).unwrap_or_default();
     if let Some(best) = details.best_candidate {
         let db = &map.bundle.images[best];
-        let db_path = map.bundle.config.images_folder.join(&db.name);
+        let db_path = map.bundle.image_paths().remove(&db.name).unwrap_or_else(|| map.bundle.config.images_folder.join(&db.name));
         let db_image = shared::image::load_rgb(&db_path).with_context(|| format!("the map's image {} is not readable", db_path.display()))?;
         let step = (details.best_matches.len() / VIZ_MAX_LINES).max(1);
         let lines: Vec<_> = details
@@ -125,7 +139,7 @@ fn write_viz(dir: &Path, name: &str, query: &image::RgbImage, map: &MapIndex, de
 }
 
 /// The settings: the profile's, then the `--config` file, then each `--set NAME=VALUE`.
-fn configuration(args: &QueryArgs) -> Result<LocalizerConfig> {
+fn configuration(args: &PipelineArgs) -> Result<LocalizerConfig> {
     let mut config = args.profile.localizer_config();
     if let Some(p) = &args.config {
         config
@@ -139,8 +153,45 @@ fn configuration(args: &QueryArgs) -> Result<LocalizerConfig> {
     Ok(config)
 }
 
+/// Everything a query runs with, loaded once.
+pub struct Pipeline {
+    pub map: MapIndex,
+    pub models: QueryModels,
+    pub config: LocalizerConfig,
+    pub disabled: BTreeSet<Stage>,
+    pub intrinsics: BTreeMap<String, shared::camera::Camera>,
+}
+
+impl Pipeline {
+    pub fn load(args: &PipelineArgs, cache: Option<NetworkOutputCache>) -> Result<Pipeline> {
+        let disabled: BTreeSet<Stage> = args.disable.iter().copied().collect();
+        let config = configuration(args)?;
+        let bundle = MapBundle::open(&args.map)?;
+        let catalog = ModelCatalog::resolve_dir(args.models.as_deref()).map(|d| ModelCatalog::load(&d)).transpose()?;
+        let models = QueryModels::for_map(&bundle, catalog.as_ref(), &config, !disabled.contains(&Stage::Dcv), cache)
+            .context("the map's models must be available to describe queries the same way (pass --models)")?;
+        let missing = models.missing_variants(config.network_precision);
+        if !missing.is_empty() {
+            eprintln!(
+                "warning: the models directory has no {} variant of {}: {} run in {} (scripts/quantize_models.py writes variants)",
+                config.network_precision.as_str(),
+                missing.join(", "),
+                if missing.len() == 1 { "it" } else { "they" },
+                models.records.iter().find(|r| missing.contains(&r.name)).map_or("float32", |r| r.precision.as_str())
+            );
+        }
+        let intrinsics = args.intrinsics.as_deref().map(read_intrinsics).transpose()?.unwrap_or_default();
+        Ok(Pipeline { map: MapIndex::new(bundle), models, config, disabled, intrinsics })
+    }
+
+    /// A run of this pipeline, with `intrinsics` for the queries' cameras.
+    pub fn run<'a>(&'a self, intrinsics: &'a BTreeMap<String, shared::camera::Camera>, viz: Option<&'a Path>) -> QueryRun<'a> {
+        QueryRun { map: &self.map, models: &self.models, config: &self.config, disabled: &self.disabled, intrinsics, viz }
+    }
+}
+
 /// What a query run needs besides the query.
-struct QueryRun<'a> {
+pub struct QueryRun<'a> {
     map: &'a MapIndex,
     models: &'a QueryModels,
     config: &'a LocalizerConfig,
@@ -152,12 +203,12 @@ struct QueryRun<'a> {
 /// A query that could not even be tried: its file is not a whole image, or its
 /// intrinsics do not fit it. Said even with --quiet; the command fails once the other
 /// queries are done.
-struct BadInput(String);
+pub struct BadInput(pub String);
 
 impl QueryRun<'_> {
     /// Localizes one query file. An error is a failure of the machinery (a network, the
     /// cache), which ends the command.
-    fn localize_file(&self, name: &str, path: &Path, bar: &indicatif::ProgressBar) -> Result<std::result::Result<(QueryReport, Option<shared::geometry::Pose>), BadInput>> {
+    pub fn localize_file(&self, name: &str, path: &Path, bar: &indicatif::ProgressBar) -> Result<std::result::Result<(QueryReport, Option<shared::geometry::Pose>), BadInput>> {
         let decode_started = std::time::Instant::now();
         let read = std::fs::read(path).map_err(|e| e.to_string()).and_then(|bytes| Ok((shared::image::decode_rgb(&bytes)?, bytes)));
         let decode_ms = decode_started.elapsed().as_secs_f64() * 1e3;
@@ -190,27 +241,10 @@ impl QueryRun<'_> {
 }
 
 pub fn run(args: QueryArgs) -> Result<()> {
-    let disabled: BTreeSet<Stage> = args.disable.iter().copied().collect();
-    let config = configuration(&args)?;
-    let bundle = MapBundle::open(&args.map)?;
-    let catalog = ModelCatalog::resolve_dir(args.models.as_deref()).map(|d| ModelCatalog::load(&d)).transpose()?;
     let cache = args.cache.as_deref().map(NetworkOutputCache::open).transpose()?;
-    let models = QueryModels::for_map(&bundle, catalog.as_ref(), &config, !disabled.contains(&Stage::Dcv), cache)
-        .context("the map's models must be available to describe queries the same way (pass --models)")?;
-    let missing = models.missing_variants(config.network_precision);
-    if !missing.is_empty() {
-        eprintln!(
-            "warning: the models directory has no {} variant of {}: {} run in {} (scripts/quantize_models.py writes variants)",
-            config.network_precision.as_str(),
-            missing.join(", "),
-            if missing.len() == 1 { "it" } else { "they" },
-            models.records.iter().find(|r| missing.contains(&r.name)).map_or("float32", |r| r.precision.as_str())
-        );
-    }
-    let map = MapIndex::new(bundle);
-    let intrinsics = args.intrinsics.as_deref().map(read_intrinsics).transpose()?.unwrap_or_default();
+    let pipeline = Pipeline::load(&args.pipeline, cache)?;
     let queries = query_paths(&args.images)?;
-    let run = QueryRun { map: &map, models: &models, config: &config, disabled: &disabled, intrinsics: &intrinsics, viz: args.viz.as_deref() };
+    let run = pipeline.run(&pipeline.intrinsics, args.viz.as_deref());
     let bar = shared::cli::bar(queries.len(), "localizing", args.quiet);
     let (mut lines, mut reports, mut bad_input) = (String::new(), Vec::new(), Vec::new());
     for (name, path) in &queries {

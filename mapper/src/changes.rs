@@ -42,7 +42,7 @@ pub fn run(args: ChangesArgs) -> Result<()> {
     if let Some(dir) = &args.out {
         write_changes(&report, &old, dir)?;
         if !args.json {
-            println!("wrote {} and {} pictures", dir.join("changes.json").display(), report.changed_views().count());
+            eprintln!("wrote {} and {} pictures", dir.join("changes.json").display(), report.changed_views().count());
         }
     }
     Ok(())

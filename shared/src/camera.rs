@@ -280,22 +280,26 @@ pub fn read_intrinsics(path: &Path) -> Result<BTreeMap<String, Camera>> {
     let mut out = BTreeMap::new();
     for (lineno, fields) in crate::files::read_records(path)? {
         let bad = |why: String| Error::Invalid(format!("{}:{lineno}: {why} (expected `name MODEL width height params...`)", path.display()));
-        if fields.len() < 5 {
+        if fields.is_empty() {
             return Err(bad("too few fields".into()));
         }
-        let model = CameraModel::from_name(&fields[1]).ok_or_else(|| {
-            bad(format!("unknown camera model '{}'; use one of SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV", fields[1]))
-        })?;
-        let width: u32 = fields[2].parse().map_err(|_| bad(format!("width '{}' is not a number", fields[2])))?;
-        let height: u32 = fields[3].parse().map_err(|_| bad(format!("height '{}' is not a number", fields[3])))?;
-        let params: Vec<f64> = fields[4..]
-            .iter()
-            .map(|f| f.parse::<f64>().map_err(|_| bad(format!("parameter '{f}' is not a number"))))
-            .collect::<Result<_>>()?;
-        let camera = Camera::new(model, width, height, params).map_err(|e| bad(e.to_string()))?;
+        let camera = parse_camera(&fields[1..]).map_err(bad)?;
         out.insert(fields[0].clone(), camera);
     }
     Ok(out)
+}
+
+/// A camera from the fields `MODEL width height params...` (an intrinsics line without
+/// its name); the reason when they do not make one.
+pub fn parse_camera(fields: &[String]) -> std::result::Result<Camera, String> {
+    if fields.len() < 4 {
+        return Err("too few fields".into());
+    }
+    let model = CameraModel::from_name(&fields[0]).ok_or_else(|| format!("unknown camera model '{}'; use one of SIMPLE_PINHOLE, PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV", fields[0]))?;
+    let width: u32 = fields[1].parse().map_err(|_| format!("width '{}' is not a number", fields[1]))?;
+    let height: u32 = fields[2].parse().map_err(|_| format!("height '{}' is not a number", fields[2]))?;
+    let params: Vec<f64> = fields[3..].iter().map(|f| f.parse::<f64>().map_err(|_| format!("parameter '{f}' is not a number"))).collect::<std::result::Result<_, _>>()?;
+    Camera::new(model, width, height, params).map_err(|e| e.to_string())
 }
 
 /// Writes cameras in the intrinsics file format.

@@ -28,6 +28,16 @@ pub fn save_png(image: &RgbImage, path: &Path) -> Result<()> {
     crate::files::write_atomically_with(path, |tmp| image.save_with_format(tmp, ImageFormat::Png).map_err(|e| Error::Invalid(format!("cannot write {}: {e}", tmp.display()))))
 }
 
+/// The width and height an image file's header announces, without decoding it (so that a
+/// file claiming 30,000 x 30,000 pixels can be refused before anything is allocated).
+pub fn image_dimensions(bytes: &[u8]) -> std::result::Result<(u32, u32), String> {
+    let reader = ImageReader::new(std::io::Cursor::new(bytes)).with_guessed_format().map_err(|e| e.to_string())?;
+    if reader.format().is_none() {
+        return Err("not a JPEG, PNG or TIFF image".into());
+    }
+    reader.into_dimensions().map_err(|e| e.to_string())
+}
+
 /// [`load_rgb`] on the bytes of an image file.
 pub fn decode_rgb(bytes: &[u8]) -> std::result::Result<RgbImage, String> {
     let reader = ImageReader::new(std::io::Cursor::new(bytes)).with_guessed_format().map_err(|e| e.to_string())?;

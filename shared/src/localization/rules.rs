@@ -126,6 +126,11 @@ impl SemanticRules {
 
     /// SCC for one match (query keypoint label, 3D point label). Unlabelled keypoints or
     /// points are kept (nothing to compare).
+    /// Whether these rules take `label` for an object that moves (its keypoints removed).
+    pub fn removes_dynamic(&self, label: u8) -> bool {
+        self.remove_dynamic.get(label as usize).copied().unwrap_or(false)
+    }
+
     pub fn check(&self, query_label: u8, point_label: u8) -> SccVerdict {
         if query_label == UNLABELED {
             return SccVerdict::Keep;

@@ -19,7 +19,8 @@
 //!    beside and far ahead of them look 85-95 % vanished without these tests); and no
 //!    point of either map lies in front of P in J near its projection (a parked car, a
 //!    tree, another building: P is occluded, not gone). Points the old map labels
-//!    as dynamic objects are not asked about: they are expected to move.
+//!    as dynamic objects are not asked about where its calibration says that class moves
+//!    (as SCC decides): they are expected to.
 //! 2. **Seen**: the nearest neighbour of P's old descriptor (from that old view) among
 //!    all the keypoints of J, of the same extractor, lies within the search radius of the
 //!    projection. No similarity threshold: a descriptor that still describes the place
@@ -73,7 +74,7 @@ pub struct ChangeSettings {
     pub occluder_radius_factor: f64,
     /// The radius of a neighbourhood, as a fraction of the scene scale ([`MapBundle::scene_scale`]).
     pub neighbourhood_fraction: f64,
-    /// The family-wise false-alarm rate of the cell test.
+    /// The family-wise false-alarm rate of the neighbourhood test.
     pub significance: f64,
     /// Fewest trials for a neighbourhood (or points for a view) to be judged at all.
     pub min_points: usize,
@@ -374,6 +375,11 @@ pub fn scene_changes(old: &MapBundle, new: &MapBundle, settings: &ChangeSettings
         .collect();
 
     let normals = surface_normals(old, &tracks, scale);
+    // A dynamic class counts as moving only where the map's calibration says so (as for
+    // SCC): espnet calls much of Herz-Jesus's facade "person", and those points are
+    // static, multi-view points of the map.
+    let rules = crate::localization::rules::SemanticRules::for_map(&old.labels, &old.network_calibration, Default::default(), &crate::localization::LocalizerConfig::default());
+    let moving = |label: u8| rules.removes_dynamic(label);
     let cos_max_angle = settings.max_view_angle_deg.to_radians().cos();
     let cos_max_incidence = settings.max_incidence_deg.to_radians().cos();
     // 1. Per new view and extractor, the points it expects: their projection and the
@@ -384,7 +390,7 @@ pub fn scene_changes(old: &MapBundle, new: &MapBundle, settings: &ChangeSettings
         .enumerate()
         .map(|(p, point)| {
             let mut out = Vec::new();
-            if old.labels.is_dynamic(point.label) {
+            if moving(point.label) {
                 return out;
             }
             for (v, view) in views.iter().enumerate() {
@@ -424,7 +430,7 @@ pub fn scene_changes(old: &MapBundle, new: &MapBundle, settings: &ChangeSettings
             out
         })
         .collect();
-    let points_dynamic = old.points.iter().filter(|p| old.labels.is_dynamic(p.label)).count();
+    let points_dynamic = old.points.iter().filter(|p| moving(p.label)).count();
 
     // 2. Per (view, extractor), every expected descriptor against all the view's keypoints:
     //    the point is seen when its nearest neighbour is at its projection.
@@ -508,16 +514,19 @@ pub fn scene_changes(old: &MapBundle, new: &MapBundle, settings: &ChangeSettings
     let judged: Vec<(usize, usize, usize, f64)> = asked
         .par_iter()
         .filter_map(|&p| {
-            let mut local: BTreeMap<(usize, usize), (usize, usize)> = BTreeMap::new();
-            for q in neighbours(p) {
-                for &(pair, seen) in &point_trials[q] {
-                    let t = local.entry(pair).or_default();
-                    t.0 += 1;
-                    t.1 += (!seen) as usize;
+            let count = |points: Vec<usize>| {
+                let mut counts: BTreeMap<(usize, usize), (usize, usize)> = BTreeMap::new();
+                for q in points {
+                    for &(pair, seen) in &point_trials[q] {
+                        let t = counts.entry(pair).or_default();
+                        t.0 += 1;
+                        t.1 += (!seen) as usize;
+                    }
                 }
-            }
+                counts
+            };
             let (mut n, mut misses, mut expected) = (0, 0, 0.0);
-            for (pair, (local_n, local_misses)) in local {
+            for (pair, (local_n, local_misses)) in count(neighbours(p)) {
                 let (pair_n, pair_misses) = per_pair[&pair];
                 if pair_n - local_n >= settings.min_points {
                     n += local_n;

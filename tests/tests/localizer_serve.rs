@@ -1,0 +1,268 @@
+//! `localizer serve` under load and bad input, on a real socket with the synthetic
+//! scene's map and the toolkit's networks: 4 concurrent clients send 200 requests, good
+//! queries mixed with empty bodies, single bytes, random bytes, a truncated JPEG, a PNG
+//! header announcing 30,000 x 30,000 pixels, a 1x1 image, a wrong content type and a
+//! camera line with the wrong parameter count. Every good query must get the pose
+//! `localizer query` gives for the same file (within 1e-9), every bad input a 4xx with a
+//! message naming the problem, the server must stay up and its resident memory must not
+//! grow; a full queue must be answered 503 at once. Prints the latency percentiles, the
+//! status histogram and the resident memory.
+
+mod common;
+use common::*;
+
+use std::collections::BTreeMap;
+use std::io::{BufRead, BufReader, Read, Write};
+use std::net::TcpStream;
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use shared::geometry::read_poses;
+
+/// One HTTP/1.1 request on a fresh connection, the image named by `X-Image-Name` when
+/// `name` is given: (status, body).
+fn request(address: &str, method: &str, path: &str, content_type: Option<&str>, name: Option<&str>, body: &[u8]) -> (u16, String) {
+    let mut head = format!("{method} {path} HTTP/1.1\r\nHost: {address}\r\nConnection: close\r\nContent-Length: {}\r\n", body.len());
+    if let Some(t) = content_type {
+        head += &format!("Content-Type: {t}\r\n");
+    }
+    if let Some(n) = name {
+        head += &format!("X-Image-Name: {n}\r\n");
+    }
+    head += "\r\n";
+    let mut stream = TcpStream::connect(address).expect("connect");
+    stream.set_read_timeout(Some(Duration::from_secs(300))).unwrap();
+    stream.write_all(head.as_bytes()).unwrap();
+    stream.write_all(body).unwrap();
+    let mut response = Vec::new();
+    stream.read_to_end(&mut response).unwrap();
+    let text = String::from_utf8_lossy(&response).into_owned();
+    let status = text.split_whitespace().nth(1).and_then(|s| s.parse().ok()).unwrap_or(0);
+    (status, text.split_once("\r\n\r\n").map(|(_, b)| b.to_string()).unwrap_or_default())
+}
+
+fn multipart(image: &[u8], camera: &str) -> (String, Vec<u8>) {
+    let boundary = "semlocboundary7f3a";
+    let mut body = Vec::new();
+    body.extend_from_slice(format!("--{boundary}\r\nContent-Disposition: form-data; name=\"image\"; filename=\"query.png\"\r\nContent-Type: image/png\r\n\r\n").as_bytes());
+    body.extend_from_slice(image);
+    body.extend_from_slice(format!("\r\n--{boundary}\r\nContent-Disposition: form-data; name=\"camera\"\r\n\r\n{camera}\r\n--{boundary}--\r\n").as_bytes());
+    (format!("multipart/form-data; boundary={boundary}"), body)
+}
+
+/// A PNG whose header announces `width` x `height` pixels, with a tiny IDAT.
+fn png_header_only(width: u32, height: u32) -> Vec<u8> {
+    let chunk = |kind: &[u8], data: &[u8]| {
+        let mut c = (data.len() as u32).to_be_bytes().to_vec();
+        c.extend_from_slice(kind);
+        c.extend_from_slice(data);
+        let mut h = crc32fast::Hasher::new();
+        h.update(kind);
+        h.update(data);
+        c.extend_from_slice(&h.finalize().to_be_bytes());
+        c
+    };
+    let mut ihdr = width.to_be_bytes().to_vec();
+    ihdr.extend_from_slice(&height.to_be_bytes());
+    ihdr.extend_from_slice(&[8, 2, 0, 0, 0]);
+    let mut png = b"\x89PNG\r\n\x1a\n".to_vec();
+    png.extend(chunk(b"IHDR", &ihdr));
+    png.extend(chunk(b"IDAT", &[0x78, 0x9c, 0x03, 0x00, 0x00, 0x00, 0x00, 0x01]));
+    png.extend(chunk(b"IEND", &[]));
+    png
+}
+
+fn resident_kib(pid: u32) -> u64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
+    status.lines().find(|l| l.starts_with("VmRSS:")).and_then(|l| l.split_whitespace().nth(1)).and_then(|v| v.parse().ok()).unwrap_or(0)
+}
+
+struct Server {
+    child: Child,
+    address: String,
+}
+
+impl Server {
+    fn start(map: &Path, intrinsics: &Path, queue: &str) -> Server {
+        let mut child = Command::new(binary("localizer"))
+            .args(["serve", "--map", s(map), "--models", s(&models()), "--intrinsics", s(intrinsics), "--listen", "127.0.0.1:0", "--queue", queue])
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("start the server");
+        let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
+        let address = loop {
+            let line = lines.next().expect("the server printed its address").unwrap();
+            if let Some(rest) = line.strip_prefix("listening on http://") {
+                break rest.split_whitespace().next().unwrap().to_string();
+            }
+        };
+        // Keep reading the log so that the server never blocks on a full pipe.
+        std::thread::spawn(move || for _ in lines.map_while(Result::ok) {});
+        Server { child, address }
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+    }
+}
+
+#[test]
+fn the_server_answers_as_localizer_query_under_load_and_bad_input() {
+    let dir = temp_dir("serve");
+    let scene = dir.path().join("scene");
+    synthetic_scene(&scene, &["--seed", "7", "--no-depth-preview", "--queries", "4"]);
+    let map = dir.path().join("map.db");
+    let o = run("mapper", &["build", "--images", s(&scene.join("mapping")), "--out", s(&map), "--models", s(&models()), "--intrinsics", s(&scene.join("intrinsics.txt")), "--poses", s(&scene.join("mapping_poses.txt")), "--quiet"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let intrinsics = scene.join("queries_intrinsics.txt");
+    let reference = dir.path().join("reference.txt");
+    let report = dir.path().join("reference.json");
+    let o = run("localizer", &["query", "--map", s(&map), "--models", s(&models()), "--images", s(&scene.join("queries")), "--intrinsics", s(&intrinsics), "--out", s(&reference), "--report", s(&report), "--quiet"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let reference = read_poses(&reference).unwrap();
+    let reports: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    let mut compute: Vec<f64> = reports.as_array().unwrap().iter().filter_map(|r| r["timings_ms"]["total"].as_f64()).collect();
+    compute.sort_by(f64::total_cmp);
+
+    let queries: Vec<(String, Vec<u8>)> = {
+        let mut names: Vec<String> = reference.keys().cloned().collect();
+        names.sort();
+        names.iter().map(|n| (n.clone(), std::fs::read(scene.join("queries").join(n)).unwrap())).collect()
+    };
+    assert!(!queries.is_empty(), "localizer query localized the queries");
+    let first = image::load_from_memory(&queries[0].1).unwrap();
+    let mut jpeg = Vec::new();
+    first.write_to(&mut std::io::Cursor::new(&mut jpeg), image::ImageFormat::Jpeg).unwrap();
+    let truncated = jpeg[..jpeg.len() / 3].to_vec();
+    let mut one_pixel = Vec::new();
+    image::RgbImage::new(1, 1).write_to(&mut std::io::Cursor::new(&mut one_pixel), image::ImageFormat::Png).unwrap();
+    let random: Vec<u8> = (0..4096u32).map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8).collect();
+    let (multipart_type, bad_camera) = multipart(&queries[0].1, "PINHOLE 640 480 576 576 320");
+    // (kind, content type, body, the words the message must contain)
+    let bad: Vec<(&str, &str, Vec<u8>, &str)> = vec![
+        ("empty body", "image/png", Vec::new(), "empty body"),
+        ("one byte", "image/png", vec![0x42], "not a JPEG, PNG or TIFF"),
+        ("random bytes", "application/octet-stream", random, "not a JPEG, PNG or TIFF"),
+        ("truncated JPEG", "image/jpeg", truncated, "truncated"),
+        ("decompression bomb", "image/png", png_header_only(30_000, 30_000), "30000 x 30000"),
+        ("1x1 image", "image/png", one_pixel, "1x1"),
+        ("wrong content type", "text/plain", queries[0].1.clone(), "content type text/plain"),
+        ("camera with 3 of 4 parameters", &multipart_type, bad_camera, "PINHOLE takes 4 parameters"),
+    ];
+
+    let server = Server::start(&map, &intrinsics, "8");
+    let pid = server.child.id();
+    let address = server.address.clone();
+
+    // Sequential good queries first: the latency of one request, with nothing queued.
+    let mut sequential = Vec::new();
+    for (name, bytes) in &queries {
+        let t = Instant::now();
+        let (status, body) = request(&address, "POST", "/localize", Some("image/png"), Some(name), bytes);
+        sequential.push(t.elapsed().as_secs_f64() * 1e3);
+        assert_eq!(status, 200, "{name}: {body}");
+    }
+    sequential.sort_by(f64::total_cmp);
+
+    // 200 requests from 4 clients: every tenth a good query, the others bad input in turn.
+    let total = 200;
+    let plan: Vec<usize> = (0..total).collect();
+    let rss_after_10 = std::sync::Mutex::new(0u64);
+    let done = std::sync::atomic::AtomicUsize::new(0);
+    let results: Vec<(usize, u16, String, f64)> = std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..4)
+            .map(|client| {
+                let (plan, queries, bad, address, done, rss_after_10) = (&plan, &queries, &bad, &address, &done, &rss_after_10);
+                scope.spawn(move || {
+                    let mut out = Vec::new();
+                    for &i in plan.iter().skip(client).step_by(4) {
+                        let t = Instant::now();
+                        let (status, body) = if i % 10 == 0 {
+                            let (name, bytes) = &queries[(i / 10) % queries.len()];
+                            request(address, "POST", "/localize", Some("image/png"), Some(name), bytes)
+                        } else {
+                            let (_, content_type, body, _) = &bad[i % bad.len()];
+                            request(address, "POST", "/localize", Some(content_type), None, body)
+                        };
+                        out.push((i, status, body, t.elapsed().as_secs_f64() * 1e3));
+                        if done.fetch_add(1, std::sync::atomic::Ordering::SeqCst) + 1 == 10 {
+                            *rss_after_10.lock().unwrap() = resident_kib(pid);
+                        }
+                    }
+                    out
+                })
+            })
+            .collect();
+        handles.into_iter().flat_map(|h| h.join().unwrap()).collect()
+    });
+    let rss_end = resident_kib(pid);
+    let rss_10 = *rss_after_10.lock().unwrap();
+
+    let mut histogram: BTreeMap<u16, usize> = BTreeMap::new();
+    let mut good_latency = Vec::new();
+    for (i, status, body, ms) in &results {
+        *histogram.entry(*status).or_default() += 1;
+        let answer: serde_json::Value = serde_json::from_str(body).unwrap_or_else(|_| panic!("request {i}: not JSON: {body}"));
+        if i % 10 == 0 {
+            good_latency.push(*ms);
+            assert_eq!(*status, 200, "request {i}: {body}");
+            let name = answer["name"].as_str().unwrap();
+            let expected = &reference[name];
+            let q: Vec<f64> = answer["pose"]["qvec"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+            let t: Vec<f64> = answer["pose"]["tvec"].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
+            for (a, b) in q.iter().zip(expected.qvec()).chain(t.iter().zip(expected.tvec())) {
+                assert!((a - b).abs() <= 1e-9, "{name}: served {a}, localizer query {b}");
+            }
+        } else {
+            let (kind, _, _, words) = &bad[i % bad.len()];
+            let failure = answer["failure"].as_str().unwrap_or("");
+            assert!((400..500).contains(status), "{kind}: status {status}: {body}");
+            assert!(failure.contains(words), "{kind}: the message '{failure}' does not name the problem ({words})");
+        }
+    }
+    good_latency.sort_by(f64::total_cmp);
+    let all: Vec<f64> = {
+        let mut v: Vec<f64> = results.iter().map(|r| r.3).collect();
+        v.sort_by(f64::total_cmp);
+        v
+    };
+    let pct = |v: &[f64], q: f64| v[((q * (v.len() - 1) as f64).round() as usize).min(v.len() - 1)];
+    println!("status histogram: {histogram:?}");
+    println!("latency of all 200 (ms): p50 {:.1}, p90 {:.1}, p99 {:.1}", pct(&all, 0.5), pct(&all, 0.9), pct(&all, 0.99));
+    println!("latency of the 20 good queries under load (ms, queueing included): p50 {:.1}, p90 {:.1}", pct(&good_latency, 0.5), pct(&good_latency, 0.9));
+    println!("one good query at a time (ms): p50 {:.1} over {}; localizer query's compute time per query: median {:.1}", pct(&sequential, 0.5), sequential.len(), pct(&compute, 0.5));
+    println!("server resident memory: {rss_10} KiB after 10 requests, {rss_end} KiB after 200");
+    assert_eq!(histogram.values().sum::<usize>(), total);
+
+    // Still up, and it says so.
+    let (status, body) = request(&address, "GET", "/health", None, None, b"");
+    assert_eq!(status, 200, "{body}");
+    let (status, metrics) = request(&address, "GET", "/metrics", None, None, b"");
+    assert!(status == 200 && metrics.contains("semloc_requests_total{status=\"200\"}") && metrics.contains("quantile=\"0.5\""), "{metrics}");
+    assert!(rss_end as f64 <= 1.10 * rss_10 as f64, "resident memory grew from {rss_10} KiB to {rss_end} KiB");
+    drop(server);
+
+    // A queue of one: of four simultaneous good queries, one is localized while one
+    // waits; the others find the queue full and are answered 503 at once.
+    let server = Server::start(&map, &intrinsics, "1");
+    let statuses: Vec<(u16, f64)> = std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..4)
+            .map(|_| {
+                let (address, bytes, queries) = (&server.address, &queries[0].1, &queries);
+                scope.spawn(move || {
+                    let t = Instant::now();
+                    let (status, _) = request(address, "POST", "/localize", Some("image/png"), Some(&queries[0].0), bytes);
+                    (status, t.elapsed().as_secs_f64() * 1e3)
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    println!("queue of one, four at once: {statuses:?}");
+    assert!(statuses.iter().any(|s| s.0 == 503), "{statuses:?}");
+    assert!(statuses.iter().filter(|s| s.0 == 200).count() >= 1, "{statuses:?}");
+    assert!(statuses.iter().all(|s| s.0 == 200 || s.0 == 503), "{statuses:?}");
+}
