@@ -215,7 +215,7 @@ fn work(pipeline: Pipeline, mut queue: mpsc::Receiver<Job>) {
     let hidden = indicatif::ProgressBar::hidden();
     while let Some(job) = queue.blocking_recv() {
         let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| -> Result<(StatusCode, Answer)> {
-            let path = dir.join(format!("{}", job.name));
+            let path = dir.join(&job.name);
             std::fs::write(&path, &job.bytes).with_context(|| format!("cannot write {}", path.display()))?;
             let mut intrinsics = pipeline.intrinsics.clone();
             if let Some(camera) = job.camera.clone() {
