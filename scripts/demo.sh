@@ -22,7 +22,8 @@ fi
 echo "demo: generating the synthetic scene in $work/scene"
 "$bin/make-scene" --out "$work/scene"
 
-args=(build --images "$work/scene/mapping" --out "$work/scene_map.db" --intrinsics "$work/scene/intrinsics.txt")
+# At the surveyed poses of the mapping images, so that the map is in the ground truth's frame.
+args=(build --images "$work/scene/mapping" --out "$work/scene_map.db" --intrinsics "$work/scene/intrinsics.txt" --poses "$work/scene/mapping_poses.txt")
 query_args=()
 if [ -n "$models" ]; then
   echo "demo: models from $models"
