@@ -384,29 +384,45 @@ fn images_have_texture_everywhere_but_the_sky() {
 }
 
 #[test]
-fn a_later_survey_repaints_two_facades_and_walks_other_viewpoints() {
+fn a_later_survey_repaints_facades_both_walks_see_well_and_walks_other_viewpoints() {
+    // Seeds 8 and 9 repaint one facade on each side; seed 7 only one (its left row has
+    // no facade that both walks see well).
+    for (seed, expected) in [(7, 1), (8, 2), (9, 2)] {
+        let mut changed = build_scene(seed);
+        let (survey1, _) = cameras(&changed, &Options { seed, ..Options::default() });
+        let (survey2, _) = cameras(&changed, &Options { seed, survey: 2, ..Options::default() });
+        let changes = change_scene(&mut changed, &survey1, &survey2);
+        assert_eq!(changes.len(), expected, "seed {seed}: {changes:?}");
+        assert!(changes.iter().filter(|c| c.side > 0.0).count() <= 1 && changes.iter().filter(|c| c.side < 0.0).count() <= 1, "at most one facade per side");
+    }
     let original = build_scene(7);
     let mut changed = build_scene(7);
     let o = Options { survey: 2, ..Options::default() };
     let (survey1, _) = cameras(&original, &Options::default());
     let (survey2, _) = cameras(&original, &o);
     let changes = change_scene(&mut changed, &survey1, &survey2);
-    assert_eq!(changes.len(), 2, "{changes:?}");
-    assert!(changes.iter().any(|c| c.side > 0.0) && changes.iter().any(|c| c.side < 0.0), "one facade on each side");
     for (b, (x, y)) in original.buildings.iter().zip(&changed.buildings).enumerate() {
         assert_eq!((x.min, x.max, x.front), (y.min, y.max, y.front), "building {b} keeps its box");
         let repainted = changes.iter().any(|c| c.building == b);
         let same = x.wall == y.wall && x.kind == y.kind && x.seed == y.seed;
         assert_eq!(same, !repainted, "building {b}");
     }
-    // Each repainted facade faces both walks: its centre projects into views of each.
+    // Each repainted facade is seen well by two views of each walk: its centre inside
+    // the image, within 35 m, at most 70 deg from the facade's normal.
     for c in &changes {
         let b = &changed.buildings[c.building];
         let y = if c.side > 0.0 { b.min[1] } else { b.max[1] };
         let centre = V3::new((b.min[0] + b.max[0]) / 2.0, y, 3.0);
         for (survey, views) in [(1, &survey1), (2, &survey2)] {
-            let seen = views.iter().any(|(_, cam)| cam.project(&centre).is_some_and(|(u, v, z)| z > 0.0 && u >= 0.0 && v >= 0.0 && u < cam.width as f64 && v < cam.height as f64));
-            assert!(seen, "building {} is seen by no view of survey {survey}", c.building);
+            let well = views
+                .iter()
+                .filter(|(p, cam)| {
+                    let ray = V3::from(p.position) - centre;
+                    let inside = cam.project(&centre).is_some_and(|(u, v, z)| z > 0.0 && u >= 0.0 && v >= 0.0 && u < cam.width as f64 && v < cam.height as f64);
+                    inside && ray.norm() <= 35.0 && -c.side * ray.y >= 70f64.to_radians().cos() * ray.norm()
+                })
+                .count();
+            assert!(well >= 2, "building {} is seen well by {well} views of survey {survey}", c.building);
         }
     }
     assert!(survey2.iter().all(|(p, _)| p.name.starts_with("survey2_")));
@@ -415,7 +431,11 @@ fn a_later_survey_repaints_two_facades_and_walks_other_viewpoints() {
     let (_t, dir) = tmpdir("survey2");
     generate(&dir, &Options { survey: 2, ..small() }).unwrap();
     let json: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("changes.json")).unwrap()).unwrap();
-    assert_eq!(json["changes"].as_array().unwrap().len(), 2, "{json}");
+    let mut small_scene = build_scene(small().seed);
+    let (small1, _) = cameras(&small_scene, &small());
+    let (small2, _) = cameras(&small_scene, &Options { survey: 2, ..small() });
+    let truth = change_scene(&mut small_scene, &small1, &small2);
+    assert_eq!(json["changes"].as_array().unwrap().len(), truth.len(), "{json}");
     assert!(std::fs::read_dir(dir.join("mapping")).unwrap().all(|e| e.unwrap().file_name().to_string_lossy().starts_with("survey2_")));
     // A later run of survey 1 into the same folder leaves no ground truth of changes behind.
     generate(&dir, &small()).unwrap();

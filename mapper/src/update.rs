@@ -192,13 +192,23 @@ pub fn run(args: UpdateArgs) -> Result<()> {
     clock.done("write bundle");
 
     // What changed: only with new registered images to ask.
+    // The map is written by now: a report that cannot be made is a warning, not a failure.
     let changes = if bundle.images[first_new..].iter().any(|im| im.pose.is_some()) {
-        let report = mapping::scene_changes(&old, &bundle, &mapping::ChangeSettings::default()).context("cannot tell what changed")?;
-        if let Some(dir) = &args.changes {
-            crate::changes::write_changes(&report, &old, dir)?;
+        match mapping::scene_changes(&old, &bundle, &mapping::ChangeSettings::default()) {
+            Ok(report) => {
+                if let Some(dir) = &args.changes {
+                    if let Err(e) = crate::changes::write_changes(&report, &old, dir) {
+                        eprintln!("warning: the change report could not be written to {}: {e:#}", dir.display());
+                    }
+                }
+                say(crate::changes::summary(&report).trim_end().to_string());
+                Some(report)
+            }
+            Err(e) => {
+                eprintln!("warning: cannot tell what changed: {e}");
+                None
+            }
         }
-        say(crate::changes::summary(&report).trim_end().to_string());
-        Some(report)
     } else {
         None
     };
