@@ -150,7 +150,7 @@ pub fn run(args: ServeArgs) -> Result<()> {
     let pipeline = Pipeline::load(&args.pipeline, None)?;
     let bundle = &pipeline.map.bundle;
     let health = serde_json::json!({
-        "map": args.pipeline_map().display().to_string(),
+        "map": args.pipeline.map_path().display().to_string(),
         "images": bundle.images.len(),
         "registered_images": bundle.images.iter().filter(|im| im.pose.is_some()).count(),
         "points": bundle.points.len(),
@@ -178,12 +178,6 @@ pub fn run(args: ServeArgs) -> Result<()> {
     let _ = worker.join();
     eprintln!("stopped");
     Ok(())
-}
-
-impl ServeArgs {
-    fn pipeline_map(&self) -> &std::path::Path {
-        self.pipeline.map_path()
-    }
 }
 
 async fn shutdown_signal() {

@@ -227,30 +227,58 @@ impl PixelGrid {
     }
 }
 
+/// Map points bucketed in cubes of the search radius, for the points within it of a place.
+struct PointGrid<'a> {
+    radius: f64,
+    points: &'a [crate::bundle::MapPoint],
+    cells: BTreeMap<[i64; 3], Vec<usize>>,
+}
+
+impl<'a> PointGrid<'a> {
+    /// The points `ids` of `points`.
+    fn new(points: &'a [crate::bundle::MapPoint], ids: impl Iterator<Item = usize>, radius: f64) -> Self {
+        let mut grid = PointGrid { radius, points, cells: BTreeMap::new() };
+        for i in ids {
+            let key = grid.key(&points[i].xyz);
+            grid.cells.entry(key).or_default().push(i);
+        }
+        grid
+    }
+
+    fn key(&self, x: &Vector3<f64>) -> [i64; 3] {
+        [(x.x / self.radius).floor() as i64, (x.y / self.radius).floor() as i64, (x.z / self.radius).floor() as i64]
+    }
+
+    /// The points within the radius of `x`, with their distances.
+    fn within(&self, x: &Vector3<f64>) -> impl Iterator<Item = (usize, f64)> + '_ {
+        let c = self.key(x);
+        let x = *x;
+        (0..27)
+            .filter_map(move |d| self.cells.get(&[c[0] + d / 9 - 1, c[1] + (d / 3) % 3 - 1, c[2] + d % 3 - 1]))
+            .flatten()
+            .map(move |&j| (j, (self.points[j].xyz - x).norm()))
+            .filter(|&(_, distance)| distance <= self.radius)
+    }
+
+    /// The number of occupied cubes: disjoint regions of the radius' size.
+    fn regions(&self) -> usize {
+        self.cells.len()
+    }
+}
+
 /// Per old point, the unit normal of the surface around it, facing the views that
 /// observe it: the direction of least spread of its nearest neighbours (the 30 nearest
 /// within 10 % of the scene scale; None with fewer than 10). Fewer neighbours fit the
 /// triangulation noise: on the synthetic street, the 10 nearest gave facade normals
 /// 15 deg off (median, 47 deg at the 90th percentile), the 30 nearest 4 deg (8 deg).
 fn surface_normals(bundle: &MapBundle, tracks: &[Vec<(usize, usize, usize)>], scale: f64) -> Vec<Option<Vector3<f64>>> {
-    let radius = 0.1 * scale;
-    let key = |x: &Vector3<f64>| [(x.x / radius).floor() as i64, (x.y / radius).floor() as i64, (x.z / radius).floor() as i64];
-    let mut grid: BTreeMap<[i64; 3], Vec<usize>> = BTreeMap::new();
-    for (i, p) in bundle.points.iter().enumerate() {
-        grid.entry(key(&p.xyz)).or_default().push(i);
-    }
+    let grid = PointGrid::new(&bundle.points, 0..bundle.points.len(), 0.1 * scale);
     bundle
         .points
         .par_iter()
         .enumerate()
         .map(|(i, p)| {
-            let c = key(&p.xyz);
-            let mut near: Vec<(f64, usize)> = Vec::new();
-            for d in 0..27 {
-                if let Some(cell) = grid.get(&[c[0] + d / 9 - 1, c[1] + (d / 3) % 3 - 1, c[2] + d % 3 - 1]) {
-                    near.extend(cell.iter().map(|&j| ((bundle.points[j].xyz - p.xyz).norm(), j)).filter(|&(dist, _)| dist <= radius));
-                }
-            }
+            let mut near: Vec<(f64, usize)> = grid.within(&p.xyz).map(|(j, distance)| (distance, j)).collect();
             near.sort_by(|a, b| a.0.total_cmp(&b.0));
             near.truncate(30);
             if near.len() < 10 {
@@ -308,13 +336,11 @@ pub fn scene_changes(old: &MapBundle, new: &MapBundle, settings: &ChangeSettings
         let (Some(&i), Some(pose)) = (old_names.get(im.name.as_str()), im.pose) else { continue };
         let Some(was) = old.images[i].pose else { continue };
         shared_images += 1;
-        let moved = (pose.center() - was.center()).norm();
-        if moved > 0.01 * scale || pose.rotation_error_deg(&was) > 0.5 {
+        let (moved, turned) = ((pose.center() - was.center()).norm(), pose.rotation_error_deg(&was));
+        if moved > 0.01 * scale || turned > 0.5 {
             return Err(Error::Invalid(format!(
-                "the two maps are not in one frame: {} is {:.3} (map units) and {:.2} deg from where the old map has it; update the old map (mapper update), or align the new one to the old one's poses (mapper export-poses OLD, then mapper align NEW --poses)",
-                im.name,
-                moved,
-                pose.rotation_error_deg(&was)
+                "the two maps are not in one frame: {} is {moved:.3} (map units) and {turned:.2} deg from where the old map has it; update the old map (mapper update), or align the new one to the old one's poses (mapper export-poses OLD, then mapper align NEW --poses)",
+                im.name
             )));
         }
     }
@@ -334,12 +360,13 @@ pub fn scene_changes(old: &MapBundle, new: &MapBundle, settings: &ChangeSettings
         tracks[o.point_id as usize].push((o.image as usize, o.extractor as usize, o.keypoint as usize));
     }
 
-    // Per new view: the search radius, and the depths of the points it observes.
+    // Per new view: the search radius, and what could hide a point from it.
     struct View<'a> {
         pose: crate::geometry::Pose,
         camera: &'a crate::camera::Camera,
         radius: f64,
-        /// (x, y, depth) of the new map's points this view observes, by pixel.
+        /// By pixel: the new map's points this view observes and the old map's points in
+        /// its image, with their depths in `occluder_depths`.
         occluders: PixelGrid,
         occluder_depths: Vec<f64>,
     }
@@ -487,21 +514,9 @@ pub fn scene_changes(old: &MapBundle, new: &MapBundle, settings: &ChangeSettings
     //    its own baseline). Balls rather than fixed cells: a sparse map (few points per
     //    facade) still fills one, and an edge between two facades splits none.
     let radius = settings.neighbourhood_fraction * scale;
-    let key = |x: &Vector3<f64>| [(x.x / radius).floor() as i64, (x.y / radius).floor() as i64, (x.z / radius).floor() as i64];
     let asked: Vec<usize> = (0..old.points.len()).filter(|&p| fates[p] != PointFate::NotCovered).collect();
-    let mut grid: BTreeMap<[i64; 3], Vec<usize>> = BTreeMap::new();
-    for &p in &asked {
-        grid.entry(key(&old.points[p].xyz)).or_default().push(p);
-    }
-    let neighbours = |p: usize| -> Vec<usize> {
-        let (x, c) = (&old.points[p].xyz, key(&old.points[p].xyz));
-        (0..27)
-            .filter_map(|d| grid.get(&[c[0] + d / 9 - 1, c[1] + (d / 3) % 3 - 1, c[2] + d % 3 - 1]))
-            .flatten()
-            .copied()
-            .filter(|&q| (old.points[q].xyz - x).norm() <= radius)
-            .collect()
-    };
+    let grid = PointGrid::new(&old.points, asked.iter().copied(), radius);
+    let neighbours = |p: usize| -> Vec<usize> { grid.within(&old.points[p].xyz).map(|(q, _)| q).collect() };
     let mut point_trials: Vec<Vec<((usize, usize), bool)>> = vec![Vec::new(); old.points.len()];
     let mut per_pair: BTreeMap<(usize, usize), (usize, usize)> = BTreeMap::new();
     for (&(p, v), &(i, seen)) in &trials {
@@ -541,7 +556,7 @@ pub fn scene_changes(old: &MapBundle, new: &MapBundle, settings: &ChangeSettings
     let baseline = all_misses as f64 / all_trials.max(1) as f64;
     // Overlapping balls are not independent tests: correct for the number of disjoint
     // regions of that size the asked points fill.
-    let per_test_significance = settings.significance / grid.len().max(1) as f64;
+    let per_test_significance = settings.significance / grid.regions().max(1) as f64;
     // A binomial at the neighbourhood's mean expected rate is wider than the sum of its
     // pairs' trials (a Poisson binomial), so the test errs on the side of no change.
     let marked: BTreeSet<usize> = judged
