@@ -15,10 +15,13 @@ in a small exchange format; this script turns them into a COLMAP model:
    epipolar check of each match (mode "triangulate")
 3. either incremental SfM (mode "incremental": the largest reconstruction is
    kept), triangulation at fixed, known poses and intrinsics (mode
-   "triangulate"), or the incremental SfM of an existing model continued with
-   new images (mode "extend", `mapper update`: the model at existing_model is
-   the start, its images' poses and cameras are held fixed, the images it
-   does not have are registered and their points triangulated);
+   "triangulate"), or an existing model continued with new images (mode
+   "extend", `mapper update`: the model at existing_model is the start, its
+   images' poses and cameras are held fixed; the images it does not have are
+   registered by incremental SfM, or, when every image has cam_from_world (the
+   new ones surveyed, the model's own at the model's poses), verified and
+   triangulated at those poses like mode "triangulate", the model's points
+   kept and their tracks extended);
 4. the model in COLMAP binary format (cameras.bin, images.bin, points3D.bin,
    rigs.bin, frames.bin) under output_path, checked after writing: every image
    keeps its given image_id and camera_id, and its points2D are its keypoint
@@ -222,11 +225,14 @@ def load_input(work_dir):
                            cam_from_world=pose)
     if len(images) < 2:
         raise SfmError("sfm_input.json: need at least 2 images, got %d" % len(images))
-    if mode == "triangulate":
-        missing = [im["name"] for im in images.values() if im["cam_from_world"] is None]
-        if missing:
-            raise SfmError("mode 'triangulate' needs cam_from_world for every image; missing for %d image(s), e.g. %s"
-                           % (len(missing), missing[0]))
+    missing = [im["name"] for im in images.values() if im["cam_from_world"] is None]
+    if mode == "triangulate" and missing:
+        raise SfmError("mode 'triangulate' needs cam_from_world for every image; missing for %d image(s), e.g. %s"
+                       % (len(missing), missing[0]))
+    if mode == "extend" and missing and len(missing) < len(images):
+        raise SfmError("mode 'extend' takes cam_from_world for every image (new images at known poses) or for "
+                       "none (registered by SfM); missing for %d of %d image(s), e.g. %s"
+                       % (len(missing), len(images), missing[0]))
 
     pairs = []
     for i, p in enumerate(cfg.get("pairs") or []):
@@ -243,6 +249,7 @@ def load_input(work_dir):
                           num_matches=_as_int(_req(p, "num_matches", what), what + ".num_matches")))
 
     return dict(mode=mode, cameras=cameras, images=images, pairs=pairs, options=opts,
+                known_poses=not missing,
                 existing_model=existing_model,
                 database_path=_inside(work_dir, cfg.get("database_path", "database.db"), "database_path"),
                 output_path=_inside(work_dir, cfg.get("output_path", "model"), "output_path"),
@@ -514,11 +521,9 @@ def run_triangulate(pycolmap, inp, out_dir):
     return rec
 
 
-def run_extend(pycolmap, inp, scratch):
-    """The existing model continued with the images it does not have: its frames
-    (poses) and its cameras stay fixed in bundle adjustment, so the map's frame
-    does not move; new images are registered against its points and new points
-    triangulated."""
+def load_existing(pycolmap, inp):
+    """The model that mode "extend" continues, and its image ids, checked against
+    the input's images."""
     existing = pycolmap.Reconstruction(inp["existing_model"])
     old_ids = set(existing.reg_image_ids())
     for iid in old_ids:
@@ -526,6 +531,40 @@ def run_extend(pycolmap, inp, scratch):
         if want is None or want["name"] != existing.images[iid].name:
             raise SfmError("existing model: image %d (%s) is not the input's image %d"
                            % (iid, existing.images[iid].name, iid))
+    return existing, old_ids
+
+
+def run_extend_at_poses(pycolmap, inp, scratch):
+    """The existing model continued with new images at their known poses: they are
+    added to it as given, and points are triangulated with every pose fixed, the
+    model's points kept (clear_points=False) so that new observations extend their
+    tracks."""
+    rec, old_ids = load_existing(pycolmap, inp)
+    for cid, c in sorted(inp["cameras"].items()):
+        if cid not in rec.cameras:
+            rec.add_camera_with_trivial_rig(make_camera(pycolmap, c))
+    for iid, im in sorted(inp["images"].items()):
+        if iid in old_ids:
+            continue
+        image = pycolmap.Image(name=im["name"], camera_id=im["camera_id"], image_id=iid)
+        rec.add_image_with_trivial_frame(image, make_pose(pycolmap, im["cam_from_world"]))
+    o = pipeline_options(pycolmap, inp)
+    o.load_all_images = True
+    o.fix_existing_frames = True
+    n_before = rec.num_points3D()
+    rec = pycolmap.triangulate_points(rec, inp["database_path"], inp["image_path"], scratch,
+                                      clear_points=False, options=o, refine_intrinsics=False)
+    log("extend at known poses: %d new images placed, %d points (%d before)"
+        % (len(inp["images"]) - len(old_ids), rec.num_points3D(), n_before))
+    return rec
+
+
+def run_extend(pycolmap, inp, scratch):
+    """The existing model continued with the images it does not have: its frames
+    (poses) and its cameras stay fixed in bundle adjustment, so the map's frame
+    does not move; new images are registered against its points and new points
+    triangulated."""
+    existing, old_ids = load_existing(pycolmap, inp)
     o = pipeline_options(pycolmap, inp)
     o.fix_existing_frames = True
     # Map images with no pair to a new image have no correspondences in the database;
@@ -613,7 +652,7 @@ def run(work_dir):
     secs["database"] = time.time() - t
 
     t = time.time()
-    if inp["mode"] == "triangulate":
+    if inp["known_poses"]:
         n_verified = verify_with_poses(pycolmap, inp, keypoints, pairs_written)
     else:
         n_verified = verify(pycolmap, inp, pairs_written)
@@ -639,6 +678,8 @@ def run(work_dir):
         t = time.time()
         if inp["mode"] == "incremental":
             rec = run_incremental(pycolmap, inp, scratch)
+        elif inp["mode"] == "extend" and inp["known_poses"]:
+            rec = run_extend_at_poses(pycolmap, inp, scratch)
         elif inp["mode"] == "extend":
             rec = run_extend(pycolmap, inp, scratch)
         else:

@@ -13,7 +13,7 @@ use shared::bundle::{LineageEntry, LineageOperation, MapBundle};
 use shared::camera::{read_intrinsics, Camera};
 use shared::cli;
 use shared::image::file_name;
-use shared::mapping::{self, MapSettings, MappingModels, PairSelection, SfmStart};
+use shared::mapping::{self, KnownPoses, MapSettings, MappingModels, PairSelection, SfmStart};
 use shared::model_runtime::ModelCatalog;
 
 use crate::build::{describe_with_progress, reconstruct_with_progress, WorkArgs};
@@ -44,6 +44,11 @@ pub struct UpdateArgs {
     /// `name MODEL width height params...` for new images, used as given.
     #[arg(long)]
     intrinsics: Option<PathBuf>,
+    /// `name qw qx qy qz tx ty tz` (world-to-camera, in the map's frame) for every new
+    /// image: surveyed poses, used as given (points are triangulated at them) instead of
+    /// registering the new images by SfM.
+    #[arg(long)]
+    poses: Option<PathBuf>,
     /// Write what changed (changes.json and a picture per changed view, as `mapper
     /// changes`) to this folder.
     #[arg(long)]
@@ -97,6 +102,18 @@ pub fn run(args: UpdateArgs) -> Result<()> {
         None => Vec::new(),
     };
     let added_names: Vec<String> = added_paths.iter().map(|p| file_name(p)).collect();
+    let new_poses = match &args.poses {
+        Some(file) => {
+            ensure!(args.add.is_some(), "--poses gives the poses of new images: pass them with --add");
+            let poses = shared::geometry::read_poses(file)?;
+            let missing: Vec<&str> = added_names.iter().map(String::as_str).filter(|n| !poses.contains_key(*n)).collect();
+            if !missing.is_empty() {
+                bail!("{} new images have no pose in {} (e.g. {}): give a pose for every image of --add, or leave --poses out to register them by SfM", missing.len(), file.display(), missing[0]);
+            }
+            Some(KnownPoses { file: file.clone(), poses })
+        }
+        None => None,
+    };
     let plan = mapping::plan_update(&old, &remove, &added_names).with_context(|| format!("cannot update {}; it was not changed", args.bundle.display()))?;
 
     // The map's own images, where the build or update that added each found it (or all in
@@ -162,7 +179,7 @@ pub fn run(args: UpdateArgs) -> Result<()> {
     let (start, points_retired) = mapping::kept_model(&old, &plan);
     let (work_dir, _temporary_work) = args.work.work_dir(&out)?;
     let unchanged = || format!("the map could not be updated; {} was not changed", args.bundle.display());
-    let mut reconstruction = reconstruct_with_progress(&images, &pairs, &matches, SfmStart::Existing(&start), false, &work_dir, args.work.quiet).with_context(unchanged)?;
+    let mut reconstruction = reconstruct_with_progress(&images, &pairs, &matches, SfmStart::Existing { model: &start, new_poses: new_poses.as_ref() }, false, &work_dir, args.work.quiet).with_context(unchanged)?;
     let untied = mapping::keep_anchored(&mut reconstruction.model, first_new as u32 + 1);
     let not_registered: Vec<String> = (first_new..images.len()).filter(|&i| !reconstruction.model.images.contains_key(&(i as u32 + 1))).map(|i| images[i].name.clone()).collect();
     if first_new < images.len() && not_registered.len() == images.len() - first_new {

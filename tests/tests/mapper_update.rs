@@ -173,4 +173,33 @@ fn a_later_survey_with_repainted_facades_and_moved_cars_registers_into_the_map()
         println!("{}: {dp:.4} m, {dr:.3} deg from the survey", im.name);
         assert!(dp < 0.1 && dr < 1.0, "{}: {dp} m, {dr} deg", im.name);
     }
+
+    // With the second survey's poses, the new images are placed at them as given and
+    // the points triangulated there; the map's own points keep their tracks or grow.
+    let at_poses = dir.path().join("at_poses.db");
+    let report = dir.path().join("at_poses.json");
+    let poses = second.join("mapping_poses.txt");
+    let o = run("mapper", &["update", s(&map), "--add", s(&second.join("mapping")), "--intrinsics", s(&second.join("intrinsics.txt")), "--poses", s(&poses), "--out", s(&at_poses), "--report", s(&report), "--quiet"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let placed = MapBundle::open(&at_poses).unwrap();
+    assert!(before.images.iter().zip(&placed.images).all(|(a, b)| a.pose == b.pose), "the map did not move");
+    for im in &placed.images[before.images.len()..] {
+        let pose = im.pose.unwrap_or_else(|| panic!("{} was not placed", im.name));
+        let (dp, dr) = (pose.position_error(&truth[&im.name]), pose.rotation_error_deg(&truth[&im.name]));
+        assert!(dp < 1e-9 && dr < 1e-6, "{} is {dp} m, {dr} deg from its given pose", im.name);
+    }
+    let report: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    println!("at the given poses: {}", report["held"]);
+    assert!(report["held"]["points_kept"].as_u64().unwrap() > 0 && report["held"]["points_changed"].as_u64().unwrap() > 0, "{report}");
+    assert!(placed.points.len() > before.points.len());
+
+    // A new image without a pose is refused before anything is done.
+    let partial = dir.path().join("partial_poses.txt");
+    let text = std::fs::read_to_string(&poses).unwrap();
+    std::fs::write(&partial, text.lines().skip(1).collect::<Vec<_>>().join("\n")).unwrap();
+    let original = std::fs::read(&map).unwrap();
+    let o = run("mapper", &["update", s(&map), "--add", s(&second.join("mapping")), "--intrinsics", s(&second.join("intrinsics.txt")), "--poses", s(&partial), "--quiet"]);
+    let e = stderr(&o);
+    assert!(!o.status.success() && e.contains("1 new images have no pose in"), "{e}");
+    assert_eq!(std::fs::read(&map).unwrap(), original);
 }

@@ -21,8 +21,9 @@ pub enum SfmStart<'a> {
     KnownPoses(&'a KnownPoses),
     /// An existing reconstruction of the first images (image ids are indices + 1, keypoint
     /// indices as in the images' features), continued with the others; its poses and
-    /// cameras are held fixed.
-    Existing(&'a ColmapModel),
+    /// cameras are held fixed. The others are registered by SfM, or, with `new_poses`
+    /// (surveyed poses of the new images, in the map's frame), placed at them as given.
+    Existing { model: &'a ColmapModel, new_poses: Option<&'a KnownPoses> },
 }
 
 /// Poses given by the user (world-to-camera), and the file they came from.
@@ -96,7 +97,7 @@ pub fn reconstruct(
     let (mode, known_poses, existing) = match start {
         SfmStart::Scratch => (SfmMode::Incremental, None, None),
         SfmStart::KnownPoses(k) => (SfmMode::Triangulate, Some(k), None),
-        SfmStart::Existing(model) => (SfmMode::Extend, None, Some(existing_with_cameras(model, &cameras)?)),
+        SfmStart::Existing { model, new_poses } => (SfmMode::Extend, new_poses, Some(existing_with_cameras(model, &cameras)?)),
     };
     if let Some(model) = existing.as_ref().filter(|m| m.images.len() == images.len()) {
         // Nothing new to register (an update that only removes images): the model is the map.
@@ -115,9 +116,12 @@ pub fn reconstruct(
     }
     let mut sfm_images = Vec::with_capacity(images.len());
     for (i, im) in images.iter().enumerate() {
-        let pose = match known_poses {
-            Some(k) => Some(*k.poses.get(&im.name).ok_or_else(|| Error::Invalid(format!("{} has no line in the poses file {}", im.name, k.file.display())))?),
-            None => None,
+        // Continuing a map at known poses, the map's own images are at the map's poses.
+        let in_existing = existing.as_ref().and_then(|m| m.images.get(&(i as u32 + 1)));
+        let pose = match (known_poses, in_existing) {
+            (Some(_), Some(old)) => Some(old.pose),
+            (Some(k), None) => Some(*k.poses.get(&im.name).ok_or_else(|| Error::Invalid(format!("{} has no line in the poses file {}", im.name, k.file.display())))?),
+            (None, _) => None,
         };
         sfm_images.push(SfmImage {
             image_id: i as u32 + 1,
@@ -146,7 +150,7 @@ pub fn reconstruct(
     // the reconstruction by up to 36 deg between neighbouring cameras.)
     // (Continuing a map, the helper holds the map's cameras fixed whatever this says.)
     let guessed = images.iter().any(|im| im.intrinsics_source != IntrinsicsSource::File);
-    let refine = mode != SfmMode::Triangulate && (guessed || refine_given_intrinsics);
+    let refine = known_poses.is_none() && (guessed || refine_given_intrinsics);
     let options = SfmOptions { num_threads: rayon::current_num_threads() as i64, refine_focal_length: refine, refine_extra_params: refine, ..Default::default() };
     let (model, summary) = run_colmap(work_dir, mode, existing.as_ref(), &cameras.cameras, &sfm_images, &sfm_pairs, &options, on_line)?;
     if model.images.is_empty() || model.points.is_empty() {

@@ -1,7 +1,8 @@
 //! Updating a map after a scene change (`mapper update`) without moving it: the images
 //! that stay keep their poses and the map's frame, images removed take the points only
 //! they observed with them, new images are registered into the existing reconstruction
-//! (COLMAP continues it with the old poses and cameras fixed: [`super::SfmStart::Existing`]).
+//! (COLMAP continues it with the old poses and cameras fixed: [`super::SfmStart::Existing`]),
+//! or places them at their surveyed poses when those are given.
 //!
 //! The stages around the reconstruction, each a pure function:
 //! 1. [`plan_update`]: which images stay, which go, which come (refusing what cannot be);
