@@ -69,7 +69,13 @@ pub struct ChangeSettings {
     /// The radius searched around a projection, as a fraction of the image diagonal.
     pub search_radius_fraction: f64,
     /// A point observed by the new view closer than this fraction of P's depth, within
-    /// [`Self::occluder_radius_factor`] search radii of P's projection, hides P.
+    /// [`Self::occluder_radius_factor`] search radii of P's projection, hides P. An
+    /// occluder close to the surface behind it still hides it from a view at another
+    /// angle: on Herz-Jesus, a false changed area of 41 points lay on the wall beside a
+    /// downpipe that stands a little in front of it (the wall about 4 m from the views),
+    /// which a ratio of 0.8 did not count as an occluder; at 0.9 that area is gone,
+    /// with the same verdicts on the synthetic street (seeds 7-9) and 5-11 % fewer points
+    /// asked on every set.
     pub occluder_depth_ratio: f64,
     pub occluder_radius_factor: f64,
     /// The radius of a neighbourhood, as a fraction of the scene scale ([`MapBundle::scene_scale`]).
@@ -88,7 +94,7 @@ impl Default for ChangeSettings {
             max_scale_change: 2.0,
             border_fraction: 0.05,
             search_radius_fraction: 0.005,
-            occluder_depth_ratio: 0.8,
+            occluder_depth_ratio: 0.9,
             occluder_radius_factor: 4.0,
             neighbourhood_fraction: 0.1,
             significance: 1e-3,
