@@ -23,7 +23,6 @@
 
 use std::collections::{BTreeMap, VecDeque};
 use std::net::SocketAddr;
-use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -199,17 +198,18 @@ async fn shutdown_signal() {
 /// The worker: one localization at a time, in arrival order. The query goes through
 /// `localizer query`'s own code (from a file, so that EXIF is read the same way).
 fn work(pipeline: Pipeline, mut queue: mpsc::Receiver<Job>) {
-    let dir = match tempfile_dir() {
+    // A folder for the queries being localized, removed when the worker stops.
+    let dir = match tempfile::Builder::new().prefix("semloc-serve-").tempdir() {
         Ok(d) => d,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: cannot create a folder for the queries: {e}");
             return;
         }
     };
     let hidden = indicatif::ProgressBar::hidden();
     while let Some(job) = queue.blocking_recv() {
         let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| -> Result<(StatusCode, Answer)> {
-            let path = dir.join(&job.name);
+            let path = dir.path().join(&job.name);
             std::fs::write(&path, &job.bytes).with_context(|| format!("cannot write {}", path.display()))?;
             let mut intrinsics = pipeline.intrinsics.clone();
             if let Some(camera) = job.camera.clone() {
@@ -236,14 +236,6 @@ fn work(pipeline: Pipeline, mut queue: mpsc::Receiver<Job>) {
         };
         let _ = job.reply.send(answer);
     }
-    let _ = std::fs::remove_dir_all(&dir);
-}
-
-/// A folder for the queries being localized, removed with the process's temporary files.
-fn tempfile_dir() -> Result<PathBuf> {
-    let dir = std::env::temp_dir().join(format!("semloc-serve-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    Ok(dir)
 }
 
 /// A file name for the query: the name given (its last component), else `query`.

@@ -31,17 +31,23 @@ pub fn save_png(image: &RgbImage, path: &Path) -> Result<()> {
 /// The width and height an image file's header announces, without decoding it (so that a
 /// file claiming 30,000 x 30,000 pixels can be refused before anything is allocated).
 pub fn image_dimensions(bytes: &[u8]) -> std::result::Result<(u32, u32), String> {
-    let reader = ImageReader::new(std::io::Cursor::new(bytes)).with_guessed_format().map_err(|e| e.to_string())?;
-    if reader.format().is_none() {
-        return Err("not a JPEG, PNG or TIFF image".into());
-    }
+    let (reader, _) = reader_of(bytes)?;
     reader.into_dimensions().map_err(|e| e.to_string())
+}
+
+/// A reader of an image file's bytes in memory.
+type BytesReader<'a> = ImageReader<std::io::Cursor<&'a [u8]>>;
+
+/// A reader of an image file's bytes, and its format, guessed from the content.
+fn reader_of(bytes: &[u8]) -> std::result::Result<(BytesReader<'_>, ImageFormat), String> {
+    let reader = ImageReader::new(std::io::Cursor::new(bytes)).with_guessed_format().map_err(|e| e.to_string())?;
+    let format = reader.format().ok_or("not a JPEG, PNG or TIFF image")?;
+    Ok((reader, format))
 }
 
 /// [`load_rgb`] on the bytes of an image file.
 pub fn decode_rgb(bytes: &[u8]) -> std::result::Result<RgbImage, String> {
-    let reader = ImageReader::new(std::io::Cursor::new(bytes)).with_guessed_format().map_err(|e| e.to_string())?;
-    let format = reader.format().ok_or("not a JPEG, PNG or TIFF image")?;
+    let (reader, format) = reader_of(bytes)?;
     if format == ImageFormat::Jpeg {
         check_complete_jpeg(bytes)?;
     }

@@ -110,4 +110,3 @@ mod tests {
         assert_eq!(*fig.get_pixel(150, 25), CYAN);
     }
 }
-

@@ -104,8 +104,19 @@ impl Server {
 }
 
 impl Drop for Server {
+    /// SIGTERM, as an operator stops it (it then removes its query folder), and SIGKILL
+    /// if it has not stopped within 10 s.
     fn drop(&mut self) {
+        let _ = std::process::Command::new("kill").args(["-TERM", &self.child.id().to_string()]).status();
+        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
+        while std::time::Instant::now() < deadline {
+            if let Ok(Some(_)) = self.child.try_wait() {
+                return;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(50));
+        }
         let _ = self.child.kill();
+        let _ = self.child.wait();
     }
 }
 

@@ -124,18 +124,18 @@ impl SemanticRules {
         SemanticRules { remove_dynamic, plain_dynamic: labels.dynamic.clone(), compatible, report }
     }
 
-    /// SCC for one match (query keypoint label, 3D point label). Unlabelled keypoints or
-    /// points are kept (nothing to compare).
     /// Whether these rules take `label` for an object that moves (its keypoints removed).
     pub fn removes_dynamic(&self, label: u8) -> bool {
         self.remove_dynamic.get(label as usize).copied().unwrap_or(false)
     }
 
+    /// SCC for one match (query keypoint label, 3D point label). Unlabelled keypoints or
+    /// points are kept (nothing to compare).
     pub fn check(&self, query_label: u8, point_label: u8) -> SccVerdict {
         if query_label == UNLABELED {
             return SccVerdict::Keep;
         }
-        if self.remove_dynamic.get(query_label as usize).copied().unwrap_or(false) {
+        if self.removes_dynamic(query_label) {
             return SccVerdict::Dynamic;
         }
         let plain_dynamic = self.plain_dynamic.get(query_label as usize).copied().unwrap_or(false);

@@ -629,9 +629,16 @@ pub fn scene_changes(old: &MapBundle, new: &MapBundle, settings: &ChangeSettings
         })
         .collect();
 
-    let areas: Vec<ChangedArea> = (0..next)
-        .map(|a| {
-            let members: Vec<usize> = (0..old.points.len()).filter(|&p| area_of_point[p] == Some(a)).collect();
+    let mut members_of_area: Vec<Vec<usize>> = vec![Vec::new(); next];
+    for (p, a) in area_of_point.iter().enumerate() {
+        if let Some(a) = *a {
+            members_of_area[a].push(p);
+        }
+    }
+    let areas: Vec<ChangedArea> = members_of_area
+        .into_iter()
+        .enumerate()
+        .map(|(a, members)| {
             let vanished: Vec<&Vector3<f64>> = members.iter().filter(|&&p| fates[p] == PointFate::Vanished).map(|&p| &old.points[p].xyz).collect();
             let mut min = [f64::INFINITY; 3];
             let mut max = [f64::NEG_INFINITY; 3];
@@ -653,7 +660,7 @@ pub fn scene_changes(old: &MapBundle, new: &MapBundle, settings: &ChangeSettings
                 vanished: vanished.len(),
                 vanished_fraction: vanished.len() as f64 / members.len().max(1) as f64,
                 views: view_changes.iter().filter(|v| v.areas.contains(&a)).map(|v| v.name.clone()).collect(),
-                point_ids: members.clone(),
+                point_ids: members,
             }
         })
         .collect();
