@@ -34,11 +34,14 @@ pub struct PipelineArgs {
     /// Stages to switch off (comma-separated).
     #[arg(long, value_delimiter = ',')]
     disable: Vec<Stage>,
-    /// `accurate` (float networks, R2D2's full pyramid) or `fast` (the INT8 variants of
-    /// the models directory, R2D2's pyramid only down to 0.7 of the query); --config and --set
-    /// apply on top.
-    #[arg(long, value_enum, default_value = "accurate")]
-    profile: Profile,
+    /// `accurate` (the default) or `fast`: the extractors a query runs among the map's, and
+    /// the networks' settings (README, "Profiles"); --features, --config and --set apply on top.
+    #[arg(long, value_enum)]
+    profile: Option<Profile>,
+    /// Comma-separated local feature extractors to run, each one the map holds (default:
+    /// the profile's that the map holds, else the map's own).
+    #[arg(long, value_delimiter = ',', value_parser = clap::builder::NonEmptyStringValueParser::new())]
+    features: Vec<String>,
     /// TOML file with pipeline thresholds (see LocalizerConfig).
     #[arg(long)]
     config: Option<PathBuf>,
@@ -118,7 +121,7 @@ fn write_viz(dir: &Path, name: &str, query: &image::RgbImage, map: &MapIndex, de
             .step_by(step)
             .map(|&(qk, dk, x, verdict)| {
                 let q = details.features[x].keypoints[qk];
-                let d = db.features[x].features.keypoints[dk];
+                let d = db.features[details.map_extractors[x]].features.keypoints[dk];
                 // Cyan: kept; yellow: kept by the map's calibration where the paper's
                 // plain rules would remove it; red: removed.
                 let colour = match verdict {
@@ -138,9 +141,10 @@ fn write_viz(dir: &Path, name: &str, query: &image::RgbImage, map: &MapIndex, de
     Ok(())
 }
 
-/// The settings: the profile's, then the `--config` file, then each `--set NAME=VALUE`.
+/// The settings: the profile's, then the `--config` file, then each `--set NAME=VALUE`,
+/// then `--features`.
 fn configuration(args: &PipelineArgs) -> Result<LocalizerConfig> {
-    let mut config = args.profile.localizer_config();
+    let mut config = args.profile.unwrap_or_default().localizer_config();
     if let Some(p) = &args.config {
         config
             .apply_toml(&std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?)
@@ -149,6 +153,9 @@ fn configuration(args: &PipelineArgs) -> Result<LocalizerConfig> {
     config.set(&args.overrides)?;
     if let Some(k) = args.top_k {
         config.top_k = k;
+    }
+    if !args.features.is_empty() {
+        config.extractors = args.features.clone();
     }
     Ok(config)
 }
@@ -167,9 +174,16 @@ impl Pipeline {
         let disabled: BTreeSet<Stage> = args.disable.iter().copied().collect();
         let config = configuration(args)?;
         let bundle = MapBundle::open(&args.map)?;
+        let held: Vec<&str> = bundle.extractors.iter().map(|e| e.name.as_str()).collect();
+        if let Some(missing) = args.features.iter().find(|f| !held.contains(&f.as_str())) {
+            bail!("--features names {missing}, which the map {} does not hold (it holds {})", args.map.display(), held.join(", "));
+        }
         let catalog = ModelCatalog::resolve_dir(args.models.as_deref()).map(|d| ModelCatalog::load(&d)).transpose()?;
         let models = QueryModels::for_map(&bundle, catalog.as_ref(), &config, !disabled.contains(&Stage::Dcv), cache)
             .context("the map's models must be available to describe queries the same way (pass --models)")?;
+        if let (Some(note), Some(profile)) = (&models.extractor_note, args.profile) {
+            eprintln!("warning: profile {}: {note}", profile.as_str());
+        }
         let missing = models.missing_variants(config.network_precision);
         if !missing.is_empty() {
             eprintln!(

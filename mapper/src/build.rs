@@ -7,7 +7,6 @@ use clap::builder::NonEmptyStringValueParser;
 use clap::Args;
 
 use shared::camera::read_intrinsics;
-use shared::features::default_extractor_names;
 use shared::image::file_name;
 use shared::mapping::{self, KnownPoses, MapSettings, MappingModels, PairSelection, SfmStart};
 use shared::model_runtime::ModelCatalog;
@@ -27,7 +26,7 @@ pub struct BuildArgs {
     /// Models directory with models.toml (else SEMLOC_MODELS; else the model-free `classic` extractor only).
     #[arg(long)]
     models: Option<PathBuf>,
-    /// Comma-separated local feature extractors (default: every local-feature model, else `classic`).
+    /// Comma-separated local feature extractors (default: the profile's; `classic` without a models directory).
     #[arg(long, value_delimiter = ',', value_parser = NonEmptyStringValueParser::new())]
     features: Vec<String>,
     /// `name MODEL width height params...` per image (COLMAP camera models), used as given.
@@ -122,7 +121,7 @@ pub fn run(args: BuildArgs) -> Result<()> {
         bail!("{} holds {} images; a map needs at least 2", args.images.display(), folder.images.len());
     }
     let catalog = ModelCatalog::resolve_dir(args.models.as_deref()).map(|d| ModelCatalog::load(&d)).transpose()?;
-    let names = if args.features.is_empty() { default_extractor_names(catalog.as_ref()) } else { args.features.clone() };
+    let names = args.profile.extractor_names(&args.features, catalog.as_ref())?;
     let settings = MapSettings { images_folder: args.images.clone(), extraction: args.profile.extraction((&args.extraction).into()), pairs: args.pairs, vlad_words: args.vlad_words };
     let models = MappingModels::load(catalog.as_ref(), &names, &settings.extraction)?;
     let precision = settings.extraction.precision;
@@ -160,7 +159,7 @@ pub fn run(args: BuildArgs) -> Result<()> {
     let pairs = mapping::select_pairs(settings.pairs, &images);
     let spinner = cli::spinner("matching", args.work.quiet);
     spinner.set_message(format!("{} pairs x {} extractors", pairs.len(), models.extractors.len()));
-    let matches = mapping::match_images(&images, &pairs);
+    let matches = mapping::match_images(&images, &pairs, &models);
     spinner.finish_and_clear();
     clock.done("matching");
 

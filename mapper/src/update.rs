@@ -172,7 +172,7 @@ pub fn run(args: UpdateArgs) -> Result<()> {
     let pairs = mapping::new_pairs(&mapping::select_pairs(settings.pairs, &images), first_new);
     let spinner = cli::spinner("matching", args.work.quiet);
     spinner.set_message(format!("{} pairs with a new image x {} extractors", pairs.len(), models.extractors.len()));
-    let matches = mapping::match_images(&images, &pairs);
+    let matches = mapping::match_images(&images, &pairs, &models);
     spinner.finish_and_clear();
     clock.done("matching");
 

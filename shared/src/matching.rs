@@ -332,16 +332,18 @@ pub fn match_feature_sets(a: &FeatureSet, b: &FeatureSet, options: &MatchOptions
 }
 
 /// Matches many image pairs in parallel. `features[i]` holds the feature sets of image
-/// `i`, one per extractor in the same order for every image; the result holds, per pair,
-/// one match list per extractor (extractors are never matched across).
-pub fn match_pairs(features: &[&[FeatureSet]], pairs: &[(usize, usize)], options: &MatchOptions) -> Vec<Vec<Vec<Match>>> {
+/// `i`, one per extractor in the same order for every image, and `options` how each
+/// extractor's descriptors are matched; the result holds, per pair, one match list per
+/// extractor (extractors are never matched across).
+pub fn match_pairs(features: &[&[FeatureSet]], pairs: &[(usize, usize)], options: &[MatchOptions]) -> Vec<Vec<Vec<Match>>> {
     pairs
         .par_iter()
         .map(|&(i, j)| {
             features[i]
                 .iter()
                 .zip(features[j])
-                .map(|(a, b)| match_feature_sets(a, b, options))
+                .zip(options)
+                .map(|((a, b), o)| match_feature_sets(a, b, o))
                 .collect()
         })
         .collect()

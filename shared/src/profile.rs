@@ -6,7 +6,9 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::features::ExtractionConfig;
+use crate::features::{available_extractors, ExtractionConfig, CLASSIC};
+use crate::model_runtime::ModelCatalog;
+use crate::{Error, Result};
 use crate::localization::LocalizerConfig;
 use crate::model_runtime::Precision;
 
@@ -32,7 +34,54 @@ pub const FAST_MAP_MIN_PYRAMID_SCALE: f32 = 0.35;
 /// instead of 8.4 s (one scale: 1.7 s).
 pub const FAST_QUERY_MIN_PYRAMID_SCALE: f32 = 0.7;
 
+/// The local feature extractors each profile describes images with (`--features`
+/// overrides): named, so that adding a model to a models directory changes no map.
+pub const ACCURATE_EXTRACTORS: [&str; 2] = ["r2d2", "disk"];
+pub const FAST_EXTRACTORS: [&str; 1] = ["xfeat"];
+
 impl Profile {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Profile::Accurate => "accurate",
+            Profile::Fast => "fast",
+        }
+    }
+
+    /// The extractors of this profile, in the order maps store them.
+    pub fn extractors(self) -> Vec<String> {
+        let names: &[&str] = match self {
+            Profile::Accurate => &ACCURATE_EXTRACTORS,
+            Profile::Fast => &FAST_EXTRACTORS,
+        };
+        names.iter().map(|n| n.to_string()).collect()
+    }
+
+    /// The extractors `mapper build` describes images with: `features` when given, else
+    /// the profile's, which the catalog must have (an error names what is missing and
+    /// what it has); without a catalog, the model-free `classic`.
+    pub fn extractor_names(self, features: &[String], catalog: Option<&ModelCatalog>) -> Result<Vec<String>> {
+        if !features.is_empty() {
+            return Ok(features.to_vec());
+        }
+        let Some(catalog) = catalog else { return Ok(vec![CLASSIC.to_string()]) };
+        let wanted = self.extractors();
+        let available = available_extractors(Some(catalog));
+        let missing: Vec<&str> = wanted.iter().filter(|n| !available.contains(n)).map(String::as_str).collect();
+        if !missing.is_empty() {
+            return Err(Error::Manifest {
+                path: catalog.manifest_path.clone(),
+                reason: format!(
+                    "the {} profile describes images with {}, but this catalog has no {} model: name the extractors with --features (available: {}), or use a models directory that has them",
+                    self.as_str(),
+                    wanted.join(" and "),
+                    missing.join(" or "),
+                    available.join(", ")
+                ),
+            });
+        }
+        Ok(wanted)
+    }
+
     pub fn precision(self) -> Precision {
         match self {
             Profile::Accurate => Precision::Float32,
@@ -59,6 +108,7 @@ impl Profile {
         match self {
             Profile::Accurate => base,
             Profile::Fast => LocalizerConfig {
+                extractors: self.extractors(),
                 network_precision: Precision::Int8,
                 query_min_pyramid_scale: Some(FAST_QUERY_MIN_PYRAMID_SCALE),
                 ..base

@@ -226,3 +226,76 @@ fn classic_extractor_matches_the_same_warp() {
     let (n, within) = warp_accuracy(ex[0].as_ref(), &img, &h);
     assert!(n >= 200 && within >= 0.6, "{:.1}% of {n} mutual matches within 3 px", 100.0 * within);
 }
+
+/// XFeat's keypoints on `image` compared with the reference code's on the same photo:
+/// the share of reference keypoints found at the same pixel, and for those the
+/// descriptor cosines (sorted) and the scores' relative errors (sorted).
+fn xfeat_against_reference(image: &image::RgbImage) -> (f64, Vec<f32>, Vec<f32>) {
+    use ndarray::Array2;
+    let dir = xfeat_models_dir();
+    let cat = ModelCatalog::load(&dir).expect("the XFeat catalog loads");
+    let reference_keypoints: Array2<f32> = ndarray_npy::read_npy(dir.join("reference/fountain_0005_xfeat_keypoints.npy")).unwrap();
+    let reference_descriptors: Array2<f32> = ndarray_npy::read_npy(dir.join("reference/fountain_0005_xfeat_descriptors.npy")).unwrap();
+    let config = ExtractionConfig { max_image_size: 1536, max_keypoints: 4096, ..Default::default() };
+    let ex = build_extractors(&["xfeat".into()], Some(&cat), &config).unwrap();
+    assert_eq!(ex[0].descriptor_dim(), 64);
+    assert_eq!(ex[0].match_options().min_similarity, Some(0.82), "XFeat's own matching threshold");
+    let set = ex[0].extract(image).unwrap();
+    assert_unit_norm(&set);
+    let ours: std::collections::HashMap<(i64, i64), usize> = set.keypoints.iter().enumerate().map(|(i, k)| ((k.x.round() as i64, k.y.round() as i64), i)).collect();
+    let (mut found, mut cosines, mut score_errors) = (0usize, Vec::new(), Vec::new());
+    for (r, row) in reference_keypoints.rows().into_iter().enumerate() {
+        let Some(&i) = ours.get(&(row[0].round() as i64, row[1].round() as i64)) else { continue };
+        found += 1;
+        cosines.push(set.descriptor(i).iter().zip(reference_descriptors.row(r)).map(|(a, b)| a * b).sum::<f32>());
+        score_errors.push((set.keypoints[i].score - row[2]).abs() / row[2]);
+    }
+    cosines.sort_by(f32::total_cmp);
+    score_errors.sort_by(f32::total_cmp);
+    let share = found as f64 / reference_keypoints.nrows() as f64;
+    println!(
+        "{found} of {} reference keypoints at the same pixel ({:.2} %); descriptor cosine min {:.5}, 1st percentile {:.5}, median {:.6}; score relative error median {:.1e}, max {:.1e}",
+        reference_keypoints.nrows(),
+        100.0 * share,
+        cosines[0],
+        cosines[cosines.len() / 100],
+        cosines[cosines.len() / 2],
+        score_errors[score_errors.len() / 2],
+        score_errors[score_errors.len() - 1]
+    );
+    (share, cosines, score_errors)
+}
+
+/// The XFeat extractor against the reference code's output on a fountain-P11 photo
+/// (`../shared/models-xfeat/reference`: `detectAndCompute`, top 4,096, at the photo's
+/// 1536x1024, decoded by Pillow). The reference's scores tie to float precision between
+/// neighbours, so keypoints are compared as sets.
+#[test]
+fn xfeat_finds_the_reference_keypoints_and_descriptors() {
+    let photo = shared_dir().join("data/strecha/fountain-P11/images/0005.jpg");
+    // The reference's input, pixel for pixel: the photo as Pillow decodes it (this
+    // toolkit's JPEG decoder differs from libjpeg's in the last bit of 13 % of the values).
+    let dir = temp_dir("xfeat-reference");
+    let png = dir.path().join("0005.png");
+    let python = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../.venv/bin/python");
+    let decoded = std::process::Command::new(&python)
+        .args(["-c", "import sys; from PIL import Image; Image.open(sys.argv[1]).convert('RGB').save(sys.argv[2])"])
+        .args([&photo, &png])
+        .status()
+        .expect("the project's .venv (scripts/setup.sh) runs Pillow");
+    assert!(decoded.success());
+    print!("xfeat on the reference's input: ");
+    let (share, cosines, score_errors) = xfeat_against_reference(&shared::image::load_rgb(&png).unwrap());
+    // Thresholds checked by breaking the decoder in turn (found / 1st-percentile cosine):
+    // scores without the reliability 59.6 % / 1.0; bilinear instead of bicubic
+    // descriptors 100 % / 0.9913; the cell centre (x + 1/2) / 8 - 1/2 instead of
+    // grid_sample's position 99.07 % / 0.9989; a stride of 4 or 16 23 % / 0.06 and 47 % / 0.04.
+    assert!(share >= 0.995, "only {:.2} % of the reference keypoints found", 100.0 * share);
+    assert!(cosines[cosines.len() / 100] >= 0.9999, "descriptors differ: 1st percentile cosine {}", cosines[cosines.len() / 100]);
+    assert!(score_errors[score_errors.len() / 2] < 1e-3, "scores differ: median relative error {}", score_errors[score_errors.len() / 2]);
+    // Through this toolkit's own JPEG decoder the input differs a little, and so do the
+    // scores near the 4,096th; the descriptors still agree.
+    print!("xfeat on the photo as the tools decode it: ");
+    let (share, cosines, _) = xfeat_against_reference(&shared::image::load_rgb(&photo).unwrap());
+    assert!(share >= 0.9 && cosines[cosines.len() / 100] >= 0.999, "{share} {}", cosines[cosines.len() / 100]);
+}

@@ -219,3 +219,32 @@ fn a_cache_that_cannot_be_written_fails_the_command_not_the_query() {
     assert!(!stderr(&o).contains("not localized"), "{}", stderr(&o));
     assert!(!out.exists(), "no poses are written when the machinery fails");
 }
+
+/// A local-feature model whose outputs do not fit the decoder the manifest names (XFeat's
+/// stride-8 descriptor grid read as DISK's full-resolution map, which panicked inside the
+/// decoder before the outputs were checked) is refused when it loads: a named error before
+/// any image is described, no cache opened, no bundle written.
+#[test]
+fn a_model_whose_outputs_do_not_fit_its_decoder_is_refused_before_any_image() {
+    let dir = temp_dir("decoder");
+    let scene = dir.path().join("scene");
+    synthetic_scene(&scene, &["--seed", "5", "--mapping", "3", "--queries", "0", "--no-depth-preview"]);
+    let xfeat = shared_dir().join("models-xfeat/xfeat.onnx");
+    let sha = shared::model_runtime::sha256_hex(&std::fs::read(&xfeat).unwrap());
+    let models = dir.path().join("models");
+    std::fs::create_dir_all(&models).unwrap();
+    let (bundle, cache) = (dir.path().join("map.db"), dir.path().join("cache.sqlite"));
+    for (decoder, must_name) in [("disk", vec!["'feat'", "output 'descriptors'", "[1, 64, 8, 12]", "[1, 64, 64, 96]"]), ("r2d2", vec!["'feat'", "'repeatability'"])] {
+        std::fs::write(
+            models.join("models.toml"),
+            format!("[[model]]\nname = \"feat\"\nfile = \"{}\"\nsha256 = \"{sha}\"\ntask = \"local_features\"\nsize_multiple = 32\ndecoder = \"{decoder}\"\n", s(&xfeat)),
+        )
+        .unwrap();
+        let o = run(
+            "mapper",
+            &["build", "--images", s(&scene.join("mapping")), "--out", s(&bundle), "--models", s(&models), "--features", "feat", "--cache", s(&cache), "--quiet"],
+        );
+        assert_refused(&o, &format!("XFeat's outputs read by the {decoder} decoder"), &must_name);
+        assert!(!bundle.exists() && !cache.exists(), "nothing is written before the model is refused");
+    }
+}

@@ -1,17 +1,26 @@
 //! Learned extractors that are dense ONNX networks: a score map and a descriptor map per image.
 //!
-//! Three decoders cover the common exports:
+//! Four decoders cover the common exports:
 //! - R2D2: `descriptors [1,D,H,W]`, `reliability [1,1,H,W]`, `repeatability [1,1,H,W]` at full
 //!   resolution, run on an image pyramid (factor 2^(1/4)), 3x3 NMS on repeatability.
 //! - DISK: `descriptors [1,D,H,W]`, `heatmap [1,1,H,W]`, 5x5 NMS, logits > 0.
+//! - XFeat: `descriptors [1,D,H/8,W/8]`, `heatmap [1,1,H,W]`, `reliability [1,1,H/8,W/8]`
+//!   ([`super::xfeat`]).
 //! - SuperPoint: `logits [1,65,H/8,W/8]` (64 cell positions + dustbin) and a coarse
 //!   `descriptors [1,D,H/8,W/8]` map, 9x9 NMS on the softmaxed heatmap.
+//!
+//! Graph shapes are mostly symbolic, so a model is also run once on a small probe image
+//! when it loads ([`DenseExtractor::load`]): an output that does not fit the decoder (a
+//! missing name, another channel count, another resolution against the input) is refused
+//! then, naming the model, the output and both shapes, before any image is processed.
 
 use ndarray::ArrayViewD;
 
 use super::nms::local_maxima;
+use super::xfeat;
 use super::{l2_normalize_rows, top_k_by, ExtractionConfig, FeatureSet, Keypoint, LocalFeatureExtractor, ENHANCED_SUFFIX};
 use crate::image::{fit_longest_side, sample_bilinear, to_network_input, ImageSizes, Resized};
+use crate::matching::MatchOptions;
 use crate::model_runtime::{ModelCatalog, ModelSpec, OnnxModel};
 use crate::{Error, Result};
 
@@ -19,8 +28,34 @@ use crate::{Error, Result};
 pub enum DenseDecoder {
     R2d2,
     Disk,
+    XFeat,
     SuperPoint,
 }
+
+impl DenseDecoder {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            DenseDecoder::R2d2 => "r2d2",
+            DenseDecoder::Disk => "disk",
+            DenseDecoder::XFeat => "xfeat",
+            DenseDecoder::SuperPoint => "superpoint",
+        }
+    }
+
+    /// The input size a network of this decoder needs at least a multiple of.
+    fn natural_multiple(self) -> u32 {
+        match self {
+            DenseDecoder::SuperPoint => SUPERPOINT_CELL as u32,
+            DenseDecoder::XFeat => xfeat::SIZE_MULTIPLE,
+            _ => 1,
+        }
+    }
+}
+
+/// The probe image's size before rounding up to the model's multiple: small, and not
+/// square, so that exchanged height and width show.
+const PROBE_WIDTH: u32 = 96;
+const PROBE_HEIGHT: u32 = 64;
 
 /// SuperPoint's cell size and detection settings (as in the reference implementation).
 const SUPERPOINT_CELL: usize = 8;
@@ -36,6 +71,8 @@ pub fn decoder_of(spec: &ModelSpec) -> Option<DenseDecoder> {
         Some(DenseDecoder::R2d2)
     } else if key.starts_with("disk") {
         Some(DenseDecoder::Disk)
+    } else if key.starts_with("xfeat") {
+        Some(DenseDecoder::XFeat)
     } else if key.starts_with("superpoint") {
         Some(DenseDecoder::SuperPoint)
     } else {
@@ -47,6 +84,8 @@ fn decoder_from_outputs(model: &OnnxModel) -> Option<DenseDecoder> {
     let has = |role: &str| model.output_info(role).is_some();
     if has("descriptors") && has("reliability") && has("repeatability") {
         Some(DenseDecoder::R2d2)
+    } else if has("descriptors") && has("heatmap") && has("reliability") {
+        Some(DenseDecoder::XFeat)
     } else if has("descriptors") && has("heatmap") {
         Some(DenseDecoder::Disk)
     } else if model.outputs.iter().any(|o| o.shape.len() == 4 && o.shape[1] == 65) {
@@ -73,12 +112,12 @@ impl DenseExtractor {
         let model = OnnxModel::load(catalog, spec)?;
         let decoder = match spec.decoder.as_deref() {
             Some(_) => decoder_of(spec).ok_or_else(|| {
-                model.contract(format!("unknown decoder '{}' (use r2d2, disk or superpoint)", spec.decoder.as_deref().unwrap_or("")))
+                model.contract(format!("unknown decoder '{}' (use r2d2, disk, xfeat or superpoint)", spec.decoder.as_deref().unwrap_or("")))
             })?,
             None => decoder_from_outputs(&model).or_else(|| decoder_of(spec)).ok_or_else(|| {
                 let outs: Vec<String> = model.outputs.iter().map(|o| format!("{} {:?}", o.name, o.shape)).collect();
                 model.contract(format!(
-                    "outputs {outs:?} fit no local-feature decoder: R2D2 needs descriptors+reliability+repeatability, DISK descriptors+heatmap, SuperPoint a 65-channel logits map and a descriptor map"
+                    "outputs {outs:?} fit no local-feature decoder: R2D2 needs descriptors+reliability+repeatability, DISK descriptors+heatmap, XFeat descriptors+heatmap+reliability, SuperPoint a 65-channel logits map and a descriptor map"
                 ))
             })?,
         };
@@ -100,6 +139,12 @@ impl DenseExtractor {
             DenseDecoder::Disk => {
                 let d = model.require_output("descriptors", 4)?.shape[1];
                 model.require_output("heatmap", 4)?;
+                d
+            }
+            DenseDecoder::XFeat => {
+                let d = model.require_output("descriptors", 4)?.shape[1];
+                model.require_output("heatmap", 4)?;
+                model.require_output("reliability", 4)?;
                 d
             }
             DenseDecoder::SuperPoint => {
@@ -133,7 +178,64 @@ impl DenseExtractor {
         }
         let family = spec.family_name();
         let name = if enhanced { format!("{family}{ENHANCED_SUFFIX}") } else { family.to_string() };
-        Ok(DenseExtractor { name, model, decoder, enhanced, config, dim: dim as usize, superpoint_outputs })
+        let extractor = DenseExtractor { name, model, decoder, enhanced, config, dim: dim as usize, superpoint_outputs };
+        extractor.check_output_layout()?;
+        Ok(extractor)
+    }
+
+    /// The outputs' layout as the decoder reads it, as (role, graph output name, shape)
+    /// for an `h` x `w` input; `D` is the descriptor dimension.
+    fn expected_outputs(&self, h: usize, w: usize) -> Vec<(&'static str, String, [usize; 4])> {
+        let name = |role: &str| self.model.spec.output_name(role).to_string();
+        let (d, c) = (self.dim, SUPERPOINT_CELL);
+        debug_assert_eq!(c, xfeat::STRIDE);
+        match self.decoder {
+            DenseDecoder::R2d2 => vec![
+                ("descriptors", name("descriptors"), [1, d, h, w]),
+                ("reliability", name("reliability"), [1, 1, h, w]),
+                ("repeatability", name("repeatability"), [1, 1, h, w]),
+            ],
+            DenseDecoder::Disk => vec![("descriptors", name("descriptors"), [1, d, h, w]), ("heatmap", name("heatmap"), [1, 1, h, w])],
+            DenseDecoder::XFeat => vec![
+                ("descriptors", name("descriptors"), [1, d, h / c, w / c]),
+                ("heatmap", name("heatmap"), [1, 1, h, w]),
+                ("reliability", name("reliability"), [1, 1, h / c, w / c]),
+            ],
+            DenseDecoder::SuperPoint => {
+                let (logits, desc) = self.superpoint_outputs.clone().unwrap_or_default();
+                vec![("logits", logits, [1, 65, h / c, w / c]), ("descriptors", desc, [1, d, h / c, w / c])]
+            }
+        }
+    }
+
+    /// Runs the network once on a small grey probe image and checks every output the
+    /// decoder reads against the shape it needs (see the module documentation).
+    fn check_output_layout(&self) -> Result<()> {
+        let m = self.size_multiple().max(1);
+        let (w, h) = (PROBE_WIDTH.div_ceil(m) * m, PROBE_HEIGHT.div_ceil(m) * m);
+        let probe = ::image::RgbImage::from_pixel(w, h, ::image::Rgb([128, 128, 128]));
+        let input = to_network_input(&probe, m);
+        let (_, _, ph, pw) = input.dim();
+        let decoder = self.decoder.as_str();
+        self.model.run(&input, |out| {
+            for (role, output, want) in self.expected_outputs(ph, pw) {
+                let got = out.get(&output).map_err(|_| {
+                    let names: Vec<&str> = self.model.outputs.iter().map(|o| o.name.as_str()).collect();
+                    self.model.contract(format!("the {decoder} decoder reads an output '{output}' ({role}), but the graph has {names:?}"))
+                })?;
+                if got.shape() != want {
+                    return Err(self.model.contract(format!(
+                        "output '{output}' has shape {:?} for a {ph}x{pw} probe input; the {decoder} decoder needs {want:?}{} (is `decoder` in the manifest right?)",
+                        got.shape(),
+                        match self.decoder {
+                            DenseDecoder::XFeat | DenseDecoder::SuperPoint if role != "heatmap" => " (a grid of stride 8)",
+                            _ => " (at the input's resolution)",
+                        }
+                    )));
+                }
+            }
+            Ok(())
+        })
     }
 
     /// The reading of s in d' = d x s (Eq. 2), for enhanced extractors: it changes the descriptors.
@@ -150,10 +252,7 @@ impl DenseExtractor {
     }
 
     fn size_multiple(&self) -> u32 {
-        self.model.spec.size_multiple.unwrap_or(match self.decoder {
-            DenseDecoder::SuperPoint => SUPERPOINT_CELL as u32,
-            _ => 1,
-        })
+        self.model.spec.size_multiple.unwrap_or(self.decoder.natural_multiple())
     }
 
     /// Pyramid of scales for R2D2: 1, 1 / step, 1 / step^2, ... down to `min_pyramid_scale`.
@@ -226,6 +325,46 @@ impl DenseExtractor {
                 .collect::<Vec<_>>())
         })?;
         top_k_by(&mut candidates, self.config.max_keypoints, |c| c.0.score);
+        Ok(self.finish(candidates))
+    }
+
+    fn extract_xfeat(&self, image: &ImageSizes) -> Result<FeatureSet> {
+        let base = image.longest_side(self.config.max_image_size);
+        let (bw, bh) = (base.image.width() as usize, base.image.height() as usize);
+        let input = to_network_input(&base.image, self.size_multiple());
+        let (_, _, ph, pw) = input.dim();
+        let candidates = self.model.run(&input, |out| {
+            let (desc, heat, rel) = (out.get("descriptors")?, out.get("heatmap")?, out.get("reliability")?);
+            let (desc_data, rel_data): (Vec<f32>, Vec<f32>) = (desc.iter().copied().collect(), rel.iter().copied().collect());
+            let (heat, width) = plane(&heat, &self.model)?;
+            let (dd, dh, dw) = (desc.shape()[1], desc.shape()[2], desc.shape()[3]);
+            let (rh, rw) = (rel.shape()[2], rel.shape()[3]);
+            if width != pw || dh * xfeat::STRIDE != ph || dw * xfeat::STRIDE != pw || (rh, rw) != (dh, dw) {
+                return Err(self.model.contract(format!(
+                    "for a {ph}x{pw} input, heatmap is {:?}, descriptors {:?} and reliability {:?}; XFeat needs the heatmap at the input's resolution and both grids at 1/8 of it",
+                    out.get("heatmap")?.shape(),
+                    desc.shape(),
+                    rel.shape()
+                )));
+            }
+            let found = xfeat::decode(
+                heat,
+                pw,
+                ph,
+                bw,
+                bh,
+                xfeat::Grid { data: &desc_data, channels: dd, height: dh, width: dw },
+                xfeat::Grid { data: &rel_data, channels: 1, height: rh, width: rw },
+                self.config.max_keypoints,
+            );
+            Ok(found
+                .into_iter()
+                .map(|(k, d)| {
+                    let (x, y) = base.to_original(k.x, k.y);
+                    (Keypoint { x, y, scale: base.scale_x, ..k }, d)
+                })
+                .collect::<Vec<_>>())
+        })?;
         Ok(self.finish(candidates))
     }
 
@@ -350,10 +489,18 @@ impl LocalFeatureExtractor for DenseExtractor {
         Some(&self.model)
     }
 
+    fn match_options(&self) -> MatchOptions {
+        match self.decoder {
+            DenseDecoder::XFeat => MatchOptions { min_similarity: Some(xfeat::MIN_MATCH_COSINE), ..Default::default() },
+            _ => MatchOptions::default(),
+        }
+    }
+
     fn extract_from(&self, image: &ImageSizes) -> Result<FeatureSet> {
         match self.decoder {
             DenseDecoder::R2d2 => self.extract_r2d2(image),
             DenseDecoder::Disk => self.extract_disk(image),
+            DenseDecoder::XFeat => self.extract_xfeat(image),
             DenseDecoder::SuperPoint => self.extract_superpoint(image),
         }
     }

@@ -9,11 +9,13 @@
 pub mod classic;
 pub mod dense;
 pub mod nms;
+pub mod xfeat;
 
 use ::image::RgbImage;
 use serde::{Deserialize, Serialize};
 
 use crate::image::ImageSizes;
+use crate::matching::MatchOptions;
 use crate::model_runtime::{ModelCatalog, OnnxModel, Precision, Task};
 use crate::{Error, Result};
 
@@ -183,6 +185,11 @@ pub trait LocalFeatureExtractor: Send + Sync {
     fn network(&self) -> Option<&OnnxModel> {
         None
     }
+    /// How its descriptors are matched (mutual nearest neighbours; XFeat's with its own
+    /// cosine threshold), wherever they are: map pairs, SCW and the query's 2D-3D matches.
+    fn match_options(&self) -> MatchOptions {
+        MatchOptions::default()
+    }
     /// Keypoints and descriptors of one image (original resolution; the extractor takes
     /// the sizes it needs from `image`, which keeps them for the other networks).
     fn extract_from(&self, image: &ImageSizes) -> Result<FeatureSet>;
@@ -207,18 +214,6 @@ pub fn available_extractors(catalog: Option<&ModelCatalog>) -> Vec<String> {
     }
     names.push(CLASSIC.to_string());
     names
-}
-
-/// The default set: every learned local-feature model in the catalog, else `classic`.
-pub fn default_extractor_names(catalog: Option<&ModelCatalog>) -> Vec<String> {
-    let learned: Vec<String> = catalog
-        .map(|c| c.by_task(Task::LocalFeatures).map(|m| m.name.clone()).collect())
-        .unwrap_or_default();
-    if learned.is_empty() {
-        vec![CLASSIC.to_string()]
-    } else {
-        learned
-    }
 }
 
 /// Builds the named extractors (several may share one network: each keeps its own session).

@@ -2,7 +2,7 @@
 //! by global descriptor, matched to the query, and re-ranked by the semantic consistency
 //! weight (SCW, Eq. 1) with a homography check.
 
-use super::networks::NetworkOutputs;
+use super::networks::{NetworkOutputs, QueryModels};
 use super::stages::{select_candidates, semantic_consistency_weight};
 use super::{LocalizerConfig, MapIndex};
 use crate::estimators::{estimate_homography, RansacOptions};
@@ -16,12 +16,16 @@ use crate::{Error, Result};
 const HOMOGRAPHY_MAX_ITERATIONS: usize = 2000;
 
 /// The `top_k` database images most similar to the query, with their cosine similarity:
-/// by the global descriptor model's output, else by VLAD over the first extractor.
+/// by the global descriptor model's output, else by VLAD over the codebook's extractor.
 pub fn retrieve(map: &MapIndex, outputs: &NetworkOutputs, top_k: usize) -> Result<Vec<(usize, f32)>> {
-    let query_global = match (&outputs.global, &map.codebook) {
-        (Some(v), _) => v.clone(),
-        (None, Some(cb)) => cb.describe(&outputs.features[0].descriptors),
-        (None, None) => return Err(Error::Invalid("the map has no global descriptors and no global model is configured".into())),
+    let query_global = match (&outputs.global, &map.codebook, &map.bundle.codebook) {
+        (Some(v), _, _) => v.clone(),
+        (None, Some(cb), Some(record)) => {
+            let set = outputs.features.iter().chain(&outputs.retrieval_features).find(|f| f.extractor == record.extractor);
+            let set = set.ok_or_else(|| Error::Invalid(format!("VLAD retrieval needs the features of {}, which the query did not compute", record.extractor)))?;
+            cb.describe(&set.descriptors)
+        }
+        _ => return Err(Error::Invalid("the map has no global descriptors and no global model is configured".into())),
     };
     Ok(top_k_cosine(&query_global, &map.global_matrix, top_k))
 }
@@ -55,12 +59,13 @@ pub struct PairScores {
 }
 
 /// Matches the query's feature sets to a database image's (one pair of sets per
-/// extractor, with the label of every keypoint) and scores the pair by SCW (Eq. 1).
-pub fn score_pair(query: &[(&FeatureSet, &[u8])], database: &[(&FeatureSet, &[u8])], homography_threshold_px: f64, config: &LocalizerConfig) -> PairScores {
+/// extractor, with the label of every keypoint; each extractor's descriptors matched
+/// with its `options`) and scores the pair by SCW (Eq. 1).
+pub fn score_pair(query: &[(&FeatureSet, &[u8])], database: &[(&FeatureSet, &[u8])], options: &[MatchOptions], homography_threshold_px: f64, config: &LocalizerConfig) -> PairScores {
     let (mut src, mut dst, mut same_label) = (Vec::new(), Vec::new(), 0);
     let mut per_extractor = Vec::with_capacity(query.len());
-    for (&(qf, ql), &(df, dl)) in query.iter().zip(database) {
-        let m = match_feature_sets(qf, df, &MatchOptions::default());
+    for ((&(qf, ql), &(df, dl)), o) in query.iter().zip(database).zip(options) {
+        let m = match_feature_sets(qf, df, o);
         for mm in &m {
             let (q, d) = (qf.keypoints[mm.query as usize], df.keypoints[mm.train as usize]);
             src.push((q.x as f64, q.y as f64));
@@ -76,20 +81,22 @@ pub fn score_pair(query: &[(&FeatureSet, &[u8])], database: &[(&FeatureSet, &[u8
     PairScores { per_extractor, matches: src.len(), s_c, s_f: same_label, s_r }
 }
 
-/// Matches the query to each retrieved image with the first `extractors` extractors, and
-/// scores each candidate by SCW (Eq. 1).
-pub fn match_candidates(map: &MapIndex, outputs: &NetworkOutputs, retrieved: &[(usize, f32)], extractors: usize, config: &LocalizerConfig) -> Vec<CandidateMatches> {
+/// Matches the query to each retrieved image with the first `extractors` of the query's
+/// extractors (each against the map's extractor of `models.map_extractors`), and scores
+/// each candidate by SCW (Eq. 1).
+pub fn match_candidates(map: &MapIndex, models: &QueryModels, outputs: &NetworkOutputs, retrieved: &[(usize, f32)], extractors: usize, config: &LocalizerConfig) -> Vec<CandidateMatches> {
     let query: Vec<(&FeatureSet, &[u8])> = outputs.features.iter().zip(&outputs.labels).take(extractors).map(|(f, l)| (f, l.as_slice())).collect();
+    let options = models.match_options();
     retrieved
         .iter()
         .map(|&(image, global_score)| {
             let db = &map.bundle.images[image];
-            let database: Vec<(&FeatureSet, &[u8])> = db.features.iter().take(extractors).map(|f| (&f.features, f.labels.as_slice())).collect();
+            let database: Vec<(&FeatureSet, &[u8])> = models.map_extractors.iter().take(extractors).map(|&x| (&db.features[x].features, db.features[x].labels.as_slice())).collect();
             // The transfer error is in the database image's pixels; the threshold is given
             // at the resolution its features were found at.
             let db_camera = &map.bundle.cameras[&db.camera_id];
             let scale = crate::image::resize_factor(db_camera.width, db_camera.height, map.bundle.config.max_image_size);
-            let scores = score_pair(&query, &database, config.homography_threshold_px * scale, config);
+            let scores = score_pair(&query, &database, &options, config.homography_threshold_px * scale, config);
             CandidateMatches { image, global_score, per_extractor: scores.per_extractor, matches: scores.matches, s_c: scores.s_c, s_f: scores.s_f, s_r: scores.s_r }
         })
         .collect()
@@ -139,7 +146,7 @@ mod tests {
         crate::features::l2_normalize_rows(&mut query.descriptors, dim);
         crate::features::l2_normalize_rows(&mut database.descriptors, dim);
         let config = LocalizerConfig::default();
-        let scores = score_pair(&[(&query, &query_labels)], &[(&database, &database_labels)], 3.0, &config);
+        let scores = score_pair(&[(&query, &query_labels)], &[(&database, &database_labels)], &[MatchOptions::default()], 3.0, &config);
         assert_eq!(scores.matches, 100, "every keypoint finds its twin");
         assert_eq!(scores.s_c, 60);
         assert_eq!(scores.s_f, 35);

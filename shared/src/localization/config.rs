@@ -26,6 +26,10 @@ pub enum Stage {
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct LocalizerConfig {
+    /// The local feature extractors a query runs, among the map's (the profile's; a map
+    /// that holds none of them is queried with its own, see
+    /// [`super::networks::select_map_extractors`]).
+    pub extractors: Vec<String>,
     /// Database images retrieved by global descriptor.
     pub top_k: usize,
     /// Eq. 1 weights of homography inliers (S_c) and same-label matches (S_f).
@@ -109,6 +113,7 @@ pub struct LocalizerConfig {
 impl Default for LocalizerConfig {
     fn default() -> Self {
         LocalizerConfig {
+            extractors: crate::profile::Profile::Accurate.extractors(),
             top_k: 10,
             scw_alpha1: 1.0,
             scw_alpha2: 1.0,

@@ -44,8 +44,9 @@ pub struct Correspondences {
 }
 
 /// The 2D-3D matches of the `kept` candidates: each 2D-2D match whose database keypoint
-/// belongs to a 3D point, checked by SCC with `rules` (none: SCC is off).
-pub fn correspondences(bundle: &MapBundle, outputs: &NetworkOutputs, candidates: &[CandidateMatches], kept: &[usize], rules: Option<&SemanticRules>) -> Correspondences {
+/// belongs to a 3D point, checked by SCC with `rules` (none: SCC is off). The query's
+/// extractor x was matched against the map's extractor `map_extractors[x]`.
+pub fn correspondences(bundle: &MapBundle, map_extractors: &[usize], outputs: &NetworkOutputs, candidates: &[CandidateMatches], kept: &[usize], rules: Option<&SemanticRules>) -> Correspondences {
     let mut out = Correspondences { per_candidate: vec![Vec::new(); candidates.len()], ..Default::default() };
     let best_image = kept.first().map(|&c| candidates[c].image);
     for &c in kept {
@@ -53,7 +54,7 @@ pub fn correspondences(bundle: &MapBundle, outputs: &NetworkOutputs, candidates:
         for (x, matches) in candidates[c].per_extractor.iter().enumerate() {
             for m in matches {
                 let (qk, dk) = (m.query as usize, m.train as usize);
-                let pid = db.features[x].point_ids[dk];
+                let pid = db.features[map_extractors[x]].point_ids[dk];
                 let (query_label, point_label) = (outputs.labels[x][qk], if pid >= 0 { bundle.points[pid as usize].label } else { UNLABELED });
                 let verdict = match rules {
                     Some(rules) if pid >= 0 => rules.check(query_label, point_label),

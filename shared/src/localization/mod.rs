@@ -94,7 +94,7 @@ pub fn localize(
 
     let t = Instant::now();
     let extractors = if on(Stage::Multi) { outputs.features.len() } else { 1 };
-    let matched = candidates::match_candidates(map, &outputs, &retrieved, extractors, config);
+    let matched = candidates::match_candidates(map, models, &outputs, &retrieved, extractors, config);
     let kept = candidates::rank_candidates(&matched, on(Stage::Scw), config);
     let weights: Vec<f64> = matched.iter().map(|c| c.s_r).collect();
     report.candidates = report::candidate_reports(&map.bundle, &matched, &kept);
@@ -103,13 +103,13 @@ pub fn localize(
     let t = Instant::now();
     let semantic_rules = rules::SemanticRules::for_map(&map.bundle.labels, &map.bundle.network_calibration, config.semantic_rules, config);
     let depth_rules = rules::DepthRules::for_map(&map.bundle.network_calibration, config.depth_rules, config);
-    let found = correspondences::correspondences(&map.bundle, &outputs, &matched, &kept, on(Stage::Scc).then_some(&semantic_rules));
+    let found = correspondences::correspondences(&map.bundle, &models.map_extractors, &outputs, &matched, &kept, on(Stage::Scc).then_some(&semantic_rules));
     for &c in &kept {
         report.candidates[c].matches_2d3d = found.per_candidate[c].len();
     }
     report.counts.record_scc(&found);
     report.timings_ms.insert("matching_2d3d_scc".into(), ms(t));
-    let mut details = QueryDetails { best_candidate: kept.first().map(|&c| matched[c].image), best_matches: found.best_matches, ..Default::default() };
+    let mut details = QueryDetails { best_candidate: kept.first().map(|&c| matched[c].image), best_matches: found.best_matches, map_extractors: models.map_extractors.clone(), ..Default::default() };
 
     let t = Instant::now();
     // Pixel thresholds are given at the resolution the query's features were found at.

@@ -10,6 +10,7 @@ use super::LocalizerConfig;
 use crate::bundle::{MapBundle, ModelRecord};
 use crate::depth::{DepthMap, DepthPredictor};
 use crate::features::{build_extractors, ExtractionConfig, FeatureSet, LocalFeatureExtractor};
+use crate::matching::MatchOptions;
 use crate::model_runtime::{ModelCatalog, OnnxModel, Precision, Task};
 use crate::network_cache::{ImageOutputs, NetworkOutputCache};
 use crate::retrieval::GlobalDescriptorModel;
@@ -18,7 +19,16 @@ use crate::{Error, Result};
 
 /// The networks a query needs, loaded once, and an optional cache of their outputs.
 pub struct QueryModels {
+    /// The extractors whose features are matched against the map, in the map's order ...
     pub extractors: Vec<Box<dyn LocalFeatureExtractor>>,
+    /// ... and the map's extractor (index into [`MapBundle::extractors`]) each of them is
+    /// matched against.
+    pub map_extractors: Vec<usize>,
+    /// The extractor of the map's VLAD codebook when it is not among `extractors`: run
+    /// for retrieval only (a map built with several profiles' extractors has one codebook).
+    pub retrieval_extractor: Option<Box<dyn LocalFeatureExtractor>>,
+    /// Why the query runs other extractors than `config.extractors` asked for, if it does.
+    pub extractor_note: Option<String>,
     pub segmenter: Option<Segmenter>,
     pub depth: Option<DepthPredictor>,
     pub global: Option<GlobalDescriptorModel>,
@@ -30,12 +40,29 @@ pub struct QueryModels {
     pub records: Vec<ModelRecord>,
 }
 
+/// The map's extractors a query runs (indices into `bundle.extractors`, in the map's
+/// order): those of `wanted` the map holds; when it holds none of them, all of its own,
+/// with the reason. So a map built with several profiles' extractors serves each
+/// profile with its own, and a map of other extractors still serves every profile.
+pub fn select_map_extractors(bundle: &MapBundle, wanted: &[String]) -> (Vec<usize>, Option<String>) {
+    let held: Vec<usize> = (0..bundle.extractors.len()).filter(|&x| wanted.contains(&bundle.extractors[x].name)).collect();
+    if !held.is_empty() {
+        return (held, None);
+    }
+    let names: Vec<&str> = bundle.extractors.iter().map(|e| e.name.as_str()).collect();
+    (
+        (0..bundle.extractors.len()).collect(),
+        Some(format!("the map holds none of the extractors {} asked for; the query runs the map's own ({})", wanted.join(", "), names.join(", "))),
+    )
+}
+
 impl QueryModels {
     /// The networks that describe queries in the map's descriptor spaces: the map's
-    /// extractors (the same models, or their variants), its segmentation and global
-    /// descriptor models, and with `with_depth` the depth model the map measured (else the
-    /// catalog's first), each in `config.network_precision` where the catalog has that
-    /// variant, and R2D2's pyramid as `config` asks (else the map's).
+    /// extractors that `config.extractors` names ([`select_map_extractors`]: the same
+    /// models, or their variants), its segmentation and global descriptor models, and
+    /// with `with_depth` the depth model the map measured (else the catalog's first),
+    /// each in `config.network_precision` where the catalog has that variant, and R2D2's
+    /// pyramid as `config` asks (else the map's).
     pub fn for_map(bundle: &MapBundle, catalog: Option<&ModelCatalog>, config: &LocalizerConfig, with_depth: bool, cache: Option<NetworkOutputCache>) -> Result<Self> {
         let c = &bundle.config;
         let extraction = ExtractionConfig {
@@ -44,16 +71,27 @@ impl QueryModels {
             precision: config.network_precision,
             ..c.extraction()
         };
-        let names: Vec<String> = bundle.extractors.iter().map(|e| e.name.clone()).collect();
-        let extractors = build_extractors(&names, catalog, &extraction)?;
-        for (e, rec) in extractors.iter().zip(&bundle.extractors) {
+        let (map_extractors, extractor_note) = select_map_extractors(bundle, &config.extractors);
+        let build = |x: usize| -> Result<Box<dyn LocalFeatureExtractor>> {
+            let rec = &bundle.extractors[x];
+            let e = build_extractors(std::slice::from_ref(&rec.name), catalog, &extraction)?.remove(0);
             if e.descriptor_space() != rec.descriptor_space {
                 return Err(Error::Invalid(format!(
                     "extractor {} describes images differently from the one the map was built with (another model, or other descriptor settings): rebuild the map or use the models it was built with",
                     rec.name
                 )));
             }
-        }
+            Ok(e)
+        };
+        let extractors = map_extractors.iter().map(|&x| build(x)).collect::<Result<Vec<_>>>()?;
+        // VLAD retrieval reads the codebook's extractor (a global descriptor model needs none).
+        let retrieval_extractor = match (&bundle.codebook, bundle.global_descriptor_kind.starts_with("onnx:")) {
+            (Some(cb), false) if !map_extractors.iter().any(|&x| bundle.extractors[x].name == cb.extractor) => {
+                let x = bundle.extractors.iter().position(|e| e.name == cb.extractor).ok_or_else(|| Error::Invalid(format!("the map's VLAD codebook is over extractor {}, which the map does not hold", cb.extractor)))?;
+                Some(build(x)?)
+            }
+            _ => None,
+        };
         let (size, precision) = (extraction.max_image_size, extraction.precision);
         let recorded = |task: Task| bundle.models.iter().find(|m| m.task == task.as_str());
         let segmenter = match (catalog, recorded(Task::SemanticSegmentation)) {
@@ -71,6 +109,7 @@ impl QueryModels {
         };
         let networks: Vec<&OnnxModel> = extractors
             .iter()
+            .chain(&retrieval_extractor)
             .filter_map(|e| e.network())
             .chain(segmenter.as_ref().map(|s| &s.network().model))
             .chain(depth.as_ref().map(|d| &d.network().model))
@@ -92,7 +131,12 @@ impl QueryModels {
                 records.push(record);
             }
         }
-        Ok(QueryModels { extractors, segmenter, depth, global, cache, records })
+        Ok(QueryModels { extractors, map_extractors, retrieval_extractor, extractor_note, segmenter, depth, global, cache, records })
+    }
+
+    /// How each extractor's descriptors are matched, in the order of `extractors`.
+    pub fn match_options(&self) -> Vec<MatchOptions> {
+        self.extractors.iter().map(|e| e.match_options()).collect()
     }
 
     /// The networks that would run for `precision` but have no variant of it here.
@@ -111,7 +155,10 @@ pub struct QueryImage<'a> {
 
 /// What the networks say about a query.
 pub struct NetworkOutputs {
+    /// Per extractor of [`QueryModels::extractors`], its keypoints and descriptors.
     pub features: Vec<FeatureSet>,
+    /// The features of [`QueryModels::retrieval_extractor`], for VLAD only.
+    pub retrieval_features: Option<FeatureSet>,
     /// Per extractor, the label of each keypoint.
     pub labels: Vec<Vec<u8>>,
     pub depth: Option<DepthMap>,
@@ -129,6 +176,12 @@ pub fn run_networks(models: &QueryModels, query: &QueryImage, with_depth: bool, 
     for ex in &models.extractors {
         let t1 = Instant::now();
         features.push(outputs.features(ex.as_ref())?);
+        report.timings_ms.insert(format!("net_{}", ex.name()), ms(t1));
+    }
+    let mut retrieval_features = None;
+    if let Some(ex) = &models.retrieval_extractor {
+        let t1 = Instant::now();
+        retrieval_features = Some(outputs.features(ex.as_ref())?);
         report.timings_ms.insert(format!("net_{}", ex.name()), ms(t1));
     }
     let mut labels: Vec<Vec<u8>> = features.iter().map(|f| vec![UNLABELED; f.len()]).collect();
@@ -158,5 +211,7 @@ pub fn run_networks(models: &QueryModels, query: &QueryImage, with_depth: bool, 
     }
     report.networks_cached = models.cache.is_some() && query.sha256.is_some() && outputs.computed == 0;
     report.networks = models.records.clone();
-    Ok(NetworkOutputs { features, labels, depth, global, global_ms })
+    report.extractors = models.extractors.iter().map(|e| e.name().to_string()).collect();
+    report.extractor_note = models.extractor_note.clone();
+    Ok(NetworkOutputs { features, retrieval_features, labels, depth, global, global_ms })
 }

@@ -81,6 +81,11 @@ pub struct QueryReport {
     pub networks_cached: bool,
     /// The networks that described the query, each with the variant that ran.
     pub networks: Vec<ModelRecord>,
+    /// The local feature extractors whose matches were used (among the map's), and why
+    /// they are not the ones the settings asked for, when they are not.
+    pub extractors: Vec<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub extractor_note: Option<String>,
 }
 
 /// SCC's and DCV's rules for this map, with the statistics behind them.
@@ -94,6 +99,8 @@ pub struct RulesReport {
 #[derive(Default)]
 pub struct QueryDetails {
     pub features: Vec<FeatureSet>,
+    /// The map's extractor each of `features` was matched against.
+    pub map_extractors: Vec<usize>,
     /// Best kept candidate's image index, and (query keypoint, db keypoint, extractor, SCC verdict).
     pub best_candidate: Option<usize>,
     pub best_matches: Vec<(usize, usize, usize, SccVerdict)>,

@@ -100,11 +100,13 @@ pub fn select_pairs(selection: PairSelection, images: &[DescribedImage]) -> Vec<
     }
 }
 
-/// Mutual nearest-neighbour matches of each pair, per extractor.
-pub fn match_images(images: &[DescribedImage], pairs: &[(usize, usize)]) -> Vec<Vec<Vec<Match>>> {
+/// Mutual nearest-neighbour matches of each pair, per extractor (each matched as its
+/// extractor says, [`crate::features::LocalFeatureExtractor::match_options`]).
+pub fn match_images(images: &[DescribedImage], pairs: &[(usize, usize)], models: &MappingModels) -> Vec<Vec<Vec<Match>>> {
     // Borrowed, not copied: the descriptor sets of a map are tens of megabytes.
     let features: Vec<&[FeatureSet]> = images.iter().map(|im| im.features.as_slice()).collect();
-    match_pairs(&features, pairs, &MatchOptions::default())
+    let options: Vec<MatchOptions> = models.extractors.iter().map(|e| e.match_options()).collect();
+    match_pairs(&features, pairs, &options)
 }
 
 #[cfg(test)]

@@ -14,6 +14,11 @@ pub fn models_dir() -> PathBuf {
     shared_dir().join("models")
 }
 
+/// The catalog of `models/` plus XFeat.
+pub fn xfeat_models_dir() -> PathBuf {
+    shared_dir().join("models-xfeat")
+}
+
 pub fn sacre_coeur_images() -> Vec<PathBuf> {
     let mut v: Vec<PathBuf> = std::fs::read_dir(shared_dir().join("data/sacre_coeur"))
         .unwrap()

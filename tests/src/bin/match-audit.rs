@@ -94,13 +94,13 @@ fn audit_query(map: &MapIndex, models: &QueryModels, query: &QueryImage, camera:
     let mut report = QueryReport::default();
     let outputs = networks::run_networks(models, query, true, &mut report)?;
     let retrieved = candidates::retrieve(map, &outputs, config.top_k)?;
-    let matched = candidates::match_candidates(map, &outputs, &retrieved, outputs.features.len(), config);
+    let matched = candidates::match_candidates(map, models, &outputs, &retrieved, outputs.features.len(), config);
     let kept = candidates::rank_candidates(&matched, true, config);
     let scale = shared::image::resize_factor(camera.width, camera.height, bundle.config.max_image_size);
     let right = |m: &Correspondence| camera.project(&truth.transform(&m.point)).is_some_and(|p| (p.x - m.pixel.0).hypot(p.y - m.pixel.1) < threshold_px * scale);
     let mut audit = Audit::default();
     // SCC, judged on every 2D-3D match of the kept candidates.
-    let all = correspondences::correspondences(bundle, &outputs, &matched, &kept, None);
+    let all = correspondences::correspondences(bundle, &models.map_extractors, &outputs, &matched, &kept, None);
     for m in all.per_candidate.iter().flatten() {
         let verdict = semantic_rules.check(outputs.labels[m.extractor][m.query_keypoint], bundle.points[m.point_id as usize].label);
         match verdict {
@@ -110,7 +110,7 @@ fn audit_query(map: &MapIndex, models: &QueryModels, query: &QueryImage, camera:
         }
     }
     // DCV, on what SCC kept, per candidate that goes on, as the localizer does it.
-    let found = correspondences::correspondences(bundle, &outputs, &matched, &kept, Some(&semantic_rules));
+    let found = correspondences::correspondences(bundle, &models.map_extractors, &outputs, &matched, &kept, Some(&semantic_rules));
     let ransac = shared::estimators::RansacOptions { max_error_px: config.pnp_threshold_px * scale, seed: config.seed, ..Default::default() };
     let with_matches: Vec<usize> = kept.iter().copied().filter(|&c| !found.per_candidate[c].is_empty()).collect();
     let poses = verification::candidate_poses(camera, &found.per_candidate, &with_matches, &ransac);
