@@ -7,8 +7,12 @@
 # Markdown table. The queries' network outputs are cached (`localizer query --cache`), so
 # only the first configuration runs the networks.
 #
+# The map is described at the profile's size (--mapper-args "--profile fast"; accurate:
+# up to 1024 px, which leaves the scene's 640x480 images as they are; fast: XFeat at
+# 1280 px, the images enlarged) unless --max-image-size says otherwise.
+#
 #   scripts/ablation.sh [WORK_DIR] [--seeds N] [--features r2d2,disk] [--mapper-args "..."]
-#       [--configs "full scw ... plain"] [-- extra make-scene args]
+#       [--configs "full scw ... plain"] [--max-image-size N] [-- extra make-scene args]
 #   (configuration names: scripts/configs.sh)
 #   (default WORK_DIR: ./ablation, 1 seed, r2d2,disk, every configuration)
 set -euo pipefail
@@ -21,6 +25,7 @@ seeds=1
 features="r2d2,disk"
 mapper_args=""
 configs="full scw scc multi cluster wransac dcv"
+size=""
 scene_args=()
 while [ $# -gt 0 ]; do
   case "$1" in
@@ -28,6 +33,7 @@ while [ $# -gt 0 ]; do
     --features) features="$2"; shift 2 ;;
     --mapper-args) mapper_args="$2"; shift 2 ;;
     --configs) configs="$2"; shift 2 ;;
+    --max-image-size) size="$2"; shift 2 ;;
     --) shift; scene_args=("$@"); break ;;
     *) scene_args+=("$1"); shift ;;
   esac
@@ -42,7 +48,7 @@ tag="$(echo "$features $mapper_args" | tr -c 'A-Za-z0-9,\n' '_')"
 map="$work/map_$tag.db"
 # shellcheck disable=SC2086
 "$bin/mapper" build --images "$work/scene/mapping" --out "$map" --models "$models" \
-  --features "$features" --max-image-size 640 --intrinsics "$work/scene/intrinsics.txt" \
+  --features "$features" ${size:+--max-image-size "$size"} --intrinsics "$work/scene/intrinsics.txt" \
   --poses "$work/scene/mapping_poses.txt" --cache "$work/network_outputs.sqlite" --quiet $mapper_args
 
 echo "| configuration | (0.05 m, 0.5 deg) % | (0.25 m, 2 deg) % | (0.5 m, 5 deg) % | median position error m | median rotation error deg | missing |"

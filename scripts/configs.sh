@@ -5,7 +5,8 @@
 #               means the same
 #   plain       the paper's plain rules for SCC and DCV (--set semantic_rules=plain
 #               --set depth_rules=plain); plain-scc or plain-dcv for one of them
-#   fast        the fast profile (--profile fast: INT8 variants, a shorter R2D2 pyramid)
+#   fast        the fast profile (--profile fast: XFeat, segmentation on a smaller copy)
+#   int8        the int8 profile (--profile int8: INT8 variants, a shorter R2D2 pyramid)
 # e.g. "plain+-dcv". Sets the array config_args.
 config_to_args() {
   config_args=()
@@ -15,6 +16,7 @@ config_to_args() {
     case "$part" in
       full) ;;
       fast) config_args+=(--profile fast) ;;
+      int8) config_args+=(--profile int8) ;;
       plain) config_args+=(--set semantic_rules=plain --set depth_rules=plain) ;;
       plain-scc) config_args+=(--set semantic_rules=plain) ;;
       plain-dcv) config_args+=(--set depth_rules=plain) ;;

@@ -23,20 +23,32 @@
 # --reuse-maps keeps the maps of an earlier run in WORK_DIR (COLMAP's SfM differs a
 # little from run to run, so comparisons of localizer settings are fairer on one set).
 #
+# --features and --mapper-args describe the folds' maps (the reference reconstruction of all
+# 10 is always r2d2+disk, so that every method is judged against the same pseudo ground truth).
+# --reference sift judges against a reconstruction that shares no feature with any
+# extractor of the toolkit instead: plain COLMAP SIFT (scripts/colmap_sift_reference.py);
+# the r2d2+disk reference favours r2d2+disk folds, whose maps are built from the same
+# features of 9 of its 10 images.
+#
 #   scripts/leave_one_out.sh [WORK_DIR] [--max-image-size N] [--known-intrinsics]
-#       [--configs "full -scc ..."] [--seeds N] [--reuse-maps]
-#   (defaults: ./leave_one_out, 1024)
+#       [--configs "full -scc ..."] [--seeds N] [--reuse-maps] [--features r2d2,disk] [--mapper-args "..."]
+#       [--reference r2d2|sift]
+#   (defaults: ./leave_one_out; the folds at the profile's size (accurate: 1024), the
+#   reference at 1024; r2d2,disk)
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 # shellcheck source=configs.sh
 source "$root/scripts/configs.sh"
 work="${1:-$root/leave_one_out}"
 shift || true
-size=1024
+size=""
 known=0
 configs=""
 seeds=1
 reuse=0
+features="r2d2,disk"
+mapper_args=""
+reference=r2d2
 while [ $# -gt 0 ]; do
   case "$1" in
     --max-image-size) size="$2"; shift 2 ;;
@@ -44,6 +56,9 @@ while [ $# -gt 0 ]; do
     --configs) configs="$2"; shift 2 ;;
     --seeds) seeds="$2"; shift 2 ;;
     --reuse-maps) reuse=1; shift ;;
+    --features) features="$2"; shift 2 ;;
+    --mapper-args) mapper_args="$2"; shift 2 ;;
+    --reference) reference="$2"; shift 2 ;;
     *) echo "unknown option $1" >&2; exit 2 ;;
   esac
 done
@@ -52,10 +67,19 @@ models="${SEMLOC_MODELS:-$root/../shared/models}"
 bin="$root/target/release"
 mkdir -p "$work"
 [ -x "$bin/localizer" ] || (cd "$root" && cargo build --release --workspace --quiet)
-common=(--models "$models" --features r2d2,disk --max-image-size "$size" --cache "$work/network_outputs.sqlite" --quiet)
+common=(--models "$models" --cache "$work/network_outputs.sqlite" --quiet)
+tag="$(echo "$features $mapper_args" | tr -c 'A-Za-z0-9,\n' '_')"
 
-[ "$reuse" = 1 ] && [ -f "$work/full.db" ] || "$bin/mapper" build --images "$images" --out "$work/full.db" "${common[@]}"
+[ "$reuse" = 1 ] && [ -f "$work/full.db" ] || "$bin/mapper" build --images "$images" --out "$work/full.db" --features r2d2,disk --max-image-size "${size:-1024}" "${common[@]}"
 "$bin/mapper" export-poses "$work/full.db" --out "$work/full_poses.txt"
+case "$reference" in
+  r2d2) truth="$work/full_poses.txt" ;;
+  sift)
+    truth="$work/sift_poses.txt"
+    [ -f "$truth" ] || "$root/.venv/bin/python" "$root/scripts/colmap_sift_reference.py" --images "$images" --work "$work/sift_reference" --out "$truth" 2> "$work/sift_reference.log" \
+      || { tail -n 3 "$work/sift_reference.log" >&2; exit 1; } ;;
+  *) echo "leave_one_out.sh: --reference takes r2d2 or sift, not '$reference'" >&2; exit 2 ;;
+esac
 query_intrinsics=()
 if [ "$known" = 1 ]; then
   "$bin/mapper" export-intrinsics "$work/full.db" --out "$work/full_intrinsics.txt"
@@ -72,7 +96,8 @@ for img in "$images"/*.jpg; do
     [ "$other" = "$img" ] || ln -s "$other" "$fold/db/"
   done
   ln -s "$img" "$fold/query/"
-  [ "$reuse" = 1 ] && [ -f "$fold/map.db" ] || "$bin/mapper" build --images "$fold/db" --out "$fold/map.db" "${common[@]}"
+  # shellcheck disable=SC2086
+  [ "$reuse" = 1 ] && [ -f "$fold/map_$tag.db" ] || "$bin/mapper" build --images "$fold/db" --out "$fold/map_$tag.db" --features "$features" ${size:+--max-image-size "$size"} "${common[@]}" $mapper_args
   folds+=("$fold")
 done
 
@@ -80,9 +105,9 @@ done
 # (relative position error, degrees; `nan nan` when not localized).
 localize_fold() {
   local fold="$1" out="$2"; shift 2
-  "$bin/localizer" query --map "$fold/map.db" --images "$fold/query" --out "$out" --cache "$work/network_outputs.sqlite" \
+  "$bin/localizer" query --map "$fold/map_$tag.db" --images "$fold/query" --out "$out" --cache "$work/network_outputs.sqlite" \
     --models "$models" --report "${out%.txt}.json" ${query_intrinsics[@]+"${query_intrinsics[@]}"} ${LOCALIZER_ARGS:-} --quiet "$@"
-  "$bin/localizer" eval --poses "$out" --gt "$work/full_poses.txt" --align-to-map "$fold/map.db" --relative --thresholds "0.02,2" --json \
+  "$bin/localizer" eval --poses "$out" --gt "$truth" --align-to-map "$fold/map_$tag.db" --relative --thresholds "0.02,2" --json \
     | awk -F': ' '/"median_position_error_m"/ {gsub(/[ ,]/, "", $2); p = $2} /"median_rotation_error_deg"/ {gsub(/[ ,]/, "", $2); r = $2} END {print (p == "" || p == "null" ? "nan" : p), (r == "" || r == "null" ? "nan" : r)}'
 }
 
@@ -91,7 +116,7 @@ if [ -z "$configs" ]; then
   echo "|---|---|---|---|"
   ok=0
   for fold in "${folds[@]}"; do
-    read -r pos rot < <(localize_fold "$fold" "$fold/poses.txt")
+    read -r pos rot < <(localize_fold "$fold" "$fold/poses_$tag.txt")
     verdict="$(awk -v p="$pos" -v r="$rot" 'BEGIN {print (p != "nan" && p <= 0.02 && r <= 2) ? "yes" : "no"}')"
     [ "$verdict" = yes ] && ok=$((ok + 1))
     echo "| $(basename "${fold#*fold_}").jpg | $verdict | $pos | $rot |"
@@ -109,7 +134,7 @@ for cfg in $configs; do
   for seed in $(seq 0 $((seeds - 1))); do
     errors=""
     for fold in "${folds[@]}"; do
-      errors+="$(localize_fold "$fold" "$fold/poses_${cfg}_s$seed.txt" --set "seed=$seed" ${config_args[@]+"${config_args[@]}"})"$'\n'
+      errors+="$(localize_fold "$fold" "$fold/poses_${tag}_${cfg}_s$seed.txt" --set "seed=$seed" ${config_args[@]+"${config_args[@]}"})"$'\n'
     done
     # Per seed: folds within the bar, median position and rotation errors (a fold not
     # localized counts as an infinite error).

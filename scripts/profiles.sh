@@ -1,27 +1,31 @@
 #!/usr/bin/env bash
-# Float against INT8, and the `accurate` profile against `fast`, on real photos:
-# 1. scripts/quantize_models.py writes the INT8 variants of ../shared/models (calibrated on
-#    sacre_coeur, not on the photos measured below), with each network's float and INT8
-#    time and parity (OUT/models/quantization_report.json);
+# The profiles side by side on real photos, from one run: `accurate` (r2d2+disk, float),
+# `int8` (r2d2+disk, their INT8 variants where they keep parity and save time) and `fast`
+# (XFeat at 1280 px, segmentation at 512 px), plus `fast` at 1024 px:
+# 1. scripts/quantize_models.py writes the INT8 variants of the networks of
+#    ../shared/models-xfeat (calibrated on sacre_coeur, not on the photos measured below),
+#    with each network's float and INT8 time and parity (OUT/models/quantization_report.json);
+#    OUT/models is the catalog every step below uses;
 # 2. a 20-image map of Herz-Jesus-P25 (the images whose index % 5 != 2, at their surveyed
-#    poses) built at 1024 px with each profile, from empty caches (OUT/build_PROFILE.json:
-#    seconds per stage);
-# 3. the other 5 photos queried with each profile at 640 and 1024 px against the accurate
-#    map (and at 1024 against the fast map), without a cache, so that the timings are the
-#    networks' own (OUT/query_SIZE_PROFILE[_fastmap].json, and their eval).
-# `bench-report` turns these into a table and a stacked bar of the per-stage time.
+#    poses) built with each profile from an empty cache (OUT/build_NAME.json: seconds per stage);
+# 3. the other 5 photos queried with each profile against its own map, without a cache, so
+#    that the timings are the networks' own (OUT/query_NAME.json, and its eval);
+# 4. `localizer serve --profile fast` on the fast map: the 5 photos posted one after the
+#    other, 3 rounds, nothing queued (OUT/serve_fast.txt: milliseconds per request, p50 last).
+# `bench-report` turns these into tables and a stacked bar of the per-stage time.
 #
-#   scripts/profiles.sh [OUT_DIR]     (default: ./profiles; about 20 minutes here)
+#   scripts/profiles.sh [OUT_DIR]     (default: ./profiles; about 40 minutes on 2 AVX2 cores)
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 # shellcheck source=split_images.sh
 source "$root/scripts/split_images.sh"
 out="${1:-$root/profiles}"
-shared_models="${SEMLOC_MODELS:-$root/../shared/models}"
+shared_models="${SEMLOC_MODELS:-$root/../shared/models-xfeat}"
 scene="$root/../shared/data/strecha/Herz-Jesus-P25"
 bin="$root/target/release"
 [ -x "$root/.venv/bin/python" ] || { echo "profiles: run scripts/setup.sh first (no .venv)" >&2; exit 1; }
 [ -x "$bin/localizer" ] || (cd "$root" && cargo build --release --workspace --quiet)
+command -v curl > /dev/null || { echo "profiles: the serve measurement needs curl" >&2; exit 1; }
 mkdir -p "$out"
 out="$(cd "$out" && pwd)"
 models="$out/models"
@@ -33,25 +37,45 @@ fi
 
 split_images "$scene/images" "$out/db" "$out/query" 5 2 "$scene/poses.txt" "$out/query_poses.txt"
 
-build() {  # build PROFILE SIZE MAP: a map from an empty cache, its report beside it
-  rm -f "$out/cache_$1_$2.sqlite"
-  "$bin/mapper" build --images "$out/db" --out "$3" --models "$models" --max-image-size "$2" --profile "$1" \
-    --intrinsics "$scene/intrinsics.txt" --poses "$scene/poses.txt" --cache "$out/cache_$1_$2.sqlite" \
-    --report "${3%.db}.json" --quiet
-  rm -f "$out/cache_$1_$2.sqlite"
+build() {  # build NAME PROFILE [mapper args...]: a map from an empty cache, its report beside it
+  local name=$1 profile=$2
+  shift 2
+  rm -f "$out/cache_$name.sqlite"
+  "$bin/mapper" build --images "$out/db" --out "$out/build_$name.db" --models "$models" --profile "$profile" \
+    --intrinsics "$scene/intrinsics.txt" --poses "$scene/poses.txt" --cache "$out/cache_$name.sqlite" \
+    --report "$out/build_$name.json" --quiet "$@"
+  rm -f "$out/cache_$name.sqlite"
 }
-query() {  # query MAP PROFILE NAME
-  "$bin/localizer" query --map "$1" --images "$out/query" --out "$out/$3.txt" --intrinsics "$scene/intrinsics.txt" \
-    --models "$models" --profile "$2" --report "$out/$3.json" --quiet 2> "$out/$3.log"
-  "$bin/localizer" eval --poses "$out/$3.txt" --gt "$out/query_poses.txt" --thresholds "0.05,0.5;0.25,2;0.5,5" --json > "$out/$3_eval.json"
+query() {  # query NAME PROFILE: the 5 photos against map NAME, no cache
+  "$bin/localizer" query --map "$out/build_$1.db" --images "$out/query" --out "$out/query_$1.txt" --intrinsics "$scene/intrinsics.txt" \
+    --models "$models" --profile "$2" --report "$out/query_$1.json" --quiet 2> "$out/query_$1.log"
+  "$bin/localizer" eval --poses "$out/query_$1.txt" --gt "$out/query_poses.txt" --thresholds "0.05,0.5;0.25,2;0.5,5" --json > "$out/query_$1_eval.json"
 }
 
-build accurate 1024 "$out/build_accurate.db"
-build fast 1024 "$out/build_fast.db"
-build accurate 640 "$out/map_640.db"
-for profile in accurate fast; do
-  query "$out/build_accurate.db" "$profile" "query_1024_$profile"
-  query "$out/map_640.db" "$profile" "query_640_$profile"
+build accurate accurate
+build int8 int8
+build fast fast
+build fast_1024 fast --max-image-size 1024
+for name in accurate int8 fast fast_1024; do
+  query "$name" "${name%_1024}"
 done
-query "$out/build_fast.db" fast "query_1024_fast_fastmap"
-echo "profiles: results in $out" >&2
+
+# The service: one request at a time, each waiting for the previous answer.
+port=$((20000 + RANDOM % 20000))
+"$bin/localizer" serve --map "$out/build_fast.db" --models "$models" --profile fast --intrinsics "$scene/intrinsics.txt" \
+  --listen "127.0.0.1:$port" 2> "$out/serve_fast.log" &
+server=$!
+trap 'kill $server 2> /dev/null || true' EXIT
+for _ in $(seq 1 120); do curl -sf "http://127.0.0.1:$port/health" > /dev/null && break; sleep 1; done
+: > "$out/serve_fast.txt"
+for round in 1 2 3; do
+  for img in "$out"/query/*; do
+    curl -s -o "$out/serve_answer.json" -w "%{time_total}\n" -X POST -H "Content-Type: image/jpeg" -H "X-Image-Name: $(basename "$img")" \
+      --data-binary @"$img" "http://127.0.0.1:$port/localize" | awk -v r="$round" -v n="$(basename "$img")" '{printf "%s %s %.1f\n", r, n, 1000 * $1}' >> "$out/serve_fast.txt"
+  done
+done
+kill "$server"
+wait "$server" 2> /dev/null || true
+trap - EXIT
+sort -n -k3 "$out/serve_fast.txt" | awk '{v[NR] = $3} END {printf "p50 %.1f\n", (NR % 2) ? v[(NR + 1) / 2] : (v[NR / 2] + v[NR / 2 + 1]) / 2}' >> "$out/serve_fast.txt"
+echo "profiles: results in $out (serve $(tail -n1 "$out/serve_fast.txt") ms)" >&2

@@ -13,10 +13,18 @@
 # pycolmap at full resolution, exhaustive matching, estimate_and_refine_absolute_pose
 # (scripts/colmap_sift_peer.py), with the same seeds.
 #
+# With --timing, each configuration also runs once more without the cache, so that the
+# networks run, and a second table gives the median seconds per stage over every scene's
+# queries (`localizer timings`).
+#
+# --split M:R makes the images whose index % M == R the queries (default 3:1, the
+# protocol; another remainder gives a second set of queries for choosing settings).
+#
 #   scripts/strecha.sh [WORK_DIR] [--max-image-size N] [--scene NAME]... [--seeds N]
 #       [--configs "full -scc ..."] [--features r2d2,disk] [--mapper-args "..."] [--peer]
-#       [-- localizer query args...]
-#   (defaults: ./strecha, 1024, both scenes, 1 seed, full, r2d2,disk)
+#       [--split M:R] [--timing] [-- localizer query args...]
+#   (defaults: ./strecha, the profile's size (--mapper-args "--profile P"; accurate: 1024),
+#   both scenes, 1 seed, full, r2d2,disk, 3:1)
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 # shellcheck source=configs.sh
@@ -25,13 +33,15 @@ source "$root/scripts/configs.sh"
 source "$root/scripts/split_images.sh"
 work="${1:-$root/strecha}"
 shift || true
-size=1024
+size=""
 scenes=()
 seeds=1
 configs="full"
 features="r2d2,disk"
 mapper_args=""
 peer=0
+split="3:1"
+timing=0
 extra=()
 while [ $# -gt 0 ]; do
   case "$1" in
@@ -42,11 +52,14 @@ while [ $# -gt 0 ]; do
     --features) features="$2"; shift 2 ;;
     --mapper-args) mapper_args="$2"; shift 2 ;;
     --peer) peer=1; shift ;;
+    --split) split="$2"; shift 2 ;;
+    --timing) timing=1; shift ;;
     --) shift; extra=("$@"); break ;;
     *) echo "strecha.sh: unknown option $1" >&2; exit 2 ;;
   esac
 done
 [ ${#scenes[@]} -gt 0 ] || scenes=(fountain-P11 Herz-Jesus-P25)
+if [ "$peer" = 1 ] && [ "$split" != "3:1" ]; then echo "strecha.sh: the COLMAP SIFT peer runs on the protocol's split (3:1) only" >&2; exit 2; fi
 data="$root/../shared/data/strecha"
 models="${SEMLOC_MODELS:-$root/../shared/models}"
 bin="$root/target/release"
@@ -60,10 +73,10 @@ for scene in "${scenes[@]}"; do
   src="$data/$scene"
   [ -d "$src/images" ] || { echo "strecha.sh: no scene $src" >&2; exit 2; }
   dir="$work/$scene"
-  split_images "$src/images" "$dir/db" "$dir/query" 3 1 "$src/poses.txt" "$dir/query_poses.txt"
+  split_images "$src/images" "$dir/db" "$dir/query" "${split%:*}" "${split#*:}" "$src/poses.txt" "$dir/query_poses.txt"
   # shellcheck disable=SC2086
   "$bin/mapper" build --images "$dir/db" --out "$dir/map_$tag.db" --models "$models" --features "$features" \
-    --max-image-size "$size" --intrinsics "$src/intrinsics.txt" --poses "$src/poses.txt" \
+    ${size:+--max-image-size "$size"} --intrinsics "$src/intrinsics.txt" --poses "$src/poses.txt" \
     --cache "$work/network_outputs.sqlite" --quiet $mapper_args
   for cfg in $configs; do
     config_to_args "$cfg"
@@ -76,6 +89,12 @@ for scene in "${scenes[@]}"; do
       runs+=("$out")
     done
     "$bin/localizer" eval --poses "${runs[@]}" --gt "$dir/query_poses.txt" --thresholds "0.05,0.5;0.25,2;0.5,5" --row "$scene, $cfg"
+    if [ "$timing" = 1 ]; then
+      out="$dir/timing_${tag}_${cfg}.txt"
+      "$bin/localizer" query --map "$dir/map_$tag.db" --images "$dir/query" --out "$out" \
+        --intrinsics "$src/intrinsics.txt" --models "$models" --report "${out%.txt}.json" \
+        --quiet ${config_args[@]+"${config_args[@]}"} ${extra[@]+"${extra[@]}"}
+    fi
   done
   if [ "$peer" = 1 ]; then
     runs=()
@@ -86,3 +105,13 @@ for scene in "${scenes[@]}"; do
     "$bin/localizer" eval --poses "${runs[@]}" --gt "$dir/query_poses.txt" --thresholds "0.05,0.5;0.25,2;0.5,5" --row "$scene, COLMAP SIFT peer"
   fi
 done
+if [ "$timing" = 1 ]; then
+  echo
+  echo "| configuration (no cache) | queries | median total s | median seconds per stage |"
+  echo "|---|---|---|---|"
+  for cfg in $configs; do
+    reports=()
+    for scene in "${scenes[@]}"; do reports+=("$work/$scene/timing_${tag}_${cfg}.json"); done
+    "$bin/localizer" timings --reports "${reports[@]}" --row "$cfg ($features, ${size:-profile} px)"
+  done
+fi

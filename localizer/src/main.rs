@@ -4,6 +4,7 @@
 mod eval;
 mod query;
 mod serve;
+mod timings;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -53,6 +54,14 @@ enum Command {
         #[arg(long, value_name = "NAME")]
         row: Option<String>,
     },
+    /// Median seconds per stage over the queries of `localizer query --report` files.
+    Timings {
+        #[arg(long, num_args = 1.., required = true)]
+        reports: Vec<PathBuf>,
+        /// Print one Markdown table row labelled NAME: `| NAME | queries | total | stages |`.
+        #[arg(long, value_name = "NAME")]
+        row: Option<String>,
+    },
 }
 
 fn main() -> ExitCode {
@@ -69,6 +78,7 @@ fn main() -> ExitCode {
             align_to_map: align_to_map.as_ref(),
             relative,
         }),
+        Command::Timings { reports, row } => timings::run(&reports, row.as_deref()),
     };
     shared::cli::exit_code("localizer", result)
 }

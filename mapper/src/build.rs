@@ -48,9 +48,10 @@ pub struct BuildArgs {
     pairs: PairSelection,
     #[command(flatten)]
     extraction: cli::ExtractionArgs,
-    /// `accurate` (float networks, R2D2's full pyramid) or `fast` (the INT8 variants of
-    /// the models directory, a pyramid of levels 2^(1/2) apart). Queries of either
-    /// profile run against maps of either.
+    /// `accurate` (R2D2 and DISK), `fast` (XFeat, the segmentation on a smaller copy) or
+    /// `int8` (R2D2 and DISK in their INT8 variants, a shorter R2D2 pyramid): the
+    /// extractors (unless --features names them) and the networks' settings (README,
+    /// "Profiles"). A map serves the queries of every profile whose extractors it holds.
     #[arg(long, value_enum, default_value = "accurate")]
     profile: Profile,
     /// Words of the VLAD codebook (when no global descriptor model is configured).
@@ -122,7 +123,7 @@ pub fn run(args: BuildArgs) -> Result<()> {
     }
     let catalog = ModelCatalog::resolve_dir(args.models.as_deref()).map(|d| ModelCatalog::load(&d)).transpose()?;
     let names = args.profile.extractor_names(&args.features, catalog.as_ref())?;
-    let settings = MapSettings { images_folder: args.images.clone(), extraction: args.profile.extraction((&args.extraction).into()), pairs: args.pairs, vlad_words: args.vlad_words };
+    let settings = MapSettings { images_folder: args.images.clone(), extraction: args.extraction.apply(args.profile.extraction()), pairs: args.pairs, vlad_words: args.vlad_words };
     let models = MappingModels::load(catalog.as_ref(), &names, &settings.extraction)?;
     let precision = settings.extraction.precision;
     let missing = shared::bundle::ModelRecord::without_variant(&models.records, precision);

@@ -40,6 +40,7 @@ pub fn statistics(bundle: &MapBundle, bundle_bytes: u64) -> serde_json::Value {
         "labeled_points_fraction": mean(labeled as f64, points),
         "label_histogram": histogram,
         "extractors": extractors,
+        "build_config": bundle.config,
         "global_descriptor": { "kind": bundle.global_descriptor_kind, "dim": bundle.global_descriptor_dim },
         "models": bundle.models,
         "bundle_bytes": bundle_bytes,
@@ -141,8 +142,11 @@ pub fn inspect(path: &Path, json: bool) -> Result<()> {
     hist.sort_by_key(|h| std::cmp::Reverse(h.1));
     let hist: Vec<String> = hist.iter().map(|(k, v)| format!("{k} {v}")).collect();
     writeln!(out, "  labels: {}", hist.join(", "))?;
-    for (name, n) in s["extractors"].as_object().into_iter().flatten() {
-        writeln!(out, "  extractor {name}: {n} keypoints")?;
+    let c = &bundle.config;
+    let segmentation = c.segmentation_max_image_size.map(|m| format!(", segmentation at {m} px")).unwrap_or_default();
+    writeln!(out, "  described at {} px{segmentation}, up to {} keypoints per extractor and image ({})", c.max_image_size, c.max_keypoints, c.precision.as_str())?;
+    for rec in &bundle.extractors {
+        writeln!(out, "  extractor {}: {} keypoints", rec.name, s["extractors"][&rec.name])?;
     }
     writeln!(out, "  global descriptor: {} ({}-d)", bundle.global_descriptor_kind, bundle.global_descriptor_dim)?;
     for m in &bundle.models {

@@ -13,12 +13,15 @@ use crate::features::{DescriptorScore, ExtractionConfig};
 /// The feature extraction settings a map is built with (the rest keep their defaults).
 #[derive(clap::Args, Debug, Clone)]
 pub struct ExtractionArgs {
-    /// Longest image side the networks see.
-    #[arg(long, default_value_t = 1024)]
-    pub max_image_size: u32,
-    /// Keypoints per extractor and image.
-    #[arg(long, default_value_t = 4096)]
-    pub max_keypoints: usize,
+    /// Longest image side the networks see (default: the profile's).
+    #[arg(long)]
+    pub max_image_size: Option<u32>,
+    /// Longest image side the segmentation network sees (default: the profile's, else --max-image-size).
+    #[arg(long)]
+    pub segmentation_max_image_size: Option<u32>,
+    /// Keypoints per extractor and image (default: the profile's).
+    #[arg(long)]
+    pub max_keypoints: Option<usize>,
     /// The score s of the enhanced R2D2 descriptor d' = d x s (Eq. 2), for `-enhanced` extractors.
     #[arg(long, value_enum, default_value = "reliability")]
     pub descriptor_score: DescriptorScore,
@@ -27,14 +30,16 @@ pub struct ExtractionArgs {
     pub descriptor_score_raw: bool,
 }
 
-impl From<&ExtractionArgs> for ExtractionConfig {
-    fn from(a: &ExtractionArgs) -> Self {
+impl ExtractionArgs {
+    /// `base` (a profile's settings) with what these flags give.
+    pub fn apply(&self, base: ExtractionConfig) -> ExtractionConfig {
         ExtractionConfig {
-            max_image_size: a.max_image_size,
-            max_keypoints: a.max_keypoints,
-            descriptor_score: a.descriptor_score,
-            descriptor_score_rescaled: !a.descriptor_score_raw,
-            ..Default::default()
+            max_image_size: self.max_image_size.unwrap_or(base.max_image_size),
+            segmentation_max_image_size: self.segmentation_max_image_size.or(base.segmentation_max_image_size),
+            max_keypoints: self.max_keypoints.unwrap_or(base.max_keypoints),
+            descriptor_score: self.descriptor_score,
+            descriptor_score_rescaled: !self.descriptor_score_raw,
+            ..base
         }
     }
 }

@@ -176,6 +176,13 @@ impl<'a> ImageSizes<'a> {
         let (w, h) = fit_longest_side(self.original.width(), self.original.height(), max_side);
         self.exact(w, h)
     }
+
+    /// The image resized to a longest side of exactly `side`, enlarged when it is smaller, made once.
+    pub fn scaled_longest_side(&self, side: u32) -> std::sync::Arc<Resized> {
+        let (w, h) = (self.original.width(), self.original.height());
+        let s = side as f64 / w.max(h).max(1) as f64;
+        self.exact(((w as f64 * s).round() as u32).max(1), ((h as f64 * s).round() as u32).max(1))
+    }
 }
 
 /// Resizes so that the longest side is at most `max_side` (never enlarges).

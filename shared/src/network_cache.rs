@@ -18,6 +18,7 @@ use crate::image::ImageSizes;
 use crate::depth::{DepthMap, DepthPredictor};
 use crate::features::{FeatureSet, Keypoint, LocalFeatureExtractor};
 use crate::retrieval::GlobalDescriptorModel;
+use crate::model_runtime::TaskNetwork;
 use crate::semantics::{LabelMap, Segmenter};
 use crate::{Error, Result};
 
@@ -27,9 +28,9 @@ pub struct NetworkOutputCache {
 }
 
 /// The key of keypoint labels: they depend on the extractor (its fingerprint) and the
-/// segmentation model (its sha256).
-pub fn labels_fingerprint(extractor_fingerprint: &str, segmenter_sha256: &str) -> String {
-    format!("{extractor_fingerprint}+{segmenter_sha256}")
+/// segmentation network (its sha256 and the size of the copy it labels).
+pub fn labels_fingerprint(extractor_fingerprint: &str, segmenter: &TaskNetwork) -> String {
+    format!("{extractor_fingerprint}+{}", segmenter.fingerprint("labels"))
 }
 
 /// Values stored per keypoint in the `features` table.
@@ -180,7 +181,7 @@ impl<'a> ImageOutputs<'a> {
 
     /// The label of each keypoint of `set` (found by the extractor with this fingerprint).
     pub fn keypoint_labels(&mut self, segmenter: &Segmenter, extractor_fingerprint: &str, set: &FeatureSet) -> Result<Vec<u8>> {
-        let key = labels_fingerprint(extractor_fingerprint, segmenter.network().sha256());
+        let key = labels_fingerprint(extractor_fingerprint, segmenter.network());
         self.cached(
             |c, sha| Ok(c.get_labels(sha, &key)?.filter(|l| l.len() == set.len())),
             |s| {

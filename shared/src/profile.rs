@@ -1,56 +1,82 @@
-//! The two trade-offs between speed and accuracy the tools name (`--profile`), chosen by
-//! measurement (README, "Speed"): `accurate` is the pipeline as it has always run,
-//! `fast` runs the networks' INT8 variants and a shorter R2D2 pyramid.
-//! Queries of either profile run against maps of either: the variants describe images
-//! in their float models' descriptor spaces.
+//! The trade-offs between speed and accuracy the tools name (`--profile`), chosen by
+//! measurement (README, "Profiles"):
+//! - `accurate` (the default) describes images with R2D2 and DISK in float, R2D2 on its
+//!   whole pyramid: the pipeline as it has always run;
+//! - `fast` with XFeat, a network made for CPUs, at up to 1280 px, and the segmentation
+//!   network on a copy of 512 px;
+//! - `int8` with R2D2 and DISK as `accurate`, in their INT8 variants where the models
+//!   directory has them (`scripts/quantize_models.py`) and on a shorter R2D2 pyramid
+//!   (the `fast` profile before XFeat: it pays on CPUs with INT8 instructions only).
+//!
+//! A map built with several profiles' extractors (`--features xfeat,r2d2,disk`) serves the
+//! queries of each: a query runs its profile's extractors that the map holds. INT8
+//! variants describe images in their float models' descriptor spaces, so `int8` queries
+//! run against `accurate` maps and the other way round.
 
 use serde::{Deserialize, Serialize};
 
 use crate::features::{available_extractors, ExtractionConfig, CLASSIC};
-use crate::model_runtime::ModelCatalog;
-use crate::{Error, Result};
 use crate::localization::LocalizerConfig;
-use crate::model_runtime::Precision;
+use crate::model_runtime::{ModelCatalog, Precision};
+use crate::{Error, Result};
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 #[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
 pub enum Profile {
-    /// Float networks, R2D2's full pyramid at map and query time.
+    /// R2D2 and DISK in float, R2D2's whole pyramid at map and query time.
     #[default]
     Accurate,
-    /// INT8 variants where the models directory has them, fewer pyramid levels.
+    /// XFeat, the segmentation network on a smaller copy of the image.
     Fast,
+    /// R2D2 and DISK in INT8 where the models directory has the variants, fewer pyramid levels.
+    Int8,
 }
 
-/// R2D2's pyramid in the fast profile: levels a factor 2^(1/2) apart, down to 0.35, at
+/// R2D2's pyramid in the int8 profile: levels a factor 2^(1/2) apart, down to 0.35, at
 /// map time ...
-pub const FAST_MAP_PYRAMID_STEP: f32 = std::f32::consts::SQRT_2;
-pub const FAST_MAP_MIN_PYRAMID_SCALE: f32 = 0.35;
+pub const INT8_MAP_PYRAMID_STEP: f32 = std::f32::consts::SQRT_2;
+pub const INT8_MAP_MIN_PYRAMID_SCALE: f32 = 0.35;
 /// ... and for queries R2D2's own step down to 0.7 (levels 1, 0.84, 0.71): on strecha
 /// at 1024 px (INT8 r2d2, 3 seeds) fountain-P11 0.0030 m and Herz-Jesus-P25 0.0032 m
 /// median, as the float pipeline's 0.0030 and 0.0035; one scale (1.0) gave 0.0026 and
 /// 0.0041, the whole pyramid 0.0033 and 0.0037. R2D2 then takes 3.9 s of a query
-/// instead of 8.4 s (one scale: 1.7 s).
-pub const FAST_QUERY_MIN_PYRAMID_SCALE: f32 = 0.7;
+/// instead of 8.4 s (one scale: 1.7 s) on an AVX-512 VNNI CPU.
+pub const INT8_QUERY_MIN_PYRAMID_SCALE: f32 = 0.7;
+
+/// The fast profile's longest image side for XFeat: on strecha (both scenes, the
+/// protocol's queries and the second split's, 23 queries, 3 seeds) its median position
+/// error was 0.0039 / 0.0068 m (fountain-P11 / Herz-Jesus-P25) at 1024, 0.0024 / 0.0060
+/// at 1280 and 0.0028 / 0.0068 at 1536, against 0.0025 / 0.0049 for `accurate`; the
+/// synthetic street (640 px) and sacre_coeur (about 1,070 px) are smaller than either.
+pub const FAST_MAX_IMAGE_SIZE: u32 = 1280;
+/// The longest side of the copy the segmentation network labels in the fast profile:
+/// SCC and DCV decided the same at 512, 768 and 1280 on strecha (SCC removed under 1 %
+/// of the 2D-3D matches at each; DCV removed 87-100 and 210-216), in a quarter of the
+/// time at 1280.
+pub const FAST_SEGMENTATION_MAX_IMAGE_SIZE: u32 = 512;
 
 /// The local feature extractors each profile describes images with (`--features`
 /// overrides): named, so that adding a model to a models directory changes no map.
 pub const ACCURATE_EXTRACTORS: [&str; 2] = ["r2d2", "disk"];
 pub const FAST_EXTRACTORS: [&str; 1] = ["xfeat"];
 
+/// Every profile, for help texts and benchmarks.
+pub const PROFILES: [Profile; 3] = [Profile::Accurate, Profile::Fast, Profile::Int8];
+
 impl Profile {
     pub fn as_str(self) -> &'static str {
         match self {
             Profile::Accurate => "accurate",
             Profile::Fast => "fast",
+            Profile::Int8 => "int8",
         }
     }
 
     /// The extractors of this profile, in the order maps store them.
     pub fn extractors(self) -> Vec<String> {
         let names: &[&str] = match self {
-            Profile::Accurate => &ACCURATE_EXTRACTORS,
+            Profile::Accurate | Profile::Int8 => &ACCURATE_EXTRACTORS,
             Profile::Fast => &FAST_EXTRACTORS,
         };
         names.iter().map(|n| n.to_string()).collect()
@@ -82,21 +108,16 @@ impl Profile {
         Ok(wanted)
     }
 
-    pub fn precision(self) -> Precision {
-        match self {
-            Profile::Accurate => Precision::Float32,
-            Profile::Fast => Precision::Int8,
-        }
-    }
-
-    /// How `mapper build` describes the map's images under this profile.
-    pub fn extraction(self, base: ExtractionConfig) -> ExtractionConfig {
+    /// How `mapper build` describes the map's images under this profile (before its flags).
+    pub fn extraction(self) -> ExtractionConfig {
+        let base = ExtractionConfig::default();
         match self {
             Profile::Accurate => base,
-            Profile::Fast => ExtractionConfig {
+            Profile::Fast => ExtractionConfig { max_image_size: FAST_MAX_IMAGE_SIZE, segmentation_max_image_size: Some(FAST_SEGMENTATION_MAX_IMAGE_SIZE), ..base },
+            Profile::Int8 => ExtractionConfig {
                 precision: Precision::Int8,
-                pyramid_step: FAST_MAP_PYRAMID_STEP,
-                min_pyramid_scale: FAST_MAP_MIN_PYRAMID_SCALE,
+                pyramid_step: INT8_MAP_PYRAMID_STEP,
+                min_pyramid_scale: INT8_MAP_MIN_PYRAMID_SCALE,
                 ..base
             },
         }
@@ -104,15 +125,52 @@ impl Profile {
 
     /// The query pipeline's settings under this profile (before `--config` and `--set`).
     pub fn localizer_config(self) -> LocalizerConfig {
-        let base = LocalizerConfig::default();
+        let base = LocalizerConfig { extractors: self.extractors(), ..LocalizerConfig::default() };
         match self {
             Profile::Accurate => base,
-            Profile::Fast => LocalizerConfig {
-                extractors: self.extractors(),
+            Profile::Fast => LocalizerConfig { query_segmentation_max_image_size: Some(FAST_SEGMENTATION_MAX_IMAGE_SIZE), ..base },
+            Profile::Int8 => LocalizerConfig {
                 network_precision: Precision::Int8,
-                query_min_pyramid_scale: Some(FAST_QUERY_MIN_PYRAMID_SCALE),
+                query_min_pyramid_scale: Some(INT8_QUERY_MIN_PYRAMID_SCALE),
                 ..base
             },
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn catalog_of(names: &[&str]) -> (tempfile::TempDir, ModelCatalog) {
+        let dir = tempfile::tempdir().unwrap();
+        let entries: String = names.iter().map(|n| format!("[[model]]\nname = \"{n}\"\nfile = \"{n}.onnx\"\nsha256 = \"00\"\ntask = \"local_features\"\n\n")).collect();
+        std::fs::write(dir.path().join("models.toml"), entries).unwrap();
+        let catalog = ModelCatalog::load(dir.path()).unwrap();
+        (dir, catalog)
+    }
+
+    #[test]
+    fn a_map_is_described_by_its_profile_s_extractors_not_by_what_the_catalog_holds() {
+        let (_dir, catalog) = catalog_of(&["r2d2", "disk", "xfeat", "superpoint"]);
+        assert_eq!(Profile::Accurate.extractor_names(&[], Some(&catalog)).unwrap(), ["r2d2", "disk"]);
+        assert_eq!(Profile::Int8.extractor_names(&[], Some(&catalog)).unwrap(), ["r2d2", "disk"]);
+        assert_eq!(Profile::Fast.extractor_names(&[], Some(&catalog)).unwrap(), ["xfeat"]);
+        assert_eq!(Profile::Fast.extractor_names(&["superpoint".into()], Some(&catalog)).unwrap(), ["superpoint"], "--features wins");
+        assert_eq!(Profile::Accurate.extractor_names(&[], None).unwrap(), [CLASSIC], "no models directory: the model-free extractor");
+        let (_dir, without_xfeat) = catalog_of(&["r2d2", "disk"]);
+        let err = Profile::Fast.extractor_names(&[], Some(&without_xfeat)).unwrap_err().to_string();
+        assert!(err.contains("fast profile") && err.contains("no xfeat model") && err.contains("--features") && err.contains("r2d2, r2d2-enhanced, disk, classic"), "{err}");
+    }
+
+    #[test]
+    fn each_profile_s_query_settings_name_its_extractors() {
+        for profile in PROFILES {
+            let config = profile.localizer_config();
+            assert_eq!(config.extractors, profile.extractors());
+            assert_eq!(config.network_precision, profile.extraction().precision);
+        }
+        assert_eq!(Profile::Fast.localizer_config().query_segmentation_max_image_size, Profile::Fast.extraction().segmentation_max_image_size);
+        assert_eq!(Profile::Accurate.extraction().max_image_size, ExtractionConfig::default().max_image_size, "accurate is the pipeline as before");
     }
 }

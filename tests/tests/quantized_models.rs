@@ -1,6 +1,6 @@
 //! INT8 variants end to end (the synthetic scene of `localizer_synthetic`, r2d2+disk): `scripts/quantize_models.py` writes r2d2's, chooses and checks
 //! the nodes it keeps in float and records the variant in its manifest; a map built with
-//! the float model localizes queries run with the variant (`--profile fast`) and the
+//! the float model localizes queries run with the variant (`--profile int8`) and the
 //! reverse, each saying which variant ran; a models directory whose r2d2 is another model
 //! altogether is refused.
 
@@ -81,19 +81,19 @@ fn int8_variants_are_checked_recorded_and_interchangeable_with_their_float_model
     let float_map = dir.path().join("float.db");
     build(&scene, &int8, &float_map, "accurate");
     let (accurate, accurate_report) = query(&scene, &int8, &float_map, "accurate", dir.path());
-    let (fast, fast_report) = query(&scene, &int8, &float_map, "fast", dir.path());
+    let (fast, fast_report) = query(&scene, &int8, &float_map, "int8", dir.path());
     assert_eq!(network(&accurate_report, "r2d2")["precision"], "float32");
     assert!(network(&accurate_report, "r2d2").get("variant").is_none(), "{accurate_report}");
     assert_eq!(network(&fast_report, "r2d2")["precision"], "int8");
     assert_eq!(network(&fast_report, "r2d2")["variant"]["name"], "r2d2-int8");
     assert_eq!(network(&fast_report, "espnet")["precision"], "float32", "espnet has no variant here");
-    for (profile, v) in [("accurate", &accurate), ("fast", &fast)] {
+    for (profile, v) in [("accurate", &accurate), ("int8", &fast)] {
         assert_eq!(v["recall"][0]["fraction"].as_f64().unwrap(), 1.0, "{profile} queries of the float map: {v}");
     }
 
     // A map built with the variant records it, and takes float queries.
     let int8_map = dir.path().join("int8.db");
-    build(&scene, &int8, &int8_map, "fast");
+    build(&scene, &int8, &int8_map, "int8");
     let models = inspect(&int8_map)["models"].clone();
     let r2d2 = models.as_array().unwrap().iter().find(|m| m["name"] == "r2d2").unwrap_or_else(|| panic!("{models}"));
     assert_eq!((r2d2["precision"].as_str(), r2d2["variant"]["name"].as_str()), (Some("int8"), Some("r2d2-int8")), "{models}");

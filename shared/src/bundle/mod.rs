@@ -47,8 +47,11 @@ pub const SCHEMA_VERSION: u32 = 4;
 pub struct BuildConfig {
     /// Local feature extractors, in bundle order.
     pub extractors: Vec<String>,
-    /// Longest image side the networks saw.
+    /// Longest image side the networks saw ...
     pub max_image_size: u32,
+    /// ... but the segmentation network, when it saw another (absent: the same).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub segmentation_max_image_size: Option<u32>,
     pub max_keypoints: usize,
     /// The reading of s in the enhanced R2D2 descriptor (Eq. 2), for `-enhanced` extractors.
     pub descriptor_score: crate::features::DescriptorScore,
@@ -77,6 +80,7 @@ impl BuildConfig {
     pub fn extraction(&self) -> crate::features::ExtractionConfig {
         crate::features::ExtractionConfig {
             max_image_size: self.max_image_size,
+            segmentation_max_image_size: self.segmentation_max_image_size,
             max_keypoints: self.max_keypoints,
             descriptor_score: self.descriptor_score,
             descriptor_score_rescaled: self.descriptor_score_rescaled,

@@ -329,7 +329,13 @@ impl DenseExtractor {
     }
 
     fn extract_xfeat(&self, image: &ImageSizes) -> Result<FeatureSet> {
-        let base = image.longest_side(self.config.max_image_size);
+        // XFeat describes every image at a longest side of `max_image_size`, enlarging
+        // smaller ones (bilinear, as `classic` doubles small images): its stride-8
+        // descriptor grid is coarse on a small image. On the synthetic street (640x480,
+        // fast profile, one seed): at 640 px 62.5 / 87.5 % of the queries within
+        // (0.05 m, 0.5 deg) / (0.25 m, 2 deg), median 0.076 m; enlarged 1.5x 87.5 / 87.5 %,
+        // 0.021 m; 2x 87.5 / 100 %, 0.0097 m (r2d2+disk at 640 px: 87.5 / 100 %, 0.018 m).
+        let base = image.scaled_longest_side(self.config.max_image_size);
         let (bw, bh) = (base.image.width() as usize, base.image.height() as usize);
         let input = to_network_input(&base.image, self.size_multiple());
         let (_, _, ph, pw) = input.dim();
@@ -348,11 +354,8 @@ impl DenseExtractor {
                 )));
             }
             let found = xfeat::decode(
-                heat,
-                pw,
-                ph,
-                bw,
-                bh,
+                xfeat::Grid { data: heat, channels: 1, height: ph, width: pw },
+                (bw, bh),
                 xfeat::Grid { data: &desc_data, channels: dd, height: dh, width: dw },
                 xfeat::Grid { data: &rel_data, channels: 1, height: rh, width: rw },
                 self.config.max_keypoints,
@@ -477,6 +480,9 @@ impl LocalFeatureExtractor for DenseExtractor {
             if c.pyramid_step != super::R2D2_PYRAMID_STEP {
                 f += &format!(":step{}", c.pyramid_step);
             }
+        }
+        if self.decoder == DenseDecoder::XFeat {
+            f += ":enlarged";
         }
         f + &self.enhancement()
     }

@@ -125,8 +125,11 @@ impl DescriptorScore {
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(default)]
 pub struct ExtractionConfig {
-    /// Longest image side the networks see (default 1024).
+    /// Longest image side the networks see (default 1024) ...
     pub max_image_size: u32,
+    /// ... but the segmentation network, when this is set (the labels of keypoints are
+    /// read from its label map at their positions, whatever its size).
+    pub segmentation_max_image_size: Option<u32>,
     /// Keypoints kept per extractor and image.
     pub max_keypoints: usize,
     /// R2D2: keep keypoints with reliability at least this.
@@ -155,6 +158,7 @@ impl Default for ExtractionConfig {
     fn default() -> Self {
         ExtractionConfig {
             max_image_size: 1024,
+            segmentation_max_image_size: None,
             max_keypoints: 4096,
             reliability_threshold: 0.7,
             repeatability_threshold: 0.7,

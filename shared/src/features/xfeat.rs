@@ -101,21 +101,13 @@ fn sample<const N: usize>(rows: &[f32], grid: &Grid, gx: f32, gy: f32, weights: 
 }
 
 /// Decodes one XFeat output into at most `max_keypoints` keypoints (in network-input
-/// pixels, best score first) with their descriptors (not yet normalised). `heatmap` is
-/// `input_width` x `input_height`; only its top-left `valid_width` x `valid_height` (the
-/// image without padding) holds keypoints. The keypoint's `repeatability` is its
-/// heatmap value, its `reliability` the sampled reliability, its score their product.
-pub fn decode(
-    heatmap: &[f32],
-    input_width: usize,
-    input_height: usize,
-    valid_width: usize,
-    valid_height: usize,
-    descriptors: Grid,
-    reliability: Grid,
-    max_keypoints: usize,
-) -> Vec<(Keypoint, Vec<f32>)> {
-    let peaks = super::nms::local_maxima(heatmap, input_width, valid_width, valid_height, NMS_RADIUS, DETECTION_THRESHOLD);
+/// pixels, best score first) with their descriptors (not yet normalised). `heatmap` is a
+/// one-channel grid of the network input's size; only its top-left `valid` = (width,
+/// height) (the image without padding) holds keypoints. The keypoint's `repeatability` is
+/// its heatmap value, its `reliability` the sampled reliability, its score their product.
+pub fn decode(heatmap: Grid, valid: (usize, usize), descriptors: Grid, reliability: Grid, max_keypoints: usize) -> Vec<(Keypoint, Vec<f32>)> {
+    let (input_width, input_height) = (heatmap.width, heatmap.height);
+    let peaks = super::nms::local_maxima(heatmap.data, input_width, valid.0, valid.1, NMS_RADIUS, DETECTION_THRESHOLD);
     let reliability_rows = reliability.cell_rows();
     let mut scored: Vec<(usize, usize, f32, f32, f32)> = peaks
         .into_iter()
@@ -200,16 +192,8 @@ mod tests {
             }
         }
         let descriptors = ramp(gw, gh);
-        let out = decode(
-            &heat,
-            w,
-            h,
-            56,
-            44,
-            Grid { data: &descriptors, channels: 2, height: gh, width: gw },
-            Grid { data: &reliability, channels: 1, height: gh, width: gw },
-            10,
-        );
+        let heatmap = Grid { data: &heat, channels: 1, height: h, width: w };
+        let out = decode(heatmap, (56, 44), Grid { data: &descriptors, channels: 2, height: gh, width: gw }, Grid { data: &reliability, channels: 1, height: gh, width: gw }, 10);
         let at: Vec<(f32, f32)> = out.iter().map(|(k, _)| (k.x, k.y)).collect();
         assert_eq!(at, vec![(40.0, 20.0), (12.0, 10.0)], "the reliable peak first, the suppressed and padded ones gone");
         let (k, d) = &out[0];
@@ -217,6 +201,6 @@ mod tests {
         let grid = Grid { data: &descriptors, channels: 2, height: gh, width: gw };
         let expected = sample(&grid.cell_rows(), &grid, 40.0 * 8.0 / 63.0 - 0.5, 20.0 * 6.0 / 47.0 - 0.5, cubic_weights, -1);
         assert_eq!(d, &expected, "the descriptor grid read bicubically where grid_sample puts the keypoint");
-        assert_eq!(decode(&heat, w, h, 56, 44, Grid { data: &descriptors, channels: 2, height: gh, width: gw }, Grid { data: &reliability, channels: 1, height: gh, width: gw }, 1).len(), 1);
+        assert_eq!(decode(heatmap, (56, 44), Grid { data: &descriptors, channels: 2, height: gh, width: gw }, Grid { data: &reliability, channels: 1, height: gh, width: gw }, 1).len(), 1);
     }
 }

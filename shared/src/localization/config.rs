@@ -108,6 +108,9 @@ pub struct LocalizerConfig {
     /// between levels; unset, the map's.
     pub query_min_pyramid_scale: Option<f32>,
     pub query_pyramid_step: Option<f32>,
+    /// The longest side of the copy of the query the segmentation network labels; unset,
+    /// the map's.
+    pub query_segmentation_max_image_size: Option<u32>,
 }
 
 impl Default for LocalizerConfig {
@@ -141,6 +144,7 @@ impl Default for LocalizerConfig {
             network_precision: Precision::Float32,
             query_min_pyramid_scale: None,
             query_pyramid_step: None,
+            query_segmentation_max_image_size: None,
         }
     }
 }

@@ -53,6 +53,7 @@ mod tests {
             config: BuildConfig {
                 extractors: Vec::new(),
                 max_image_size: 1024,
+                segmentation_max_image_size: None,
                 max_keypoints: 1,
                 descriptor_score: Default::default(),
                 descriptor_score_rescaled: false,

@@ -7,7 +7,7 @@ use ::image::RgbImage;
 
 use super::{ms, QueryReport};
 use super::LocalizerConfig;
-use crate::bundle::{MapBundle, ModelRecord};
+use crate::bundle::{ExtractorRecord, MapBundle, ModelRecord};
 use crate::depth::{DepthMap, DepthPredictor};
 use crate::features::{build_extractors, ExtractionConfig, FeatureSet, LocalFeatureExtractor};
 use crate::matching::MatchOptions;
@@ -40,18 +40,18 @@ pub struct QueryModels {
     pub records: Vec<ModelRecord>,
 }
 
-/// The map's extractors a query runs (indices into `bundle.extractors`, in the map's
+/// The map's extractors a query runs (indices into the map's `extractors`, in the map's
 /// order): those of `wanted` the map holds; when it holds none of them, all of its own,
 /// with the reason. So a map built with several profiles' extractors serves each
 /// profile with its own, and a map of other extractors still serves every profile.
-pub fn select_map_extractors(bundle: &MapBundle, wanted: &[String]) -> (Vec<usize>, Option<String>) {
-    let held: Vec<usize> = (0..bundle.extractors.len()).filter(|&x| wanted.contains(&bundle.extractors[x].name)).collect();
+pub fn select_map_extractors(map_extractors: &[ExtractorRecord], wanted: &[String]) -> (Vec<usize>, Option<String>) {
+    let held: Vec<usize> = (0..map_extractors.len()).filter(|&x| wanted.contains(&map_extractors[x].name)).collect();
     if !held.is_empty() {
         return (held, None);
     }
-    let names: Vec<&str> = bundle.extractors.iter().map(|e| e.name.as_str()).collect();
+    let names: Vec<&str> = map_extractors.iter().map(|e| e.name.as_str()).collect();
     (
-        (0..bundle.extractors.len()).collect(),
+        (0..map_extractors.len()).collect(),
         Some(format!("the map holds none of the extractors {} asked for; the query runs the map's own ({})", wanted.join(", "), names.join(", "))),
     )
 }
@@ -69,9 +69,10 @@ impl QueryModels {
             min_pyramid_scale: config.query_min_pyramid_scale.unwrap_or(c.min_pyramid_scale),
             pyramid_step: config.query_pyramid_step.unwrap_or(c.pyramid_step),
             precision: config.network_precision,
+            segmentation_max_image_size: config.query_segmentation_max_image_size.or(c.segmentation_max_image_size),
             ..c.extraction()
         };
-        let (map_extractors, extractor_note) = select_map_extractors(bundle, &config.extractors);
+        let (map_extractors, extractor_note) = select_map_extractors(&bundle.extractors, &config.extractors);
         let build = |x: usize| -> Result<Box<dyn LocalFeatureExtractor>> {
             let rec = &bundle.extractors[x];
             let e = build_extractors(std::slice::from_ref(&rec.name), catalog, &extraction)?.remove(0);
@@ -95,7 +96,7 @@ impl QueryModels {
         let (size, precision) = (extraction.max_image_size, extraction.precision);
         let recorded = |task: Task| bundle.models.iter().find(|m| m.task == task.as_str());
         let segmenter = match (catalog, recorded(Task::SemanticSegmentation)) {
-            (Some(c), Some(m)) => Segmenter::from_catalog(c, Some(&m.name), size, precision)?,
+            (Some(c), Some(m)) => Segmenter::from_catalog(c, Some(&m.name), extraction.segmentation_max_image_size.unwrap_or(size), precision)?,
             _ => None,
         };
         let depth = match catalog {
@@ -214,4 +215,26 @@ pub fn run_networks(models: &QueryModels, query: &QueryImage, with_depth: bool, 
     report.extractors = models.extractors.iter().map(|e| e.name().to_string()).collect();
     report.extractor_note = models.extractor_note.clone();
     Ok(NetworkOutputs { features, retrieval_features, labels, depth, global, global_ms })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn records(names: &[&str]) -> Vec<ExtractorRecord> {
+        names.iter().map(|n| ExtractorRecord { name: n.to_string(), dim: 64, fingerprint: String::new(), descriptor_space: String::new() }).collect()
+    }
+
+    #[test]
+    fn a_query_runs_the_extractors_it_asks_for_that_the_map_holds_in_the_map_order() {
+        let map = records(&["xfeat", "r2d2", "disk"]);
+        let wanted = |names: &[&str]| names.iter().map(|n| n.to_string()).collect::<Vec<_>>();
+        assert_eq!(select_map_extractors(&map, &wanted(&["disk", "r2d2"])), (vec![1, 2], None));
+        assert_eq!(select_map_extractors(&map, &wanted(&["xfeat"])), (vec![0], None));
+        assert_eq!(select_map_extractors(&map, &wanted(&["r2d2", "superpoint"])), (vec![1], None), "those it holds");
+        let (all, note) = select_map_extractors(&records(&["classic"]), &wanted(&["r2d2", "disk"]));
+        assert_eq!(all, vec![0], "a map of none of them is queried with its own");
+        let note = note.expect("with the reason");
+        assert!(note.contains("r2d2, disk") && note.contains("(classic)"), "{note}");
+    }
 }

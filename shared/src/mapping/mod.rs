@@ -78,7 +78,8 @@ impl MappingModels {
         }
         let extractors = build_extractors(extractor_names, catalog, extraction)?;
         let (size, precision) = (extraction.max_image_size, extraction.precision);
-        let segmenter = catalog.map(|c| Segmenter::from_catalog(c, None, size, precision)).transpose()?.flatten();
+        let segmentation_size = extraction.segmentation_max_image_size.unwrap_or(size);
+        let segmenter = catalog.map(|c| Segmenter::from_catalog(c, None, segmentation_size, precision)).transpose()?.flatten();
         let global = catalog.map(|c| GlobalDescriptorModel::from_catalog(c, None, size, precision)).transpose()?.flatten();
         let depth = catalog.map(|c| DepthPredictor::from_catalog(c, None, size, precision)).transpose()?.flatten();
         let networks = extractors
@@ -202,6 +203,7 @@ pub fn assemble_bundle(
     let config = BuildConfig {
         extractors: models.extractors.iter().map(|e| e.name().to_string()).collect(),
         max_image_size: settings.extraction.max_image_size,
+        segmentation_max_image_size: settings.extraction.segmentation_max_image_size,
         max_keypoints: settings.extraction.max_keypoints,
         descriptor_score: settings.extraction.descriptor_score,
         descriptor_score_rescaled: settings.extraction.descriptor_score_rescaled,

@@ -14,8 +14,10 @@ use shared::geometry::read_poses;
 use integration_tests::plot::{line_panels, stacked_bars, Panel, Series};
 
 /// Query stages in pipeline order, as the report's `timings_ms` names them.
-const STAGES: [&str; 11] =
-    ["decode", "net_r2d2", "net_disk", "net_espnet", "net_pydnet", "retrieval", "matching_scw", "matching_2d3d_scc", "cluster", "ransac", "dcv"];
+const STAGES: [&str; 12] =
+    ["decode", "net_r2d2", "net_disk", "net_xfeat", "net_espnet", "net_pydnet", "retrieval", "matching_scw", "matching_2d3d_scc", "cluster", "ransac", "dcv"];
+/// The maps and query runs of scripts/profiles.sh, each with its label.
+const PROFILE_RUNS: [(&str, &str); 4] = [("accurate", "accurate"), ("int8", "int8"), ("fast", "fast (XFeat, 1280 px)"), ("fast_1024", "fast at 1024 px")];
 const ABLATIONS: [(&str, &str); 7] = [
     ("full", "full pipeline"),
     ("scw", "without scw"),
@@ -237,7 +239,7 @@ fn speed_section(out: &Path, md: &mut String) -> Result<()> {
     Ok(())
 }
 
-/// Float against INT8 per network, and the two profiles end to end (scripts/profiles.sh).
+/// Float against INT8 per network, and the profiles end to end (scripts/profiles.sh).
 fn profiles_section(out: &Path, md: &mut String) -> Result<()> {
     let dir = out.join("profiles");
     let quantization = read_json(&dir.join("models/quantization_report.json"))?;
@@ -270,29 +272,26 @@ fn profiles_section(out: &Path, md: &mut String) -> Result<()> {
             r["written"].as_str().unwrap_or("")
         );
     }
-    let _ = writeln!(md, "\nA 20-image map of Herz-Jesus-P25 at 1024 px (surveyed poses), from empty caches, seconds:\n");
-    let _ = writeln!(md, "| profile | total | stages |\n|---|---|---|");
-    let mut totals = BTreeMap::new();
-    for profile in ["accurate", "fast"] {
-        let Ok(b) = read_json(&dir.join(format!("build_{profile}.json"))) else { continue };
+    let _ = writeln!(md, "\nA 20-image map of Herz-Jesus-P25 (surveyed poses) built with each profile, from empty caches, seconds:\n");
+    let _ = writeln!(md, "| profile | total | against accurate | stages |\n|---|---|---|---|");
+    let accurate = read_json(&dir.join("build_accurate.json")).ok().and_then(|b| b["total_seconds"].as_f64());
+    for (name, label) in PROFILE_RUNS {
+        let Ok(b) = read_json(&dir.join(format!("build_{name}.json"))) else { continue };
         let stages: Vec<String> = b["stage_seconds"].as_object().into_iter().flatten().map(|(k, v)| format!("{k} {:.1}", v.as_f64().unwrap_or(0.0))).collect();
         let total = b["total_seconds"].as_f64().unwrap_or(f64::NAN);
-        totals.insert(profile, total);
-        let _ = writeln!(md, "| {profile} | {} | {} |", fmt(total, 1), stages.join(", "));
-    }
-    if let (Some(a), Some(f)) = (totals.get("accurate"), totals.get("fast")) {
-        let _ = writeln!(md, "\nThe fast build takes {} of the accurate one's time ({:.2}x faster).", fmt(f / a, 2), a / f);
+        let speedup = accurate.map_or("-".to_string(), |a| format!("{:.1}x faster", a / total));
+        let _ = writeln!(md, "| {label} | {} | {speedup} | {} |", fmt(total, 1), stages.join(", "));
     }
     let _ = writeln!(md, "\nIts 5 other photos as queries (no cache), medians over the queries (ms), and their accuracy against the survey:\n");
     let _ = writeln!(md, "| query | localized | (0.05 m, 0.5 deg) | (0.25 m, 2 deg) | median m | median deg | total | networks | {} |", STAGES.join(" | "));
     let _ = writeln!(md, "|---|---|---|---|---|---|---|---|{}", "---|".repeat(STAGES.len()));
     let (mut categories, mut values) = (Vec::new(), vec![Vec::new(); STAGES.len()]);
-    for name in ["query_640_accurate", "query_640_fast", "query_1024_accurate", "query_1024_fast", "query_1024_fast_fastmap"] {
-        let (Ok(report), Ok(eval)) = (read_json(&dir.join(format!("{name}.json"))), read_json(&dir.join(format!("{name}_eval.json")))) else { continue };
+    for (name, label) in PROFILE_RUNS {
+        let (Ok(report), Ok(eval)) = (read_json(&dir.join(format!("query_{name}.json"))), read_json(&dir.join(format!("query_{name}_eval.json")))) else { continue };
         let (m, localized, total) = stage_medians(&report);
         let get = |s: &str| m.get(s).copied().unwrap_or(0.0);
         let recall = |i: usize| fmt(100.0 * eval["recall"][i]["fraction"].as_f64().unwrap_or(f64::NAN), 0);
-        let label = name.trim_start_matches("query_").replace('_', " ");
+        let label = label.to_string();
         let cells: Vec<String> = STAGES.iter().map(|s| fmt(get(s), 0)).collect();
         let _ = writeln!(
             md,
@@ -314,6 +313,11 @@ fn profiles_section(out: &Path, md: &mut String) -> Result<()> {
         let parts: Vec<String> = STAGES.iter().map(|s| s.trim_start_matches("net_").to_string()).collect();
         stacked_bars(&dir.join("profiles.png"), "median time per query, by stage and profile", &categories, &parts, &values, "seconds")?;
         let _ = writeln!(md, "\n![per-stage time per profile](profiles/profiles.png)\n");
+    }
+    if let Ok(text) = read_text(&dir.join("serve_fast.txt")) {
+        let requests = text.lines().filter(|l| l.split_whitespace().count() == 3).count();
+        let p50 = text.lines().find_map(|l| l.strip_prefix("p50 ")).unwrap_or("-");
+        let _ = writeln!(md, "`localizer serve --profile fast` on the fast map, the 5 photos posted one after the other (3 rounds, {requests} requests, nothing queued): p50 {p50} ms.\n");
     }
     Ok(())
 }
