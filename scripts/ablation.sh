@@ -12,7 +12,7 @@
 # 1280 px, the images enlarged) unless --max-image-size says otherwise.
 #
 #   scripts/ablation.sh [WORK_DIR] [--seeds N] [--features r2d2,disk] [--mapper-args "..."]
-#       [--configs "full scw ... plain"] [--max-image-size N] [-- extra make-scene args]
+#       [--configs "full scw ... plain"] [--max-image-size N] [--localizer-args "..."] [-- extra make-scene args]
 #   (configuration names: scripts/configs.sh)
 #   (default WORK_DIR: ./ablation, 1 seed, r2d2,disk, every configuration)
 set -euo pipefail
@@ -26,6 +26,7 @@ features="r2d2,disk"
 mapper_args=""
 configs="full scw scc multi cluster wransac dcv"
 size=""
+localizer_args=""
 scene_args=()
 while [ $# -gt 0 ]; do
   case "$1" in
@@ -34,6 +35,7 @@ while [ $# -gt 0 ]; do
     --mapper-args) mapper_args="$2"; shift 2 ;;
     --configs) configs="$2"; shift 2 ;;
     --max-image-size) size="$2"; shift 2 ;;
+    --localizer-args) localizer_args="$2"; shift 2 ;;
     --) shift; scene_args=("$@"); break ;;
     *) scene_args+=("$1"); shift ;;
   esac
@@ -62,7 +64,7 @@ for cfg in $configs; do
     suffix="${tag}_${cfg}_s$seed"
     "$bin/localizer" query --map "$map" --images "$work/scene/queries" --out "$work/poses_$suffix.txt" \
       --intrinsics "$work/scene/queries_intrinsics.txt" --models "$models" --report "$work/report_$suffix.json" \
-      ${config_args[@]+"${config_args[@]}"} --set "seed=$seed" --cache "$work/network_outputs.sqlite" --quiet
+      ${config_args[@]+"${config_args[@]}"} --set "seed=$seed" --cache "$work/network_outputs.sqlite" --quiet $localizer_args
     runs+=("$work/poses_$suffix.txt")
   done
   "$bin/localizer" eval --poses "${runs[@]}" --gt "$work/scene/queries_poses.txt" --thresholds "0.05,0.5;0.25,2;0.5,5" --row="$label"

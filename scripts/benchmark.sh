@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # The benchmark suite: PnP beside COLMAP's, MMA of the extractors, end-to-end query speed
 # per stage (sacre_coeur and the synthetic scene, longest side 640 and 1024, top-K 5, 10,
-# 20), float against INT8 per network and the two profiles end to end (builds, and
-# queries at 640 and 1024 px, on Herz-Jesus-P25: scripts/profiles.sh), the ablation of the query pipeline with recall curves, and map scaling (50, 200
+# 20), float against INT8 per network and the profiles end to end (accurate, int8, fast
+# and fast at 1024 px: builds, queries and serve's p50 on Herz-Jesus-P25:
+# scripts/profiles.sh), the ablation of the query pipeline with recall curves, and map scaling (50, 200
 # and 1,000 synthetic images). Everything it measures goes under OUT_DIR, and
 # `bench-report` turns it into OUT_DIR/report.md with PNG plots.
 #
@@ -84,7 +85,7 @@ speed synthetic "$scene/mapping" "$scene/queries" 640 --intrinsics "$scene/intri
 speed synthetic "$scene/mapping" "$scene/queries" 1024 --intrinsics "$scene/intrinsics.txt" --poses "$scene/mapping_poses.txt"
 done_section speed_synthetic
 
-section "precision and profiles: INT8 variants, builds and queries per profile on Herz-Jesus-P25 (scripts/profiles.sh)"
+section "precision and profiles: INT8 variants, builds, queries and serve per profile on Herz-Jesus-P25 (scripts/profiles.sh)"
 "$root/scripts/profiles.sh" "$out/profiles"
 done_section profiles
 

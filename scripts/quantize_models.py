@@ -146,14 +146,19 @@ def detections(float_outputs):
     """Where a local-feature model's keypoints come from: the top DETECTION_SHARE of pixels
     by the product of its one-channel outputs (reliability x repeatability, or the
     heatmap), each scaled to [0, 1]; None for models without one-channel outputs."""
-    score = None
-    for v in float_outputs.values():
-        if v.ndim == 4 and v.shape[1] == 1:
-            v = v[0, 0].astype(np.float64)
-            v = (v - v.min()) / max(v.max() - v.min(), 1e-12)
-            score = v if score is None else score * v
-    if score is None:
+    maps = [v[0, 0].astype(np.float64) for v in float_outputs.values() if v.ndim == 4 and v.shape[1] == 1]
+    if not maps:
         return None
+    # XFeat's reliability is on its stride-8 grid beside a full-resolution heatmap: a
+    # coarser map is repeated up to the finest one's size (as its decoder samples it).
+    height, width = max(m.shape for m in maps)
+    score = np.ones((height, width))
+    for v in maps:
+        if v.shape != (height, width):
+            if height % v.shape[0] or width % v.shape[1]:
+                continue
+            v = np.repeat(np.repeat(v, height // v.shape[0], axis=0), width // v.shape[1], axis=1)
+        score *= (v - v.min()) / max(v.max() - v.min(), 1e-12)
     return score >= np.quantile(score, 1.0 - DETECTION_SHARE)
 
 

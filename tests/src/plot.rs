@@ -18,7 +18,8 @@ pub struct Panel {
     pub series: Vec<Series>,
 }
 
-const PALETTE: [RGBColor; 8] = [
+/// Matplotlib's tab10 then the light half of tab20: a query's 13 stages get 13 colours.
+const PALETTE: [RGBColor; 16] = [
     RGBColor(31, 119, 180),
     RGBColor(255, 127, 14),
     RGBColor(44, 160, 44),
@@ -27,6 +28,14 @@ const PALETTE: [RGBColor; 8] = [
     RGBColor(140, 86, 75),
     RGBColor(227, 119, 194),
     RGBColor(127, 127, 127),
+    RGBColor(188, 189, 34),
+    RGBColor(23, 190, 207),
+    RGBColor(174, 199, 232),
+    RGBColor(255, 187, 120),
+    RGBColor(152, 223, 138),
+    RGBColor(255, 152, 150),
+    RGBColor(197, 176, 213),
+    RGBColor(196, 156, 148),
 ];
 
 /// The series legend of every figure: lower right, on a translucent white box.
@@ -88,11 +97,16 @@ pub fn stacked_bars(path: &Path, title: &str, categories: &[String], parts: &[St
     }
     let totals: Vec<f64> = (0..categories.len()).map(|c| values.iter().map(|v| v[c]).sum()).collect();
     let max = totals.iter().copied().fold(0.0, f64::max).max(1e-9) * 1.05;
-    let height = 120 + 34 * categories.len() as u32;
-    let root = BitMapBackend::new(path, (1000, height)).into_drawing_area();
+    // The legend is a column of its own beside the bars (one row per part), so that it
+    // never covers a bar however many parts there are.
+    const LEGEND_WIDTH: u32 = 200;
+    const LEGEND_ROW: i32 = 18;
+    let height = (120 + 34 * categories.len() as u32).max(60 + LEGEND_ROW as u32 * parts.len() as u32);
+    let root = BitMapBackend::new(path, (1000 + LEGEND_WIDTH, height)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| fail(e.to_string()))?;
+    let (plot_area, legend_area) = root.split_horizontally(1000);
     let n = categories.len();
-    let mut chart = ChartBuilder::on(&root)
+    let mut chart = ChartBuilder::on(&plot_area)
         .caption(title, ("sans-serif", 22))
         .margin(12)
         .x_label_area_size(40)
@@ -120,13 +134,12 @@ pub fn stacked_bars(path: &Path, title: &str, categories: &[String], parts: &[St
             let row = (n - 1 - c) as f64;
             Rectangle::new([(start, row + 0.15), (start + values[p][c], row + 0.85)], color.filled())
         });
-        chart
-            .draw_series(bars)
-            .map_err(|e| fail(e.to_string()))?
-            .label(name.clone())
-            .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 14, y + 5)], color.filled()));
+        chart.draw_series(bars).map_err(|e| fail(e.to_string()))?;
+        // The parts in the order they are stacked, left to right.
+        let y = 40 + LEGEND_ROW * p as i32;
+        legend_area.draw(&Rectangle::new([(8, y - 6), (24, y + 6)], color.filled())).map_err(|e| fail(e.to_string()))?;
+        legend_area.draw(&Text::new(name.clone(), (32, y - 7), ("sans-serif", 14))).map_err(|e| fail(e.to_string()))?;
     }
-    draw_legend(&mut chart).map_err(fail)?;
     root.present().map_err(|e| fail(e.to_string()))?;
     Ok(())
 }

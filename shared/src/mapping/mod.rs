@@ -20,7 +20,7 @@
 //! [`to_colmap`] turns a bundle back into a COLMAP model, with the same
 //! [`KeypointLayout`] as the build. [`fit_alignment`] and [`apply_alignment`] bring a
 //! finished map into a surveyed frame (`mapper align`); [`plan_update`], [`check_same_models`], [`kept_model`],
-//! [`new_pairs`], [`keep_anchored`] and [`hold_unchanged`] update a map without moving it (`mapper update`); [`scene_changes`] finds
+//! [`new_pairs`], [`settle_registration`] and [`updated_bundle`] (module `update`) update a map without moving it (`mapper update`); [`scene_changes`] finds
 //! what changed between two maps of one place (`mapper changes`).
 
 mod align;
@@ -44,7 +44,10 @@ pub use keypoint_layout::KeypointLayout;
 pub use pairs::{global_descriptors, match_images, select_pairs, GlobalDescriptors, PairSelection, DEFAULT_RETRIEVAL_PAIRS, EXHAUSTIVE_PAIRS_MAX_IMAGES};
 pub use points::{attach_points, MapPoints};
 pub use reconstruct::{group_cameras, reconstruct, KnownPoses, MapCameras, Reconstruction, SfmStart};
-pub use update::{check_same_models, hold_unchanged, keep_anchored, kept_model, new_pairs, plan_update, HeldMap, UpdatePlan, MIN_SHARED_POINTS};
+pub use update::{
+    carry_over_kept, check_same_models, hold_unchanged, keep_anchored, kept_image_paths, kept_model, new_pairs, plan_update, poses_of_new_images, settle_registration, update_cameras,
+    update_settings, updated_bundle, HeldMap, Registration, UpdatePlan, UpdateReport, UpdateStep, MIN_SHARED_POINTS,
+};
 
 use crate::bundle::{BuildConfig, ExtractorRecord, ImageFeatures, LineageEntry, LineageOperation, MapBundle, MapImage, ModelRecord};
 use crate::camera::COLMAP_PIXEL_OFFSET;

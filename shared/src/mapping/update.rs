@@ -18,11 +18,19 @@
 //!    own new views 139-276.)
 //! 5. [`hold_unchanged`]: the kept images' poses are the map's, bit for bit, and a point
 //!    whose track did not change keeps its coordinates.
+//!
+//! Around them, the update's wiring (`mapper update` calls these in order):
+//! [`poses_of_new_images`], [`kept_image_paths`], [`update_settings`] and
+//! [`update_cameras`] before the images are described, [`carry_over_kept`] after,
+//! [`settle_registration`] after COLMAP (stages 4 and 5), [`updated_bundle`] and
+//! [`UpdateReport`] at the end.
 
 use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
 
-use super::{to_colmap, MappingModels};
-use crate::bundle::{MapBundle, ModelRecord};
+use super::{assemble_bundle, to_colmap, ChangeReport, DescribedImage, GlobalDescriptors, KnownPoses, MapPoints, MapSettings, MappingModels, PairSelection, Reconstruction};
+use crate::bundle::{BuildConfig, LineageEntry, LineageOperation, MapBundle, ModelRecord};
+use crate::camera::Camera;
 use crate::colmap::{ColmapModel, ColmapPoint, INVALID_POINT3D_ID};
 use crate::{Error, Result};
 
@@ -243,6 +251,228 @@ pub fn hold_unchanged(model: &mut ColmapModel, start: &ColmapModel) -> Result<He
         held.points_restored += 1;
     }
     Ok(held)
+}
+
+/// The surveyed poses of `file` for the images added (`added`: their names), each of
+/// which must have one.
+pub fn poses_of_new_images(file: &Path, added: &[String]) -> Result<KnownPoses> {
+    let poses = crate::geometry::read_poses(file)?;
+    let missing: Vec<&str> = added.iter().map(String::as_str).filter(|n| !poses.contains_key(*n)).collect();
+    if let Some(first) = missing.first() {
+        return Err(Error::Invalid(format!(
+            "{} new images have no pose in {} (e.g. {first}): give a pose for every image of --add, or leave --poses out to register them by SfM",
+            missing.len(),
+            file.display()
+        )));
+    }
+    Ok(KnownPoses { file: file.to_path_buf(), poses })
+}
+
+/// Where the map's kept images are: where the build or update that added each found it,
+/// or all in `folder`. Each must still be there (that it is the same file is checked when
+/// it is read: [`carry_over_kept`]).
+pub fn kept_image_paths(bundle: &MapBundle, plan: &UpdatePlan, folder: Option<&Path>) -> Result<Vec<PathBuf>> {
+    let recorded = bundle.image_paths();
+    let mut paths = Vec::with_capacity(plan.kept.len());
+    for &i in &plan.kept {
+        let name = &bundle.images[i].name;
+        let path = match folder {
+            Some(dir) => dir.join(name),
+            None => recorded.get(name).cloned().ok_or_else(|| Error::Invalid(format!("the map does not record where its image {name} was added from: pass --map-images with the folder that holds the map's images")))?,
+        };
+        if !path.is_file() {
+            return Err(Error::Invalid(format!(
+                "the map's image {} is missing: the map's images must stay where they were added from (or pass --map-images with one folder that holds them all)",
+                path.display()
+            )));
+        }
+        paths.push(path);
+    }
+    Ok(paths)
+}
+
+/// The settings the map was built with, which its update keeps.
+pub fn update_settings(bundle: &MapBundle) -> Result<MapSettings> {
+    Ok(MapSettings {
+        images_folder: bundle.config.images_folder.clone(),
+        extraction: bundle.config.extraction(),
+        pairs: bundle.config.pairs.parse::<PairSelection>().map_err(|e| Error::Invalid(format!("the map's pair selection '{}': {e}", bundle.config.pairs)))?,
+        vlad_words: bundle.config.vlad_words,
+    })
+}
+
+/// The cameras to describe the update's images with: the map's own for the kept images,
+/// `given` (the user's intrinsics, used as given) for the new ones.
+pub fn update_cameras(bundle: &MapBundle, plan: &UpdatePlan, mut given: BTreeMap<String, Camera>) -> BTreeMap<String, Camera> {
+    for &i in &plan.kept {
+        let im = &bundle.images[i];
+        if let Some(camera) = bundle.cameras.get(&im.camera_id) {
+            given.insert(im.name.clone(), camera.clone());
+        }
+    }
+    given
+}
+
+/// The kept images as described again (`images`, read from `paths`): each must be the
+/// file the map was built with, and keeps where its camera came from.
+pub fn carry_over_kept(bundle: &MapBundle, plan: &UpdatePlan, images: &mut [DescribedImage], paths: &[PathBuf]) -> Result<()> {
+    for ((im, &i), path) in images.iter_mut().zip(&plan.kept).zip(paths) {
+        let was = &bundle.images[i];
+        if im.sha256 != was.content_sha256 {
+            return Err(Error::Invalid(format!(
+                "{} is not the image the map was built with (its content changed); remove it with --remove and add the new file under another name",
+                path.display()
+            )));
+        }
+        im.intrinsics_source = was.intrinsics_source;
+        im.exif_camera = was.exif_camera.clone();
+    }
+    Ok(())
+}
+
+/// What COLMAP's continuation of the map gave, once settled.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Registration {
+    pub held: HeldMap,
+    /// New images not registered into the map (they stay in it, unregistered).
+    pub not_registered: Vec<String>,
+}
+
+/// Stages 4 and 5 on COLMAP's continuation of `start`: the new images (from `first_new`
+/// on in `images`) not tied to the map are unregistered, then the kept images and the
+/// unchanged points are held. An update that adds images none of which is tied to the
+/// map is refused.
+pub fn settle_registration(reconstruction: &mut Reconstruction, start: &ColmapModel, images: &[DescribedImage], first_new: usize) -> Result<Registration> {
+    let untied = keep_anchored(&mut reconstruction.model, first_new as u32 + 1);
+    let not_registered: Vec<String> = (first_new..images.len()).filter(|&i| !reconstruction.model.images.contains_key(&(i as u32 + 1))).map(|i| images[i].name.clone()).collect();
+    if first_new < images.len() && not_registered.len() == images.len() - first_new {
+        return Err(Error::Invalid(format!(
+            "none of the {} new images could be registered into the map ({} were registered by COLMAP only among themselves, sharing fewer than {MIN_SHARED_POINTS} points with the map): do they show the same place as the map's images?",
+            not_registered.len(),
+            untied.len()
+        )));
+    }
+    let held = hold_unchanged(&mut reconstruction.model, start)?;
+    Ok(Registration { held, not_registered })
+}
+
+/// Where an update's step in the map's lineage comes from.
+pub struct UpdateStep<'a> {
+    /// The sha256 of the map file updated.
+    pub parent_sha256: &'a str,
+    /// The folder the new images came from.
+    pub images_folder: Option<PathBuf>,
+    /// New images left out because they are not whole images.
+    pub unreadable: &'a [String],
+}
+
+/// The updated map: the old one's settings, creation time and lineage, with this step
+/// appended; `pairs` is how many pairs the update matched.
+#[allow(clippy::too_many_arguments)]
+pub fn updated_bundle(
+    old: &MapBundle,
+    plan: &UpdatePlan,
+    images: Vec<DescribedImage>,
+    reconstruction: &Reconstruction,
+    points: MapPoints,
+    global: GlobalDescriptors,
+    models: &MappingModels,
+    settings: &MapSettings,
+    pairs: usize,
+    step: UpdateStep<'_>,
+) -> Result<MapBundle> {
+    let mut bundle = assemble_bundle(images, reconstruction, points, global, models, settings, pairs)?;
+    bundle.config = BuildConfig { num_pairs: old.config.num_pairs + pairs, images_folder: old.config.images_folder.clone(), ..old.config.clone() };
+    bundle.created_at = old.created_at.clone();
+    bundle.lineage = old.lineage.clone();
+    let mut entry = LineageEntry::now(LineageOperation::Update, Some(step.parent_sha256.to_string()));
+    entry.images_added = plan.added.iter().filter(|n| !step.unreadable.contains(n)).cloned().collect();
+    entry.images_folder = step.images_folder;
+    entry.images_removed = plan.removed.clone();
+    bundle.lineage.push(entry);
+    Ok(bundle)
+}
+
+/// What an update did, for people (`Display`) and (`--report`) for tools.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct UpdateReport {
+    pub bundle: PathBuf,
+    pub parent_sha256: String,
+    pub images_kept: usize,
+    pub images_added: Vec<String>,
+    /// New images COLMAP could not register (they stay in the map, unregistered).
+    pub images_not_registered: Vec<String>,
+    pub images_removed: Vec<String>,
+    pub points_retired: usize,
+    pub points_before: usize,
+    pub points_after: usize,
+    pub held: HeldMap,
+    pub pairs_matched: usize,
+    /// Map images in at least one of those pairs (the others only carry their points).
+    pub map_images_paired: usize,
+    /// What the new images no longer see of the map (`mapper changes`), when images were added.
+    pub changed_areas: Option<usize>,
+    pub changed_views: Vec<String>,
+    pub stage_seconds: BTreeMap<String, f64>,
+    pub total_seconds: f64,
+}
+
+impl UpdateReport {
+    /// The report of the update of `old` into `bundle` (written to `path`), which matched
+    /// `pairs` (the update's image indices; the map's images are those before `first_new`).
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        path: &Path,
+        old: &MapBundle,
+        bundle: &MapBundle,
+        plan: &UpdatePlan,
+        points_retired: usize,
+        registration: Registration,
+        pairs: &[(usize, usize)],
+        first_new: usize,
+        changes: Option<&ChangeReport>,
+        stage_seconds: &[(&str, f64)],
+        total_seconds: f64,
+    ) -> Self {
+        UpdateReport {
+            bundle: path.to_path_buf(),
+            parent_sha256: bundle.lineage.last().and_then(|s| s.parent_sha256.clone()).unwrap_or_default(),
+            images_kept: plan.kept.len(),
+            images_added: bundle.lineage.last().map(|s| s.images_added.clone()).unwrap_or_default(),
+            images_not_registered: registration.not_registered,
+            images_removed: plan.removed.clone(),
+            points_retired,
+            points_before: old.points.len(),
+            points_after: bundle.points.len(),
+            held: registration.held,
+            pairs_matched: pairs.len(),
+            map_images_paired: pairs.iter().flat_map(|&(i, j)| [i, j]).filter(|&i| i < first_new).collect::<BTreeSet<usize>>().len(),
+            changed_areas: changes.map(|c| c.areas.len()),
+            changed_views: changes.map(|c| c.changed_views().map(|v| v.name.clone()).collect()).unwrap_or_default(),
+            stage_seconds: stage_seconds.iter().map(|(n, t)| (n.to_string(), *t)).collect(),
+            total_seconds,
+        }
+    }
+}
+
+impl std::fmt::Display for UpdateReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "wrote {}: {} images kept at their poses (largest drift before holding {:.2e}), {} added, {} removed; points {} -> {} ({} retired, {} kept as they were, {} put back after COLMAP dropped them, {} new or extended)",
+            self.bundle.display(),
+            self.images_kept,
+            self.held.largest_pose_drift,
+            self.images_added.len() - self.images_not_registered.len(),
+            self.images_removed.len(),
+            self.points_before,
+            self.points_after,
+            self.points_retired,
+            self.held.points_kept,
+            self.held.points_restored,
+            self.held.points_changed
+        )
+    }
 }
 
 #[cfg(test)]

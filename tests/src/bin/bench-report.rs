@@ -279,7 +279,11 @@ fn profiles_section(out: &Path, md: &mut String) -> Result<()> {
         let Ok(b) = read_json(&dir.join(format!("build_{name}.json"))) else { continue };
         let stages: Vec<String> = b["stage_seconds"].as_object().into_iter().flatten().map(|(k, v)| format!("{k} {:.1}", v.as_f64().unwrap_or(0.0))).collect();
         let total = b["total_seconds"].as_f64().unwrap_or(f64::NAN);
-        let speedup = accurate.map_or("-".to_string(), |a| format!("{:.1}x faster", a / total));
+        let speedup = match accurate {
+            _ if name == "accurate" => "the baseline".to_string(),
+            Some(a) => format!("{:.1}x faster", a / total),
+            None => "-".to_string(),
+        };
         let _ = writeln!(md, "| {label} | {} | {speedup} | {} |", fmt(total, 1), stages.join(", "));
     }
     let _ = writeln!(md, "\nIts 5 other photos as queries (no cache), medians over the queries (ms), and their accuracy against the survey:\n");
