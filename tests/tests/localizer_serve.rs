@@ -1,5 +1,6 @@
 //! `localizer serve` under load and bad input, on a real socket with the synthetic
-//! scene's map and the toolkit's networks: 4 concurrent clients send 200 requests, good
+//! scene's map and the toolkit's networks in the fast profile (XFeat, as a field crew's
+//! service runs; `../shared/models-xfeat`): 4 concurrent clients send 200 requests, good
 //! queries mixed with empty bodies, single bytes, random bytes, a truncated JPEG, a PNG
 //! header announcing 30,000 x 30,000 pixels, a 1x1 image, a wrong content type and a
 //! camera line with the wrong parameter count. Every good query must get the pose
@@ -86,7 +87,7 @@ struct Server {
 impl Server {
     fn start(map: &Path, intrinsics: &Path, queue: &str) -> Server {
         let mut child = Command::new(binary("localizer"))
-            .args(["serve", "--map", s(map), "--models", s(&models()), "--intrinsics", s(intrinsics), "--listen", "127.0.0.1:0", "--queue", queue])
+            .args(["serve", "--map", s(map), "--models", s(&xfeat_models()), "--profile", "fast", "--intrinsics", s(intrinsics), "--listen", "127.0.0.1:0", "--queue", queue])
             .stderr(Stdio::piped())
             .spawn()
             .expect("start the server");
@@ -126,12 +127,12 @@ fn the_server_answers_as_localizer_query_under_load_and_bad_input() {
     let scene = dir.path().join("scene");
     synthetic_scene(&scene, &["--seed", "7", "--no-depth-preview", "--queries", "4"]);
     let map = dir.path().join("map.db");
-    let o = run("mapper", &["build", "--images", s(&scene.join("mapping")), "--out", s(&map), "--models", s(&models()), "--intrinsics", s(&scene.join("intrinsics.txt")), "--poses", s(&scene.join("mapping_poses.txt")), "--quiet"]);
+    let o = run("mapper", &["build", "--images", s(&scene.join("mapping")), "--out", s(&map), "--models", s(&xfeat_models()), "--profile", "fast", "--intrinsics", s(&scene.join("intrinsics.txt")), "--poses", s(&scene.join("mapping_poses.txt")), "--quiet"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let intrinsics = scene.join("queries_intrinsics.txt");
     let reference = dir.path().join("reference.txt");
     let report = dir.path().join("reference.json");
-    let o = run("localizer", &["query", "--map", s(&map), "--models", s(&models()), "--images", s(&scene.join("queries")), "--intrinsics", s(&intrinsics), "--out", s(&reference), "--report", s(&report), "--quiet"]);
+    let o = run("localizer", &["query", "--map", s(&map), "--models", s(&xfeat_models()), "--profile", "fast", "--images", s(&scene.join("queries")), "--intrinsics", s(&intrinsics), "--out", s(&reference), "--report", s(&report), "--quiet"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let reference = read_poses(&reference).unwrap();
     let reports: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();

@@ -8,10 +8,6 @@ mod common;
 use common::*;
 use std::path::Path;
 
-fn xfeat_models() -> std::path::PathBuf {
-    shared_dir().join("models-xfeat")
-}
-
 fn build(scene: &Path, models: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
     let (images, intrinsics, poses) = (scene.join("mapping"), scene.join("intrinsics.txt"), scene.join("mapping_poses.txt"));
     let mut args = vec!["build", "--images", s(&images), "--out", s(out), "--models", s(models), "--intrinsics", s(&intrinsics), "--poses", s(&poses), "--quiet"];

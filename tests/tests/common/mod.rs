@@ -35,6 +35,12 @@ pub fn models() -> PathBuf {
     shared_dir().join("models")
 }
 
+/// The same catalog plus XFeat (the fast profile's extractor).
+#[allow(dead_code)] // not every test crate that includes this module uses it
+pub fn xfeat_models() -> PathBuf {
+    shared_dir().join("models-xfeat")
+}
+
 /// A fresh temporary folder, removed when dropped.
 pub fn temp_dir(tag: &str) -> tempfile::TempDir {
     tempfile::Builder::new().prefix(&format!("semloc-e2e-{tag}-")).tempdir().expect("a temporary folder")
