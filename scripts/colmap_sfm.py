@@ -13,7 +13,10 @@ in a small exchange format; this script turns them into a COLMAP model:
 2. geometric verification of exactly the listed pairs (the only pairs that get
    matches in the database): COLMAP's two-view RANSAC, or at known poses an
    epipolar check of each match (mode "triangulate")
-3. either incremental SfM (mode "incremental": the largest reconstruction is
+3. either SfM from scratch (mode "incremental": COLMAP's incremental mapper;
+   "global": global SfM, GLOMAP's rotation averaging and global positioning;
+   "hierarchical": the scene partitioned into overlapping clusters, each
+   reconstructed incrementally, then merged; the largest reconstruction is
    kept), triangulation at fixed, known poses and intrinsics (mode
    "triangulate"), or an existing model continued with new images (mode
    "extend", `mapper update`: the model at existing_model is the start, its
@@ -31,7 +34,7 @@ in a small exchange format; this script turns them into a COLMAP model:
 Input, all paths relative to WORK_DIR -- sfm_input.json:
 
     {"run_id": "any string, echoed in the output",
-     "mode": "incremental" | "triangulate" | "extend",
+     "mode": "incremental" | "global" | "hierarchical" | "triangulate" | "extend",
      "existing_model": "existing" (mode "extend" only: a COLMAP model, text or
                        binary, with the same image and camera ids, whose points2D
                        are the images' keypoint files in order),
@@ -142,8 +145,9 @@ def load_input(work_dir):
         raise SfmError("sfm_input.json must hold a JSON object")
 
     mode = _req(cfg, "mode", "the input")
-    if mode not in ("incremental", "triangulate", "extend"):
-        raise SfmError("sfm_input.json: mode must be 'incremental', 'triangulate' or 'extend', got %r" % mode)
+    if mode not in ("incremental", "global", "hierarchical", "triangulate", "extend"):
+        raise SfmError("sfm_input.json: mode must be 'incremental', 'global', 'hierarchical', 'triangulate' or 'extend', got %r"
+                       % mode)
     existing_model = None
     if mode == "extend":
         existing_model = _inside(work_dir, _req(cfg, "existing_model", "the input (mode 'extend')"), "existing_model")
@@ -487,6 +491,49 @@ def pipeline_options(pycolmap, inp):
 def run_incremental(pycolmap, inp, scratch):
     o = pipeline_options(pycolmap, inp)
     recs = pycolmap.incremental_mapping(inp["database_path"], inp["image_path"], scratch, o)
+    return largest(recs, inp)
+
+
+def run_global(pycolmap, inp, scratch):
+    """Global SfM (GLOMAP in COLMAP): rotation averaging over the verified pairs, then
+    global positioning of cameras and points, bundle adjustment, retriangulation."""
+    opts = inp["options"]
+    o = pycolmap.GlobalPipelineOptions()
+    o.min_num_matches = opts["min_num_matches"]
+    o.num_threads = opts["num_threads"]
+    o.random_seed = opts["seed"]
+    o.min_model_size = opts["min_model_size"]
+    o.multiple_models = opts["multiple_models"]
+    o.image_path = inp["image_path"]
+    o.mapper.num_threads = opts["num_threads"]
+    o.mapper.random_seed = opts["seed"]
+    o.mapper.bundle_adjustment.refine_focal_length = opts["refine_focal_length"]
+    o.mapper.bundle_adjustment.refine_extra_params = opts["refine_extra_params"]
+    o.mapper.bundle_adjustment.refine_principal_point = False
+    # This machine has no GPU: the CPU solvers, without trying CUDA first.
+    o.mapper.global_positioning.use_gpu = False
+    o.mapper.bundle_adjustment.ceres.use_gpu = False
+    err = opts["max_reprojection_error"]
+    o.mapper.retriangulation.merge_max_reproj_error = err
+    o.mapper.retriangulation.complete_max_reproj_error = err
+    recs = pycolmap.global_mapping(inp["database_path"], inp["image_path"], scratch, o)
+    return largest(recs, inp)
+
+
+def run_hierarchical(pycolmap, inp, scratch):
+    """Hierarchical SfM: overlapping clusters of the scene graph, each reconstructed with
+    the incremental mapper's options, merged into one model."""
+    o = pycolmap.HierarchicalPipelineOptions()
+    o.incremental_options = pipeline_options(pycolmap, inp)
+    o.num_threads = inp["options"]["num_threads"]
+    o.image_path = inp["image_path"]
+    recs = pycolmap.hierarchical_mapping(inp["database_path"], inp["image_path"], scratch, o)
+    return largest(recs, inp)
+
+
+def largest(recs, inp):
+    """The largest of the reconstructions (most registered images, then points); an
+    error when there is none with two images and a point."""
     n_total = len(inp["images"])
     if not recs:
         raise SfmError("no reconstruction: only 0 of %d images could be registered; check that the images overlap"
@@ -661,7 +708,7 @@ def run(work_dir):
         raise SfmError("none of the %d image pairs with a new image passed geometric verification "
                        "(min_num_matches %d): the new images do not overlap the map"
                        % (len(inp["pairs"]), inp["options"]["min_num_matches"]))
-    if n_verified == 0 and inp["mode"] == "incremental":
+    if n_verified == 0 and inp["mode"] in ("incremental", "global", "hierarchical"):
         raise SfmError("no reconstruction: none of the %d image pairs passed geometric verification "
                        "(min_num_matches %d); check that the images overlap"
                        % (len(inp["pairs"]), inp["options"]["min_num_matches"]))
@@ -678,6 +725,10 @@ def run(work_dir):
         t = time.time()
         if inp["mode"] == "incremental":
             rec = run_incremental(pycolmap, inp, scratch)
+        elif inp["mode"] == "global":
+            rec = run_global(pycolmap, inp, scratch)
+        elif inp["mode"] == "hierarchical":
+            rec = run_hierarchical(pycolmap, inp, scratch)
         elif inp["mode"] == "extend" and inp["known_poses"]:
             rec = run_extend_at_poses(pycolmap, inp, scratch)
         elif inp["mode"] == "extend":

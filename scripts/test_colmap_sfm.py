@@ -7,9 +7,9 @@ Builds a scene (random 3D points seen by 8 PINHOLE f=500 640x480 cameras on an
 arc), writes the exchange format of colmap_sfm.py (sfm_input.json, raw float32
 keypoints, raw uint32 matches with 0.5 px noise, shuffled keypoint order,
 distractor keypoints and random outlier matches, non-contiguous image and camera
-ids, names listed out of id order), runs the script in both modes and checks:
+ids, names listed out of id order), runs the script in every mode and checks:
 
-- incremental: all images registered, small reprojection error, camera centres
+- incremental, global and hierarchical: all images registered, small reprojection error, camera centres
   agree with the truth up to a similarity, focal length recovered when unknown;
 - triangulate: fixed true poses and intrinsics come back unchanged, triangulated
   points lie close to the true points (identified through their tracks);
@@ -362,12 +362,13 @@ def check_model_ids(sc, work, out):
     return cams, imgs, pts
 
 
-def test_incremental(root, rng, focal_known, models=("PINHOLE", "SIMPLE_RADIAL"), n_extra=0):
-    tag = "incremental (%s focal, models %s, %d non-overlapping extra images)" % (
-        "known" if focal_known else "unknown", "/".join(models), n_extra)
+def test_sfm(root, rng, focal_known, models=("PINHOLE", "SIMPLE_RADIAL"), n_extra=0, mode="incremental"):
+    """SfM from scratch (mode incremental, global or hierarchical), judged on the truth."""
+    tag = "%s (%s focal, models %s, %d non-overlapping extra images)" % (
+        mode, "known" if focal_known else "unknown", "/".join(models), n_extra)
     print("== " + tag)
-    work = os.path.join(root, "inc_%s_%s_%d" % ("known" if focal_known else "unknown", "_".join(models), n_extra))
-    sc = make_scene(work, rng, "incremental", focal_known=focal_known, models=models, n_extra=n_extra)
+    work = os.path.join(root, "%s_%s_%s_%d" % (mode, "known" if focal_known else "unknown", "_".join(models), n_extra))
+    sc = make_scene(work, rng, mode, focal_known=focal_known, models=models, n_extra=n_extra)
     n_scene = len(sc.image_ids) - n_extra
     p, out, dt = run_script(work)
     print("  stderr tail:\n    " + "\n    ".join(p.stderr.strip().splitlines()[-12:]))
@@ -484,10 +485,13 @@ def main():
     os.makedirs(root, exist_ok=True)
     print("work dir:", root)
     rng = np.random.default_rng(0)
-    test_incremental(root, rng, focal_known=True)
-    test_incremental(root, rng, focal_known=False)
-    test_incremental(root, rng, focal_known=True, models=("OPENCV", "RADIAL"), n_extra=2)
-    test_incremental(root, rng, focal_known=True, models=("SIMPLE_PINHOLE", "PINHOLE"))
+    test_sfm(root, rng, focal_known=True)
+    test_sfm(root, rng, focal_known=False)
+    test_sfm(root, rng, focal_known=True, models=("OPENCV", "RADIAL"), n_extra=2)
+    test_sfm(root, rng, focal_known=True, models=("SIMPLE_PINHOLE", "PINHOLE"))
+    for mode in ("global", "hierarchical"):
+        test_sfm(root, rng, focal_known=True, mode=mode)
+        test_sfm(root, rng, focal_known=False, mode=mode)
     test_triangulate(root, rng)
     test_failure(root, rng)
     test_bad_input(root)

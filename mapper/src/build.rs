@@ -13,7 +13,7 @@ use shared::model_runtime::ModelCatalog;
 use shared::network_cache::NetworkOutputCache;
 use shared::profile::Profile;
 use shared::cli;
-use shared::sfm::HELPER_LINE_PREFIX;
+use shared::sfm::{SfmMethod, HELPER_LINE_PREFIX};
 
 #[derive(Args, Debug)]
 pub struct BuildArgs {
@@ -43,6 +43,11 @@ pub struct BuildArgs {
     /// images of --images that the model does not have are left out and listed.
     #[arg(long, conflicts_with_all = ["poses", "intrinsics", "refine_intrinsics"])]
     from_colmap: Option<PathBuf>,
+    /// How the poses are found when they are not given: `incremental` (COLMAP's
+    /// incremental mapper), `global` (GLOMAP: rotation averaging, then global positioning)
+    /// or `hierarchical` (overlapping clusters reconstructed incrementally, then merged).
+    #[arg(long, value_enum, default_value = "incremental", conflicts_with_all = ["poses", "from_colmap"])]
+    sfm: SfmMethod,
     /// `exhaustive`, `retrieval:K` or `auto` (exhaustive up to 40 images).
     #[arg(long, default_value = "auto")]
     pairs: PairSelection,
@@ -165,7 +170,7 @@ pub fn run(args: BuildArgs) -> Result<()> {
     clock.done("matching");
 
     let (work_dir, _temporary_work) = args.work.work_dir(&args.out)?;
-    let start = known_poses.as_ref().map_or(SfmStart::Scratch, SfmStart::KnownPoses);
+    let start = known_poses.as_ref().map_or(SfmStart::Scratch(args.sfm), SfmStart::KnownPoses);
     let reconstruction = reconstruct_with_progress(&images, &pairs, &matches, start, args.refine_intrinsics, &work_dir, args.work.quiet);
     let reconstruction = reconstruction.context("structure from motion failed; no bundle was written")?;
     clock.done("COLMAP");

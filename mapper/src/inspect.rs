@@ -129,7 +129,14 @@ pub fn inspect(path: &Path, json: bool) -> Result<()> {
     }
     let s = &stats;
     writeln!(out, "map bundle {} (schema {}, built {} by version {})", path.display(), s["schema_version"], bundle.created_at, bundle.tool_version)?;
-    writeln!(out, "  images: {} ({} registered), cameras: {}", s["images"], s["registered_images"], s["cameras"])?;
+    let poses_by = match bundle.config.sfm_mode {
+        shared::sfm::SfmMode::Incremental => "incremental SfM",
+        shared::sfm::SfmMode::Global => "global SfM",
+        shared::sfm::SfmMode::Hierarchical => "hierarchical SfM",
+        shared::sfm::SfmMode::Triangulate => "the given poses",
+        shared::sfm::SfmMode::Extend => "an update of the map",
+    };
+    writeln!(out, "  images: {} ({} registered, poses from {poses_by}), cameras: {}", s["images"], s["registered_images"], s["cameras"])?;
     writeln!(out, 
         "  3D points: {}, observations: {}, mean track length {:.2}, mean reprojection error {:.3} px",
         s["points3d"],

@@ -27,11 +27,42 @@ const FAILURE_TAIL_LINES: usize = 8;
 pub enum SfmMode {
     /// Incremental SfM: poses and intrinsics are estimated.
     Incremental,
+    /// Global SfM (GLOMAP): rotation averaging, then global positioning of cameras and
+    /// points, then bundle adjustment; poses and intrinsics are estimated.
+    Global,
+    /// Hierarchical SfM: overlapping clusters of the scene graph, each reconstructed
+    /// incrementally, merged into one model.
+    Hierarchical,
     /// Points triangulated at fixed, known poses and intrinsics.
     Triangulate,
     /// An existing reconstruction continued with new images, its poses and cameras held
     /// fixed (`mapper update`).
     Extend,
+}
+
+/// How a map of images without known poses is reconstructed (`mapper build --sfm`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
+#[serde(rename_all = "snake_case")]
+pub enum SfmMethod {
+    /// COLMAP's incremental mapper: one image at a time, bundle adjustment as it grows.
+    #[default]
+    Incremental,
+    /// Global SfM (GLOMAP in COLMAP): every pose at once from the verified pairs.
+    Global,
+    /// The scene graph cut into overlapping clusters, each reconstructed incrementally.
+    Hierarchical,
+}
+
+impl SfmMethod {
+    /// The helper's mode for this method.
+    pub fn mode(self) -> SfmMode {
+        match self {
+            SfmMethod::Incremental => SfmMode::Incremental,
+            SfmMethod::Global => SfmMode::Global,
+            SfmMethod::Hierarchical => SfmMode::Hierarchical,
+        }
+    }
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]

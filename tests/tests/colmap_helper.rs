@@ -1,4 +1,4 @@
-//! The pycolmap helper script on its own synthetic scene (both SfM modes, id and track
+//! The pycolmap helper script on its own synthetic scene (every SfM mode, id and track
 //! round trips, failure messages): `scripts/test_colmap_sfm.py`.
 
 use std::path::Path;

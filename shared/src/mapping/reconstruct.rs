@@ -9,14 +9,14 @@ use crate::camera::{Camera, IntrinsicsSource};
 use crate::colmap::ColmapModel;
 use crate::geometry::Pose;
 use crate::matching::Match;
-use crate::sfm::{run_colmap, SfmCamera, SfmImage, SfmMode, SfmOptions, SfmPair, SfmSummary};
+use crate::sfm::{run_colmap, SfmCamera, SfmImage, SfmMethod, SfmMode, SfmOptions, SfmPair, SfmSummary};
 use crate::{Error, Result};
 
 /// What a reconstruction starts from.
 #[derive(Clone, Copy)]
 pub enum SfmStart<'a> {
-    /// Nothing: incremental SfM estimates every pose.
-    Scratch,
+    /// Nothing: SfM by this method estimates every pose.
+    Scratch(SfmMethod),
     /// Every image's pose, given: points are triangulated at them.
     KnownPoses(&'a KnownPoses),
     /// An existing reconstruction of the first images (image ids are indices + 1, keypoint
@@ -95,7 +95,7 @@ pub fn reconstruct(
     let layout = KeypointLayout::new(images.iter().map(|im| im.features.iter().map(|f| f.len()).collect()).collect());
     let cameras = group_cameras(images);
     let (mode, known_poses, existing) = match start {
-        SfmStart::Scratch => (SfmMode::Incremental, None, None),
+        SfmStart::Scratch(method) => (method.mode(), None, None),
         SfmStart::KnownPoses(k) => (SfmMode::Triangulate, Some(k), None),
         SfmStart::Existing { model, new_poses } => (SfmMode::Extend, new_poses, Some(existing_with_cameras(model, &cameras)?)),
     };

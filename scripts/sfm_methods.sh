@@ -1,0 +1,58 @@
+#!/usr/bin/env bash
+# The SfM methods of `mapper build --sfm` side by side on real photos with surveyed
+# cameras (../shared/data/strecha): for each scene, a map of all its photos with their
+# calibrated intrinsics and no poses, reconstructed by each method, then aligned to the
+# survey with `mapper align --poses` on every camera. The alignment's residuals are each
+# camera's error against the survey after the best similarity, in metres.
+#
+# Prints one Markdown row per scene and method: images registered, 3D points, mean
+# reprojection error, COLMAP's seconds, and the camera error's median and largest value.
+# The network outputs are cached in WORK_DIR, so that every method gets the same features
+# and only the first one pays for the networks.
+#
+#   scripts/sfm_methods.sh [WORK_DIR] [--profile fast|accurate|int8] [--methods "incremental global hierarchical"]
+#       [--scene NAME]...
+#   (defaults: ./sfm_methods, fast, all three methods, both scenes)
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+work="${1:-$root/sfm_methods}"
+shift || true
+profile=fast
+methods="incremental global hierarchical"
+scenes=()
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --profile) profile="$2"; shift 2 ;;
+    --methods) methods="$2"; shift 2 ;;
+    --scene) scenes+=("$2"); shift 2 ;;
+    *) echo "sfm_methods.sh: unknown option $1" >&2; exit 2 ;;
+  esac
+done
+[ ${#scenes[@]} -gt 0 ] || scenes=(fountain-P11 Herz-Jesus-P25)
+models="${SEMLOC_MODELS:-$root/../shared/models-xfeat}"
+bin="$root/target/release"
+[ -x "$bin/mapper" ] || (cd "$root" && cargo build --release --workspace --quiet)
+mkdir -p "$work"
+
+echo "| scene | --sfm | registered | points | reprojection px | COLMAP s | camera error median m | largest m |"
+echo "|---|---|---|---|---|---|---|---|"
+for scene in "${scenes[@]}"; do
+  data="$root/../shared/data/strecha/$scene"
+  for method in $methods; do
+    map="$work/${scene}_${profile}_$method.db"
+    if ! "$bin/mapper" build --images "$data/images" --out "$map" --models "$models" --profile "$profile" --intrinsics "$data/intrinsics.txt" \
+      --sfm "$method" --cache "$work/network_outputs.sqlite" --report "${map%.db}.json" --quiet 2> "${map%.db}.log"; then
+      echo "| $scene | $method | failed: $(tail -n 1 "${map%.db}.log") | | | | | |"
+      continue
+    fi
+    "$bin/mapper" align "$map" --poses "$data/poses.txt" --out "${map%.db}_aligned.db" --json > "${map%.db}_aligned.json" 2> "${map%.db}_align.log"
+    "$root/.venv/bin/python" - "${map%.db}.json" "${map%.db}_aligned.json" "$scene" "$method" <<'EOF'
+import json, statistics, sys
+build, aligned = (json.load(open(p)) for p in sys.argv[1:3])
+errors = [r["residual"] for r in aligned["residuals"]]
+print("| %s | %s | %d/%d | %d | %.3f | %.1f | %.4f | %.4f |" % (
+    sys.argv[3], sys.argv[4], build["registered_images"], build["images"], build["points3d"],
+    build["mean_reprojection_error_px"], build["stage_seconds"]["COLMAP"], statistics.median(errors), max(errors)))
+EOF
+  done
+done
