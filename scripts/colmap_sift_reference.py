@@ -18,8 +18,9 @@ import os
 import shutil
 import sys
 
-import numpy as np
 import pycolmap
+
+from colmap_sift_peer import format_pose
 
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".tif", ".tiff")
 
@@ -61,11 +62,7 @@ def main():
     for image in sorted(best.images.values(), key=lambda im: im.name):
         if not image.has_pose:
             continue
-        rigid = image.cam_from_world()
-        x, y, z, w = rigid.rotation.quat
-        q = np.array([w, x, y, z])
-        q = -q if q[0] < 0 else q
-        lines.append(image.name + " " + " ".join("%.9f" % v for v in list(q) + list(np.asarray(rigid.translation))))
+        lines.append(format_pose(image.name, image.cam_from_world()))
     tmp = args.out + ".tmp"
     with open(tmp, "w") as f:
         f.write("\n".join(lines) + "\n")

@@ -7,12 +7,13 @@ use std::path::PathBuf;
 use anyhow::{bail, Context, Result};
 use shared::evaluation::median;
 
-/// The stages a report times, in the order a query runs them (networks by name in the
-/// order they first appear, `networks` their sum, `total` decode to pose).
+/// The stages a report times, in the order a query runs them (the networks, `net_NAME`,
+/// in the order the reports list them, which is by name; `networks` their sum; `total`
+/// decode to pose, printed apart).
 fn stage_order(first_seen: &[String]) -> Vec<String> {
-    let fixed = ["decode", "networks", "retrieval", "matching_scw", "matching_2d3d_scc", "cluster", "dcv", "ransac"];
+    const AFTER_NETWORKS: [&str; 7] = ["networks", "retrieval", "matching_scw", "matching_2d3d_scc", "cluster", "dcv", "ransac"];
     let nets = first_seen.iter().filter(|s| s.starts_with("net_")).cloned();
-    let mut order: Vec<String> = ["decode".to_string()].into_iter().chain(nets).chain(fixed[1..].iter().map(|s| s.to_string())).collect();
+    let mut order: Vec<String> = std::iter::once("decode".to_string()).chain(nets).chain(AFTER_NETWORKS.iter().map(|s| s.to_string())).collect();
     let rest: Vec<String> = first_seen.iter().filter(|s| !order.contains(s) && s.as_str() != "total").cloned().collect();
     order.extend(rest);
     order

@@ -5,7 +5,7 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::{bail, ensure, Context, Result};
+use anyhow::{ensure, Context, Result};
 use clap::Args;
 
 use shared::bundle::MapBundle;
@@ -66,12 +66,13 @@ pub fn run(args: UpdateArgs) -> Result<()> {
         remove.extend(shared::files::read_records(list)?.into_iter().filter_map(|(_, fields)| fields.into_iter().next()));
     }
     let added_paths = match &args.add {
-        Some(dir) => shared::image::list_images(dir)?.images,
+        Some(dir) => {
+            let images = shared::image::list_images(dir)?.images;
+            ensure!(!images.is_empty(), "{} holds no images to add", dir.display());
+            images
+        }
         None => Vec::new(),
     };
-    if let (Some(dir), true) = (&args.add, added_paths.is_empty()) {
-        bail!("{} holds no images to add", dir.display());
-    }
     let added_names: Vec<String> = added_paths.iter().map(|p| file_name(p)).collect();
     ensure!(args.poses.is_none() || args.add.is_some(), "--poses gives the poses of new images: pass them with --add");
     let new_poses = args.poses.as_deref().map(|file| mapping::poses_of_new_images(file, &added_names)).transpose()?;

@@ -41,9 +41,9 @@ pub enum SfmMode {
 }
 
 /// How a map of images without known poses is reconstructed (`mapper build --sfm`).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+/// The bundle records the helper's mode it ran ([`SfmMode`]), not this.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 #[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
-#[serde(rename_all = "snake_case")]
 pub enum SfmMethod {
     /// COLMAP's incremental mapper: one image at a time, bundle adjustment as it grows.
     #[default]

@@ -154,6 +154,13 @@ pub struct ExtractionConfig {
     pub descriptor_score_rescaled: bool,
 }
 
+impl ExtractionConfig {
+    /// The longest side of the copy the segmentation network labels.
+    pub fn segmentation_image_size(&self) -> u32 {
+        self.segmentation_max_image_size.unwrap_or(self.max_image_size)
+    }
+}
+
 impl Default for ExtractionConfig {
     fn default() -> Self {
         ExtractionConfig {

@@ -96,7 +96,7 @@ impl QueryModels {
         let (size, precision) = (extraction.max_image_size, extraction.precision);
         let recorded = |task: Task| bundle.models.iter().find(|m| m.task == task.as_str());
         let segmenter = match (catalog, recorded(Task::SemanticSegmentation)) {
-            (Some(c), Some(m)) => Segmenter::from_catalog(c, Some(&m.name), extraction.segmentation_max_image_size.unwrap_or(size), precision)?,
+            (Some(c), Some(m)) => Segmenter::from_catalog(c, Some(&m.name), extraction.segmentation_image_size(), precision)?,
             _ => None,
         };
         let depth = match catalog {

@@ -81,8 +81,7 @@ impl MappingModels {
         }
         let extractors = build_extractors(extractor_names, catalog, extraction)?;
         let (size, precision) = (extraction.max_image_size, extraction.precision);
-        let segmentation_size = extraction.segmentation_max_image_size.unwrap_or(size);
-        let segmenter = catalog.map(|c| Segmenter::from_catalog(c, None, segmentation_size, precision)).transpose()?.flatten();
+        let segmenter = catalog.map(|c| Segmenter::from_catalog(c, None, extraction.segmentation_image_size(), precision)).transpose()?.flatten();
         let global = catalog.map(|c| GlobalDescriptorModel::from_catalog(c, None, size, precision)).transpose()?.flatten();
         let depth = catalog.map(|c| DepthPredictor::from_catalog(c, None, size, precision)).transpose()?.flatten();
         let networks = extractors
