@@ -117,5 +117,10 @@ for n in 50 200 1000; do
 done
 done_section scaling
 
+section "city scale: maps of about 100, 1,000 and 10,000 images tiled from the fast Herz-Jesus-P25 map (scripts/scale_bench.sh)"
+SEMLOC_MODELS="$root/../shared/models-xfeat" "$root/scripts/scale_bench.sh" "$out/scale"
+rm -f "$out"/scale/map_*.db
+done_section scale
+
 "$bin/bench-report" "$out"
 echo "benchmark: total $SECONDS s; report: $out/report.md" >&2

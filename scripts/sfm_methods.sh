@@ -10,9 +10,13 @@
 # The network outputs are cached in WORK_DIR, so that every method gets the same features
 # and only the first one pays for the networks.
 #
+# With --synthetic N, the scene is instead the synthetic street rendered with N views
+# (make-scene, seed 7; model-free `classic` features, pairs by retrieval), aligned to its
+# true poses; errors are in the street's metres.
+#
 #   scripts/sfm_methods.sh [WORK_DIR] [--profile fast|accurate|int8] [--methods "incremental global hierarchical"]
-#       [--scene NAME]...
-#   (defaults: ./sfm_methods, fast, all three methods, both scenes)
+#       [--scene NAME]... [--synthetic N]...
+#   (defaults: ./sfm_methods, fast, all three methods, both strecha scenes)
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 work="${1:-$root/sfm_methods}"
@@ -25,6 +29,7 @@ while [ $# -gt 0 ]; do
     --profile) profile="$2"; shift 2 ;;
     --methods) methods="$2"; shift 2 ;;
     --scene) scenes+=("$2"); shift 2 ;;
+    --synthetic) scenes+=("synthetic_$2"); shift 2 ;;
     *) echo "sfm_methods.sh: unknown option $1" >&2; exit 2 ;;
   esac
 done
@@ -37,15 +42,27 @@ mkdir -p "$work"
 echo "| scene | --sfm | registered | points | reprojection px | COLMAP s | camera error median m | largest m |"
 echo "|---|---|---|---|---|---|---|---|"
 for scene in "${scenes[@]}"; do
-  data="$root/../shared/data/strecha/$scene"
+  if [[ "$scene" == synthetic_* ]]; then
+    # The street at its true poses: images, intrinsics and poses as make-scene writes them.
+    data="$work/$scene"
+    [ -f "$data/intrinsics.txt" ] || "$bin/make-scene" --out "$data" --seed 7 --mapping "${scene#synthetic_}" --queries 1 --no-depth-preview > /dev/null
+    images="$data/mapping"
+    poses="$data/mapping_poses.txt"
+    features=(--features classic)
+  else
+    data="$root/../shared/data/strecha/$scene"
+    images="$data/images"
+    poses="$data/poses.txt"
+    features=(--profile "$profile")
+  fi
   for method in $methods; do
-    map="$work/${scene}_${profile}_$method.db"
-    if ! "$bin/mapper" build --images "$data/images" --out "$map" --models "$models" --profile "$profile" --intrinsics "$data/intrinsics.txt" \
+    map="$work/${scene}_${features[1]}_$method.db"
+    if ! "$bin/mapper" build --images "$images" --out "$map" --models "$models" "${features[@]}" --intrinsics "$data/intrinsics.txt" \
       --sfm "$method" --cache "$work/network_outputs.sqlite" --report "${map%.db}.json" --quiet 2> "${map%.db}.log"; then
       echo "| $scene | $method | failed: $(tail -n 1 "${map%.db}.log") | | | | | |"
       continue
     fi
-    "$bin/mapper" align "$map" --poses "$data/poses.txt" --out "${map%.db}_aligned.db" --json > "${map%.db}_aligned.json" 2> "${map%.db}_align.log"
+    "$bin/mapper" align "$map" --poses "$poses" --out "${map%.db}_aligned.db" --json > "${map%.db}_aligned.json" 2> "${map%.db}_align.log"
     "$root/.venv/bin/python" - "${map%.db}.json" "${map%.db}_aligned.json" "$scene" "$method" <<'EOF'
 import json, statistics, sys
 build, aligned = (json.load(open(p)) for p in sys.argv[1:3])

@@ -6,7 +6,7 @@ use std::io::Write;
 use std::path::PathBuf;
 
 use anyhow::{bail, Result};
-use shared::bundle::MapBundle;
+use shared::bundle::{MapCatalog, OpenedMap};
 use shared::evaluation::{evaluate_poses, median, parse_thresholds, PoseEvaluation};
 use shared::geometry::{read_poses, Pose};
 
@@ -34,7 +34,7 @@ struct Alignment {
 /// fitted on the cameras both have; only images that are not in the map are kept.
 /// Returns it with the alignment's figures and the map's scene scale.
 fn align_to_map(truth: BTreeMap<String, Pose>, gt: &std::path::Path, bundle_path: &std::path::Path) -> Result<(BTreeMap<String, Pose>, Alignment)> {
-    let bundle = MapBundle::open(bundle_path)?;
+    let OpenedMap { catalog: bundle, scene_scale, .. } = MapCatalog::open(bundle_path)?;
     let common: Vec<(&str, Pose)> = bundle.images.iter().filter_map(|i| Some((i.name.as_str(), i.pose?))).filter(|(n, _)| truth.contains_key(*n)).collect();
     let from: Vec<_> = common.iter().map(|(n, _)| truth[*n].center()).collect();
     let to: Vec<_> = common.iter().map(|(_, p)| p.center()).collect();
@@ -43,7 +43,7 @@ fn align_to_map(truth: BTreeMap<String, Pose>, gt: &std::path::Path, bundle_path
     };
     // How well the shared cameras agree after the fit bounds how precise the transferred
     // ground truth can be: a held-out camera is extrapolated from these.
-    let scale = bundle.scene_scale();
+    let scale = scene_scale;
     let mut residuals: Vec<f64> = from.iter().zip(&to).map(|(f, t)| (sim.apply(f) - t).norm() / scale).collect();
     residuals.sort_by(f64::total_cmp);
     let alignment = Alignment {

@@ -21,7 +21,7 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Localize query images against a map bundle (retrieval, SCW, SCC, clustering, weighted RANSAC, DCV).
-    Query(query::QueryArgs),
+    Query(Box<query::QueryArgs>),
     /// Serve localization over HTTP with the map and networks loaded once: POST /localize
     /// (an image; JSON answer), GET /health, GET /metrics (Prometheus).
     Serve(Box<serve::ServeArgs>),
@@ -67,7 +67,7 @@ enum Command {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Query(args) => query::run(args),
+        Command::Query(args) => query::run(*args),
         Command::Serve(args) => serve::run(*args),
         Command::Eval { poses, gt, thresholds, json, row, align_to_map, relative } => eval::run(eval::EvalArgs {
             poses: &poses,

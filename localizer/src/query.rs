@@ -6,7 +6,6 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 
-use shared::bundle::MapBundle;
 use shared::camera::{read_intrinsics, IntrinsicsSource};
 use shared::geometry::format_pose_line;
 use shared::localization::rules::SccVerdict;
@@ -49,6 +48,10 @@ pub struct PipelineArgs {
     /// `--set dcv_threshold=2.5 --set scw_alpha2=2`); applied after --config.
     #[arg(long = "set", value_name = "NAME=VALUE")]
     overrides: Vec<String>,
+    /// MiB of map images' features (read from the bundle for the images queries retrieve)
+    /// kept in memory for the next queries.
+    #[arg(long, default_value_t = shared::bundle::DEFAULT_CACHE_BYTES >> 20)]
+    map_cache_mib: usize,
 }
 
 impl PipelineArgs {
@@ -111,8 +114,9 @@ fn write_viz(dir: &Path, name: &str, query: &image::RgbImage, map: &MapIndex, de
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let stem = Path::new(name).file_stem().map(|s| s.to_string_lossy().replace('/', "_")).unwrap_or_default();
     if let Some(best) = details.best_candidate {
-        let db = &map.bundle.images[best];
-        let db_path = map.bundle.image_paths().remove(&db.name).unwrap_or_else(|| map.bundle.config.images_folder.join(&db.name));
+        let db = &map.catalog.images[best];
+        let db_features = map.features.image(best)?;
+        let db_path = map.catalog.image_paths().remove(&db.name).unwrap_or_else(|| map.catalog.config.images_folder.join(&db.name));
         let db_image = shared::image::load_rgb(&db_path).with_context(|| format!("the map's image {} is not readable", db_path.display()))?;
         let step = (details.best_matches.len() / VIZ_MAX_LINES).max(1);
         let lines: Vec<_> = details
@@ -121,7 +125,7 @@ fn write_viz(dir: &Path, name: &str, query: &image::RgbImage, map: &MapIndex, de
             .step_by(step)
             .map(|&(qk, dk, x, verdict)| {
                 let q = details.features[x].keypoints[qk];
-                let d = db.features[details.map_extractors[x]].features.keypoints[dk];
+                let d = db_features.features[details.map_extractors[x]].features.keypoints[dk];
                 // Cyan: kept; yellow: kept by the map's calibration where the paper's
                 // plain rules would remove it; red: removed.
                 let colour = match verdict {
@@ -173,13 +177,14 @@ impl Pipeline {
     pub fn load(args: &PipelineArgs, cache: Option<NetworkOutputCache>) -> Result<Pipeline> {
         let disabled: BTreeSet<Stage> = args.disable.iter().copied().collect();
         let config = configuration(args)?;
-        let bundle = MapBundle::open(&args.map)?;
-        let held: Vec<&str> = bundle.extractors.iter().map(|e| e.name.as_str()).collect();
+        let map = MapIndex::open(&args.map)?;
+        map.features.set_cache_budget(args.map_cache_mib << 20);
+        let held: Vec<&str> = map.catalog.extractors.iter().map(|e| e.name.as_str()).collect();
         if let Some(missing) = args.features.iter().find(|f| !held.contains(&f.as_str())) {
             bail!("--features names {missing}, which the map {} does not hold (it holds {})", args.map.display(), held.join(", "));
         }
         let catalog = ModelCatalog::resolve_dir(args.models.as_deref()).map(|d| ModelCatalog::load(&d)).transpose()?;
-        let models = QueryModels::for_map(&bundle, catalog.as_ref(), &config, !disabled.contains(&Stage::Dcv), cache)
+        let models = QueryModels::for_map(&map.catalog, catalog.as_ref(), &config, !disabled.contains(&Stage::Dcv), cache)
             .context("the map's models must be available to describe queries the same way (pass --models)")?;
         if let (Some(note), Some(profile)) = (&models.extractor_note, args.profile) {
             eprintln!("warning: profile {}: {note}", profile.as_str());
@@ -195,7 +200,7 @@ impl Pipeline {
             );
         }
         let intrinsics = args.intrinsics.as_deref().map(read_intrinsics).transpose()?.unwrap_or_default();
-        Ok(Pipeline { map: MapIndex::new(bundle), models, config, disabled, intrinsics })
+        Ok(Pipeline { map, models, config, disabled, intrinsics })
     }
 
     /// A run of this pipeline, with `intrinsics` for the queries' cameras.
@@ -230,7 +235,7 @@ impl QueryRun<'_> {
             Ok(read) => read,
             Err(why) => return Ok(Err(BadInput(format!("cannot read image {}: {why}", path.display())))),
         };
-        let (camera, source) = match query_camera(&self.map.bundle, name, path, image.width(), image.height(), self.intrinsics) {
+        let (camera, source) = match query_camera(&self.map.catalog, name, path, image.width(), image.height(), self.intrinsics) {
             Ok(c) => c,
             Err(e) => return Ok(Err(BadInput(e.to_string()))),
         };

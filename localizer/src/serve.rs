@@ -147,12 +147,12 @@ pub fn run(args: ServeArgs) -> Result<()> {
     anyhow::ensure!(args.queue >= 1, "--queue must be at least 1");
     anyhow::ensure!(args.timeout_s > 0.0 && args.timeout_s.is_finite(), "--timeout-s must be a positive number of seconds");
     let pipeline = Pipeline::load(&args.pipeline, None)?;
-    let bundle = &pipeline.map.bundle;
+    let map = &pipeline.map;
     let health = serde_json::json!({
         "map": args.pipeline.map_path().display().to_string(),
-        "images": bundle.images.len(),
-        "registered_images": bundle.images.iter().filter(|im| im.pose.is_some()).count(),
-        "points": bundle.points.len(),
+        "images": map.catalog.images.len(),
+        "registered_images": map.catalog.images.iter().filter(|im| im.pose.is_some()).count(),
+        "points": map.table_rows.get("points3d").copied().unwrap_or(0),
         "models": pipeline.models.records.iter().map(|r| serde_json::json!({"name": r.describe(), "task": r.task, "sha256": r.sha256})).collect::<Vec<_>>(),
     });
     let (jobs, queue) = mpsc::channel::<Job>(args.queue);

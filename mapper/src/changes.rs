@@ -98,7 +98,7 @@ pub fn write_changes(report: &ChangeReport, old: &MapBundle, dir: &Path) -> Resu
         let path = &paths[&im.name];
         let image = shared::image::load_rgb(path).with_context(|| format!("cannot draw the changes of {}: its image is not readable", im.name))?;
         let mut points = Vec::new();
-        for f in &im.features {
+        for f in &old.features[i] {
             for (k, &p) in f.point_ids.iter().enumerate() {
                 let colour = match usize::try_from(p).ok().and_then(|p| report.fates.get(p)) {
                     Some(PointFate::Vanished) => RED,

@@ -5,26 +5,23 @@ use std::io::Write;
 use std::path::Path;
 
 use anyhow::Result;
-use shared::bundle::MapBundle;
+use shared::bundle::{BulkStatistics, MapBundle, MapCatalog, OpenedMap};
 use shared::geometry::format_pose_line;
 use shared::network_calibration::NetworkCalibration;
 use shared::semantics::UNLABELED;
 
 /// The statistics `inspect --json` prints (other tools read these keys).
-pub fn statistics(bundle: &MapBundle, bundle_bytes: u64) -> serde_json::Value {
-    let points = bundle.points.len();
-    let observations = bundle.observations.len();
+pub fn statistics(map: &OpenedMap, bulk: &BulkStatistics, bundle_bytes: u64) -> serde_json::Value {
+    let bundle = &map.catalog;
+    let points = map.table_rows.get("points3d").copied().unwrap_or(0);
+    let observations = map.table_rows.get("observations").copied().unwrap_or(0);
     let mut histogram: BTreeMap<String, usize> = BTreeMap::new();
-    for p in &bundle.points {
-        let name = if p.label == UNLABELED { "unlabeled".to_string() } else { bundle.labels.name(p.label).to_string() };
-        *histogram.entry(name).or_default() += 1;
+    for (&label, &n) in &bulk.points_per_label {
+        let name = if label == UNLABELED { "unlabeled".to_string() } else { bundle.labels.name(label).to_string() };
+        *histogram.entry(name).or_default() += n;
     }
-    let labeled = bundle.points.iter().filter(|p| p.label != UNLABELED).count();
-    let mut extractors: BTreeMap<String, usize> = BTreeMap::new();
-    for (x, rec) in bundle.extractors.iter().enumerate() {
-        let n: usize = bundle.images.iter().map(|im| im.features.get(x).map(|f| f.features.len()).unwrap_or(0)).sum();
-        extractors.insert(rec.name.clone(), n);
-    }
+    let labeled: usize = bulk.points_per_label.iter().filter(|(l, _)| **l != UNLABELED).map(|(_, n)| n).sum();
+    let extractors: BTreeMap<String, usize> = bundle.extractors.iter().zip(&bulk.keypoints_per_extractor).map(|(rec, &n)| (rec.name.clone(), n)).collect();
     let mean = |v: f64, n: usize| if n == 0 { 0.0 } else { v / n as f64 };
     serde_json::json!({
         "schema_version": shared::bundle::SCHEMA_VERSION,
@@ -36,7 +33,7 @@ pub fn statistics(bundle: &MapBundle, bundle_bytes: u64) -> serde_json::Value {
         "points3d": points,
         "observations": observations,
         "mean_track_length": mean(observations as f64, points),
-        "mean_reprojection_error_px": mean(bundle.points.iter().map(|p| p.reprojection_error).sum(), points),
+        "mean_reprojection_error_px": mean(bulk.reprojection_error_sum, points),
         "labeled_points_fraction": mean(labeled as f64, points),
         "label_histogram": histogram,
         "extractors": extractors,
@@ -118,10 +115,17 @@ fn write_lineage(out: &mut impl Write, lineage: &[shared::bundle::LineageEntry])
     Ok(())
 }
 
-pub fn inspect(path: &Path, json: bool) -> Result<()> {
-    let bundle = MapBundle::open(path)?;
+/// Prints what the bundle at `path` holds. Opening reads the catalog and aggregates the
+/// bulk tables; `check` first reads and checks every row of the file, as mapping does.
+pub fn inspect(path: &Path, json: bool, check: bool) -> Result<()> {
+    if check {
+        MapBundle::open(path)?;
+    }
+    let map = MapCatalog::open(path)?;
+    let bulk = map.features.statistics()?;
     let bytes = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
-    let stats = statistics(&bundle, bytes);
+    let stats = statistics(&map, &bulk, bytes);
+    let bundle = &map.catalog;
     let mut out = std::io::stdout().lock();
     if json {
         writeln!(out, "{}", serde_json::to_string_pretty(&stats)?)?;
@@ -163,6 +167,9 @@ pub fn inspect(path: &Path, json: bool) -> Result<()> {
     write_calibration(&mut out, &bundle.network_calibration)?;
     write_lineage(&mut out, &bundle.lineage)?;
     writeln!(out, "  size: {:.1} MB", bytes as f64 / 1e6)?;
+    if check {
+        writeln!(out, "  check: every row of every table read and consistent")?;
+    }
     Ok(())
 }
 

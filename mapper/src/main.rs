@@ -40,6 +40,11 @@ enum Command {
         /// Machine-readable output.
         #[arg(long)]
         json: bool,
+        /// Read and check every row of every table (the SQLite file's integrity, blob
+        /// lengths, ids, what the tables say about each other), not only the catalog
+        /// that queries read when they open the map.
+        #[arg(long)]
+        check: bool,
     },
     /// Write the registered images' poses (`name qw qx qy qz tx ty tz`, world-to-camera).
     ExportPoses {
@@ -68,7 +73,7 @@ fn main() -> ExitCode {
         Command::Align(args) => align::run(args),
         Command::Changes(args) => changes::run(args),
         Command::Update(args) => update::run(*args),
-        Command::Inspect { bundle, json } => inspect::inspect(&bundle, json),
+        Command::Inspect { bundle, json, check } => inspect::inspect(&bundle, json, check),
         Command::ExportPoses { bundle, out } => inspect::export_poses(&bundle, &out),
         Command::ExportColmap { bundle, out } => inspect::export_colmap(&bundle, &out),
         Command::ExportIntrinsics { bundle, out } => inspect::export_intrinsics(&bundle, &out),

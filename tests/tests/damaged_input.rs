@@ -1,6 +1,6 @@
 //! Damaged input, fuzz style: copies of a real bundle with rows deleted, blobs truncated,
 //! ids changed to values no row has, and the file cut short, each opened by `mapper
-//! inspect` and `localizer query`; and random bytes as an image, an intrinsics file and a
+//! inspect` (with and without `--check`) and `localizer query`; and random bytes as an image, an intrinsics file and a
 //! poses file. Every one must end in an error that names what is wrong and a non-zero
 //! exit, never a panic.
 
@@ -129,33 +129,102 @@ fn assert_refused(o: &std::process::Output, what: &str, must_name: &[&str]) {
     println!("{what}: {}", e.lines().last().unwrap_or_default());
 }
 
+/// `localizer query` of the bundle at `map`: its poses, or `None` when it was refused
+/// (which must name the file and `table` and leave no poses behind).
+fn query_poses(map: &Path, queries: &Path, out: &Path, what: &str, table: &str) -> Option<String> {
+    let _ = std::fs::remove_file(out);
+    let query = run("localizer", &["query", "--map", s(map), "--images", s(queries), "--out", s(out), "--quiet"]);
+    if query.status.success() {
+        return Some(std::fs::read_to_string(out).unwrap());
+    }
+    let name = map.file_name().unwrap().to_str().unwrap();
+    assert_refused(&query, &format!("query after {what}"), &[name, table]);
+    assert!(!out.exists(), "query after {what} wrote poses");
+    None
+}
+
+/// Every damage is refused by `mapper inspect --check`, which reads every row. Queries
+/// read the catalog and the rows of the images they retrieve: each damage is refused by
+/// name when a query reads it, and a query that does not read it answers exactly as
+/// with the undamaged bundle. Plain `inspect` refuses by name or answers.
 #[test]
 fn damaged_bundles_are_refused_by_name_never_with_a_panic() {
     let dir = temp_dir("damage");
     let (bundle, queries) = real_bundle(dir.path());
-    let o = run("mapper", &["inspect", s(&bundle)]);
+    let o = run("mapper", &["inspect", "--check", s(&bundle)]);
     assert!(o.status.success(), "the undamaged bundle opens: {}", stderr(&o));
+    let out = dir.path().join("poses.txt");
+    let undamaged = query_poses(&bundle, &queries, &out, "nothing", "").expect("the undamaged bundle answers");
     let mut rng = ChaCha8Rng::seed_from_u64(2026);
-    let mut tried = 0;
+    let (mut tried, mut refused_by_query) = (0, 0);
     for kind in 0..5 {
         for k in 0..MUTATIONS_PER_KIND {
             let copy = dir.path().join(format!("damaged_{kind}_{k}.db"));
             std::fs::copy(&bundle, &copy).unwrap();
             let Some((what, table)) = mutate(&copy, kind, &mut rng) else { continue };
             let name = copy.file_name().unwrap().to_str().unwrap().to_string();
-            assert_refused(&run("mapper", &["inspect", s(&copy)]), &format!("inspect after {what}"), &[&name, &table]);
-            let out = dir.path().join("poses.txt");
-            let query = run("localizer", &["query", "--map", s(&copy), "--images", s(&queries), "--out", s(&out), "--quiet"]);
-            assert_refused(&query, &format!("query after {what}"), &[&name, &table]);
-            assert!(!out.exists(), "query after {what} wrote poses");
+            assert_refused(&run("mapper", &["inspect", "--check", s(&copy)]), &format!("inspect --check after {what}"), &[&name, &table]);
+            let inspect = run("mapper", &["inspect", s(&copy)]);
+            if !inspect.status.success() {
+                assert_refused(&inspect, &format!("inspect after {what}"), &[&name, &table]);
+            }
+            match query_poses(&copy, &queries, &out, &what, &table) {
+                Some(poses) => assert_eq!(poses, undamaged, "a query after {what} was not refused, yet answered differently"),
+                None => refused_by_query += 1,
+            }
             tried += 1;
         }
     }
     assert!(tried >= 4 * MUTATIONS_PER_KIND, "only {tried} mutations applied");
+    // Most damage lands in rows a query of this small map reads (every image is retrieved).
+    assert!(refused_by_query * 2 > tried, "queries refused only {refused_by_query} of {tried} damaged bundles");
     // Not a bundle at all.
     let noise = dir.path().join("noise.db");
     std::fs::write(&noise, (0..4096).map(|_| rng.random::<u8>()).collect::<Vec<u8>>()).unwrap();
     assert_refused(&run("mapper", &["inspect", s(&noise)]), "random bytes as a bundle", &["noise.db"]);
+}
+
+/// A map opened for queries reads an image's rows when asked: the same features and
+/// points as the whole bundle holds, kept in a cache within its budget, and a row damaged
+/// after the map was opened is refused, by table and row, when it is read.
+#[test]
+fn a_row_damaged_after_the_map_was_opened_is_refused_when_read() {
+    let dir = temp_dir("late");
+    let (bundle, _) = real_bundle(dir.path());
+    let whole = shared::bundle::MapBundle::open(&bundle).unwrap();
+    let opened = shared::bundle::MapCatalog::open(&bundle).unwrap();
+    assert_eq!(opened.catalog, whole.catalog);
+    assert_eq!(opened.scene_scale, whole.scene_scale());
+    for (i, features) in whole.features.iter().enumerate() {
+        let data = opened.features.image(i).unwrap();
+        assert_eq!(&data.features, features, "image {i}");
+        for (p, point) in features.iter().flat_map(|f| &f.point_ids).filter(|&&p| p >= 0).map(|&p| (p, &whole.points[p as usize])) {
+            assert_eq!(data.point(p), Some(point), "point {p} of image {i}");
+        }
+    }
+    let (images, bytes) = opened.features.cached();
+    assert_eq!(images, whole.images.len(), "every image is cached within the default budget");
+    // A budget of about two images keeps within it (or keeps the last image read).
+    let small = shared::bundle::MapCatalog::open(&bundle).unwrap().features;
+    let budget = 2 * bytes / images;
+    small.set_cache_budget(budget);
+    for i in 0..images {
+        small.image(i).unwrap();
+        let (n, held) = small.cached();
+        assert!(n < images && (held <= budget || n == 1), "after image {i}: {n} images, {held} bytes for a budget of {budget}");
+    }
+    // A map opened and queried, then an image it has not read yet damaged through
+    // another connection, then read.
+    let fresh = shared::bundle::MapCatalog::open(&bundle).unwrap().features;
+    fresh.image(0).unwrap();
+    let last = whole.images.len() - 1;
+    let db = Connection::open(&bundle).unwrap();
+    db.execute("UPDATE descriptors SET data = substr(data, 1, 10) WHERE image_id = ?1", [last as i64]).unwrap();
+    drop(db);
+    match fresh.image(last) {
+        Ok(_) => panic!("image {last} was read although its descriptors are cut short"),
+        Err(e) => assert!(e.to_string().contains(&format!("table descriptors, image {last}")) && e.to_string().contains("map.db"), "{e}"),
+    }
 }
 
 #[test]

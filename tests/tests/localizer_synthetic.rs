@@ -39,11 +39,11 @@ fn measured_confusion_matches_a_known_one(scene: &Path, map: &Path) {
         rows: [(building, vec![(building, 0.7), (car, 0.2), (vegetation, 0.1)]), (sidewalk, vec![(sidewalk, 0.85), (road, 0.15)]), (car, vec![(car, 0.6), (building, 0.4)])].into(),
     };
     let mut truth: Vec<Vec<Vec<u8>>> = Vec::new();
-    for (i, im) in bundle.images.iter_mut().enumerate() {
+    for (i, (im, features)) in bundle.catalog.images.iter().zip(bundle.features.iter_mut()).enumerate() {
         let stem = Path::new(&im.name).file_stem().unwrap().to_string_lossy().to_string();
         let gt = image::open(scene.join("labels").join(format!("{stem}.png"))).unwrap().to_luma8();
         let mut per_extractor = Vec::new();
-        for (x, f) in im.features.iter_mut().enumerate() {
+        for (x, f) in features.iter_mut().enumerate() {
             let t: Vec<u8> = f
                 .features
                 .keypoints

@@ -47,7 +47,7 @@ fn points_triangulated_at_known_poses_match_the_ground_truth() {
     for (p, obs) in bundle.points.iter().zip(first_obs) {
         let o = obs.expect("every point has an observation");
         let im = &bundle.images[o.image as usize];
-        let kp = im.features[o.extractor as usize].features.keypoints[o.keypoint as usize];
+        let kp = bundle.features[o.image as usize][o.extractor as usize].features.keypoints[o.keypoint as usize];
         let cam = &intrinsics[&im.name];
         let stem = im.name.trim_end_matches(".png");
         let depth: &Vec<f32> = depth_cache.entry(stem.to_string()).or_insert_with(|| {

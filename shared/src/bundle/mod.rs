@@ -4,7 +4,7 @@
 //!
 //! | table | columns |
 //! |---|---|
-//! | `metadata` | `key` TEXT PRIMARY KEY, `value` TEXT: `schema_version`, `tool_version`, `created_at` (RFC 3339, UTC), `config` (JSON, [`BuildConfig`]), `models` (JSON list of {name, task, sha256, precision, variant}: each network by the name and sha256 of its float model, with the variant that ran when it was not that model), `global_descriptor_kind`, `table_rows` (JSON: the row count of every table when written), `network_calibration` (JSON, [`NetworkCalibration`]: how far the segmentation and depth networks can be trusted on this map, measured on its tracks and points), `lineage` (JSON list of [`LineageEntry`], oldest first: how the map was built, aligned and updated; absent in bundles written before it existed) |
+//! | `metadata` | `key` TEXT PRIMARY KEY, `value` TEXT: `schema_version`, `tool_version`, `created_at` (RFC 3339, UTC), `config` (JSON, [`BuildConfig`]), `models` (JSON list of {name, task, sha256, precision, variant}: each network by the name and sha256 of its float model, with the variant that ran when it was not that model), `global_descriptor_kind`, `table_rows` (JSON: the row count of every table when written), `network_calibration` (JSON, [`NetworkCalibration`]: how far the segmentation and depth networks can be trusted on this map, measured on its tracks and points), `lineage` (JSON list of [`LineageEntry`], oldest first: how the map was built, aligned and updated; absent in bundles written before it existed), `scene_scale` ([`MapBundle::scene_scale`], so that opening a map need not read its observations; absent in bundles written before it was recorded, whose scale is then sampled from the observations table) |
 //! | `labels` | `label_id` INTEGER PRIMARY KEY, `name`, `dynamic` (0/1): the segmentation model's classes |
 //! | `cameras` | `camera_id` INTEGER PRIMARY KEY, `model` (COLMAP name), `width`, `height`, `params` (f64 blob, COLMAP order and pixel convention) |
 //! | `extractors` | `extractor_id` INTEGER PRIMARY KEY, `name`, `dim`, `fingerprint` (sha256 of the model file that ran and the settings), `descriptor_space` (what a query's extractor must share to be matched against the map: the float model's sha256 and the descriptor settings) |
@@ -21,6 +21,12 @@
 //! Reading checks every index and blob length (and each table's row count against
 //! `table_rows`), so that a damaged bundle is an error that names the table and row,
 //! never a panic or a wrong answer later.
+//!
+//! A map is opened whole ([`MapBundle::open`], for mapping, which rewrites it) or for
+//! queries ([`MapCatalog::open`]): then only the catalog is read, and each image's rows
+//! are read and checked when a query retrieves the image ([`FeatureStore`]). The rows of
+//! one image are found through the primary keys of `keypoints` and `descriptors`, its
+//! points through `points3d`'s, so a query's reads do not grow with the map.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -37,8 +43,11 @@ use crate::model_runtime::{ModelRef, OnnxModel, Precision};
 use crate::sfm::SfmMode;
 
 mod read;
+mod store;
 mod validate;
 mod write;
+
+pub use store::{BulkStatistics, FeatureStore, ImageData, OpenedMap, DEFAULT_CACHE_BYTES};
 
 pub const SCHEMA_VERSION: u32 = 4;
 
@@ -263,8 +272,6 @@ pub struct MapImage {
     /// The camera as its EXIF names it ([`crate::camera::exif_camera_key`]), so that a
     /// query from the same camera can use the map's calibration of it.
     pub exif_camera: Option<String>,
-    /// One entry per extractor, in the order of [`MapBundle::extractors`].
-    pub features: Vec<ImageFeatures>,
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -293,8 +300,12 @@ pub struct Codebook {
     pub centroids: Vec<f32>,
 }
 
+/// What every query needs of a map, read whole when the map is opened: its settings,
+/// networks, cameras, images with their poses, and the retrieval index. The per-image
+/// keypoints and the 3D points stay in the file ([`FeatureStore`] reads them on demand),
+/// so that opening a map costs the same whatever the size of its images' features.
 #[derive(Clone, Debug, PartialEq)]
-pub struct MapBundle {
+pub struct MapCatalog {
     pub tool_version: String,
     pub created_at: String,
     pub config: BuildConfig,
@@ -304,9 +315,6 @@ pub struct MapBundle {
     pub extractors: Vec<ExtractorRecord>,
     /// Image ids are indices into this list.
     pub images: Vec<MapImage>,
-    /// Point ids are indices into this list.
-    pub points: Vec<MapPoint>,
-    pub observations: Vec<Observation>,
     pub global_descriptor_kind: String,
     pub global_descriptor_dim: usize,
     /// One row per image.
@@ -318,7 +326,36 @@ pub struct MapBundle {
     pub lineage: Vec<LineageEntry>,
 }
 
-impl MapBundle {
+/// A whole map in memory: the catalog with every image's features, the 3D points and
+/// their observations. Mapping (build, update, align, change detection) works on this;
+/// the localizer opens the catalog and reads features on demand instead.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MapBundle {
+    pub catalog: MapCatalog,
+    /// One entry per image (parallel to the catalog's images), each with one entry per
+    /// extractor in the order of [`MapCatalog::extractors`].
+    pub features: Vec<Vec<ImageFeatures>>,
+    /// Point ids are indices into this list.
+    pub points: Vec<MapPoint>,
+    pub observations: Vec<Observation>,
+}
+
+/// A bundle is its catalog plus the bulk data: everything that reads the catalog reads a
+/// whole bundle the same way.
+impl std::ops::Deref for MapBundle {
+    type Target = MapCatalog;
+    fn deref(&self) -> &MapCatalog {
+        &self.catalog
+    }
+}
+
+impl std::ops::DerefMut for MapBundle {
+    fn deref_mut(&mut self) -> &mut MapCatalog {
+        &mut self.catalog
+    }
+}
+
+impl MapCatalog {
     /// Where each image of the map is, by name: in the folder of the step that added it
     /// (the build's, else the latest update's), else in the build's images folder.
     pub fn image_paths(&self) -> BTreeMap<String, PathBuf> {
@@ -332,21 +369,16 @@ impl MapBundle {
         }
         self.images.iter().map(|im| (im.name.clone(), folder_of.get(im.name.as_str()).copied().unwrap_or(&self.config.images_folder).join(&im.name))).collect()
     }
+}
 
+impl MapBundle {
     /// The scene scale: median distance from a registered camera to the 3D points it
-    /// observes (sampled over at most ~20,000 observations). 1 for an empty map.
+    /// observes (sampled over at most ~20,000 observations). 1 for an empty map. The
+    /// bundle records it (metadata `scene_scale`), so that the localizer need not read
+    /// the observations.
     pub fn scene_scale(&self) -> f64 {
-        let mut distances: Vec<f64> = self
-            .observations
-            .iter()
-            .step_by((self.observations.len() / 20_000).max(1))
-            .filter_map(|o| {
-                let pose = self.images.get(o.image as usize)?.pose?;
-                Some((self.points.get(o.point_id as usize)?.xyz - pose.center()).norm())
-            })
-            .collect();
-        distances.sort_by(f64::total_cmp);
-        distances.get(distances.len() / 2).copied().unwrap_or(1.0).max(1e-9)
+        let samples = self.observations.iter().step_by(scene_scale_step(self.observations.len()));
+        median_camera_distance(samples.filter_map(|o| Some((self.images.get(o.image as usize)?.pose?, self.points.get(o.point_id as usize)?.xyz))))
     }
 
     /// The row count of each table this bundle writes (the `table_rows` metadata).
@@ -368,4 +400,16 @@ impl MapBundle {
         .map(|(t, n)| (t.to_string(), n))
         .collect()
     }
+}
+
+/// Every how many observations [`MapBundle::scene_scale`] samples one.
+fn scene_scale_step(observations: usize) -> usize {
+    (observations / 20_000).max(1)
+}
+
+/// The median distance between each camera and a point it observes; 1 when there is none.
+fn median_camera_distance(pairs: impl Iterator<Item = (Pose, Vector3<f64>)>) -> f64 {
+    let mut distances: Vec<f64> = pairs.map(|(pose, xyz)| (xyz - pose.center()).norm()).collect();
+    distances.sort_by(f64::total_cmp);
+    distances.get(distances.len() / 2).copied().unwrap_or(1.0).max(1e-9)
 }

@@ -1,6 +1,10 @@
 //! Reading a bundle, table by table. Every row is checked as it is read (ids in
 //! sequence, blob lengths, values in range); [`super::validate`] then checks what rows
 //! of different tables say about each other. Every failure names the table and the row.
+//!
+//! Two ways in: [`MapBundle::open`] reads and checks everything (mapping rewrites the
+//! whole map), [`MapCatalog::open`] reads the catalog and leaves the per-image rows to a
+//! [`FeatureStore`], which checks each row when a query reads it.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -10,7 +14,8 @@ use rusqlite::types::FromSql;
 use rusqlite::{Connection, OpenFlags, OptionalExtension, Row};
 
 use crate::network_calibration::NetworkCalibration;
-use super::{BuildConfig, Codebook, ExtractorRecord, ImageFeatures, MapBundle, MapImage, MapPoint, ModelRecord, Observation, SCHEMA_VERSION};
+use super::store::{FeatureStore, OpenedMap};
+use super::{BuildConfig, Codebook, ExtractorRecord, ImageFeatures, MapBundle, MapCatalog, MapImage, MapPoint, ModelRecord, Observation, SCHEMA_VERSION};
 use crate::blob;
 use crate::camera::{Camera, CameraModel, IntrinsicsSource};
 use crate::features::{FeatureSet, Keypoint};
@@ -21,34 +26,32 @@ use crate::{Error, Result};
 /// Metadata every bundle of this schema has.
 const METADATA_KEYS: [&str; 8] = ["schema_version", "tool_version", "created_at", "config", "models", "global_descriptor_kind", "table_rows", "network_calibration"];
 
-/// One row of the keypoints table, read.
-struct KeypointRow {
-    n: usize,
-    keypoints: Vec<Keypoint>,
-    labels: Vec<u8>,
-    point_ids: Vec<i64>,
-}
+/// The tables the catalog is read from (whole, at open, with their row counts checked).
+const CATALOG_TABLES: [&str; 6] = ["labels", "cameras", "extractors", "images", "global_descriptors", "codebook"];
 
-struct Reader<'a> {
-    db: &'a Connection,
-    path: &'a Path,
+/// The columns of a 3D point, in the order [`Reader::point_from_row`] reads them.
+const POINT_COLUMNS: &str = "point_id, x, y, z, r, g, b, reprojection_error, label, vote_share, num_observations";
+
+pub(super) struct Reader<'a> {
+    pub(super) db: &'a Connection,
+    pub(super) path: &'a Path,
 }
 
 /// The row of a table being read, for error messages.
 type Place<'p> = &'p dyn Fn() -> String;
 
 impl Reader<'_> {
-    fn damaged(&self, place: impl Into<String>, reason: impl Into<String>) -> Error {
+    pub(super) fn damaged(&self, place: impl Into<String>, reason: impl Into<String>) -> Error {
         Error::Bundle { path: self.path.to_path_buf(), place: place.into(), reason: reason.into() }
     }
 
     /// Column `column` of `row`, or an error that names the row.
-    fn get<T: FromSql>(&self, row: &Row, column: usize, place: Place) -> Result<T> {
+    pub(super) fn get<T: FromSql>(&self, row: &Row, column: usize, place: Place) -> Result<T> {
         row.get(column).map_err(|e| self.damaged(place(), e.to_string()))
     }
 
     /// Runs `sql` and hands each row to `each`.
-    fn for_each_row(&self, table: &str, sql: &str, mut each: impl FnMut(&Row) -> Result<()>) -> Result<()> {
+    pub(super) fn for_each_row(&self, table: &str, sql: &str, mut each: impl FnMut(&Row) -> Result<()>) -> Result<()> {
         let sql_err = |e: rusqlite::Error| self.damaged(format!("table {table}"), e.to_string());
         let mut stmt = self.db.prepare(sql).map_err(sql_err)?;
         let mut rows = stmt.query([]).map_err(sql_err)?;
@@ -93,13 +96,18 @@ impl Reader<'_> {
         Ok(meta)
     }
 
-    /// Each table has the rows it was written with.
-    fn check_row_counts(&self, meta: &BTreeMap<String, String>) -> Result<()> {
+    /// The row count of every table when the bundle was written.
+    fn table_rows(&self, meta: &BTreeMap<String, String>) -> Result<BTreeMap<String, usize>> {
         let written: BTreeMap<String, usize> = serde_json::from_str(&meta["table_rows"]).map_err(|e| self.damaged("table metadata, key table_rows", e.to_string()))?;
-        for (table, n) in &written {
-            if !super::write::SCHEMA.contains(&format!("CREATE TABLE {table} (")) {
-                return Err(self.damaged("table metadata, key table_rows", format!("names an unknown table '{table}'")));
-            }
+        if let Some(table) = written.keys().find(|table| !super::write::SCHEMA.contains(&format!("CREATE TABLE {table} ("))) {
+            return Err(self.damaged("table metadata, key table_rows", format!("names an unknown table '{table}'")));
+        }
+        Ok(written)
+    }
+
+    /// Each of `tables` has the rows it was written with (counting a table reads it all).
+    fn check_row_counts(&self, written: &BTreeMap<String, usize>, tables: &[&str]) -> Result<()> {
+        for (table, n) in written.iter().filter(|(t, _)| tables.contains(&t.as_str())) {
             let count: i64 = self
                 .db
                 .query_row(&format!("SELECT COUNT(*) FROM {table}"), [], |r| r.get(0))
@@ -194,84 +202,89 @@ impl Reader<'_> {
                 content_sha256: self.get(row, 11, &place)?,
                 intrinsics_source,
                 exif_camera: self.get(row, 13, &place)?,
-                features: Vec::new(),
             });
             Ok(())
         })?;
         Ok(images)
     }
 
-    /// The keypoints and descriptors of every image and extractor, one row each, in order.
-    fn features(&self, images: &mut [MapImage], extractors: &[ExtractorRecord]) -> Result<()> {
-        let (n_ext, n_images) = (extractors.len().max(1), images.len());
-        let mut k = 0usize;
-        let expect = |table: &str, k: usize, img: i64, ex: i64| -> Result<(usize, usize)> {
-            let (want_img, want_ex) = (k / n_ext, k % n_ext);
-            if (img, ex) != (want_img as i64, want_ex as i64) || want_img >= n_images || extractors.is_empty() {
-                return Err(self.damaged(format!("table {table}, image {img}, extractor {ex}"), format!("expected image {want_img}, extractor {want_ex} (one row per image and extractor)")));
+    /// The keypoints and descriptors of one image, one row per extractor, in order.
+    pub(super) fn image_features(&self, image: usize, extractors: &[ExtractorRecord]) -> Result<Vec<ImageFeatures>> {
+        let sql_err = |table: &str, e: rusqlite::Error| self.damaged(format!("table {table}, image {image}"), e.to_string());
+        let missing = |table: &str, x: usize| self.damaged(format!("table {table}, image {image}, extractor {x}"), "no such row (one row per image and extractor)");
+        let mut keypoints = self.db.prepare_cached("SELECT extractor_id, count, xy, scale, scores, labels, point_ids FROM keypoints WHERE image_id = ?1 ORDER BY extractor_id").map_err(|e| sql_err("keypoints", e))?;
+        let mut descriptors = self.db.prepare_cached("SELECT extractor_id, dim, data FROM descriptors WHERE image_id = ?1 ORDER BY extractor_id").map_err(|e| sql_err("descriptors", e))?;
+        let mut kp_rows = keypoints.query([image as i64]).map_err(|e| sql_err("keypoints", e))?;
+        let mut desc_rows = descriptors.query([image as i64]).map_err(|e| sql_err("descriptors", e))?;
+        let mut out = Vec::with_capacity(extractors.len());
+        for (x, extractor) in extractors.iter().enumerate() {
+            let kp = kp_rows.next().map_err(|e| sql_err("keypoints", e))?.ok_or_else(|| missing("keypoints", x))?;
+            let place = || format!("table keypoints, image {image}, extractor {x}");
+            if self.get::<i64>(kp, 0, &place)? != x as i64 {
+                return Err(missing("keypoints", x));
             }
-            Ok((want_img, want_ex))
-        };
-        let mut sets: Vec<KeypointRow> = Vec::new();
-        self.for_each_row("keypoints", "SELECT image_id, extractor_id, count, xy, scale, scores, labels, point_ids FROM keypoints ORDER BY image_id, extractor_id", |row| {
-            let (img, ex): (i64, i64) = (self.get(row, 0, &|| "table keypoints".into())?, self.get(row, 1, &|| "table keypoints".into())?);
-            let place = || format!("table keypoints, image {img}, extractor {ex}");
-            expect("keypoints", k, img, ex)?;
-            k += 1;
-            let n = usize::try_from(self.get::<i64>(row, 2, &place)?).map_err(|_| self.damaged(place(), "negative count"))?;
-            let xy = self.array::<f32>(row, 3, Some(2 * n), &place)?;
-            let scale = self.array::<f32>(row, 4, Some(n), &place)?;
-            let scores = self.array::<f32>(row, 5, Some(3 * n), &place)?;
-            let labels = self.array::<u8>(row, 6, Some(n), &place)?;
-            let point_ids = self.array::<i64>(row, 7, Some(n), &place)?;
+            let n = usize::try_from(self.get::<i64>(kp, 1, &place)?).map_err(|_| self.damaged(place(), "negative count"))?;
+            let xy = self.array::<f32>(kp, 2, Some(2 * n), &place)?;
+            let scale = self.array::<f32>(kp, 3, Some(n), &place)?;
+            let scores = self.array::<f32>(kp, 4, Some(3 * n), &place)?;
+            let labels = self.array::<u8>(kp, 5, Some(n), &place)?;
+            let point_ids = self.array::<i64>(kp, 6, Some(n), &place)?;
             if xy.iter().any(|v| !v.is_finite()) {
                 return Err(self.damaged(place(), "a keypoint position is not finite"));
             }
             let keypoints = (0..n)
                 .map(|j| Keypoint { x: xy[2 * j], y: xy[2 * j + 1], scale: scale[j], score: scores[3 * j], reliability: scores[3 * j + 1], repeatability: scores[3 * j + 2] })
                 .collect();
-            sets.push(KeypointRow { n, keypoints, labels, point_ids });
-            Ok(())
-        })?;
-        let mut sets = sets.into_iter();
-        k = 0;
-        self.for_each_row("descriptors", "SELECT image_id, extractor_id, dim, data FROM descriptors ORDER BY image_id, extractor_id", |row| {
-            let (img, ex): (i64, i64) = (self.get(row, 0, &|| "table descriptors".into())?, self.get(row, 1, &|| "table descriptors".into())?);
-            let place = || format!("table descriptors, image {img}, extractor {ex}");
-            let (i, x) = expect("descriptors", k, img, ex)?;
-            k += 1;
-            let KeypointRow { n, keypoints, labels, point_ids } = sets.next().ok_or_else(|| self.damaged(place(), "no keypoints row for it"))?;
-            let dim: i64 = self.get(row, 2, &place)?;
-            if dim != extractors[x].dim as i64 {
-                return Err(self.damaged(place(), format!("dimension {dim}, but extractor {x} has {}", extractors[x].dim)));
+            let desc = desc_rows.next().map_err(|e| sql_err("descriptors", e))?.ok_or_else(|| missing("descriptors", x))?;
+            let place = || format!("table descriptors, image {image}, extractor {x}");
+            if self.get::<i64>(desc, 0, &place)? != x as i64 {
+                return Err(missing("descriptors", x));
             }
-            let bytes: Vec<u8> = self.get(row, 3, &place)?;
-            let descriptors = blob::from_f16_bytes(&bytes).filter(|d| d.len() == n * extractors[x].dim).ok_or_else(|| self.damaged(place(), format!("{} bytes of descriptors for {n} keypoints of dimension {dim}", bytes.len())))?;
-            let features = FeatureSet { extractor: extractors[x].name.clone(), dim: extractors[x].dim, keypoints, descriptors };
-            images[i].features.push(ImageFeatures { features, labels, point_ids });
-            Ok(())
-        })?;
-        Ok(())
+            let dim: i64 = self.get(desc, 1, &place)?;
+            if dim != extractor.dim as i64 {
+                return Err(self.damaged(place(), format!("dimension {dim}, but extractor {x} has {}", extractor.dim)));
+            }
+            let bytes: Vec<u8> = self.get(desc, 2, &place)?;
+            let descriptors = blob::from_f16_bytes(&bytes).filter(|d| d.len() == n * extractor.dim).ok_or_else(|| self.damaged(place(), format!("{} bytes of descriptors for {n} keypoints of dimension {dim}", bytes.len())))?;
+            let features = FeatureSet { extractor: extractor.name.clone(), dim: extractor.dim, keypoints, descriptors };
+            out.push(ImageFeatures { features, labels, point_ids });
+        }
+        Ok(out)
+    }
+
+    /// A row of the points3d table (columns [`POINT_COLUMNS`]).
+    fn point_from_row(&self, row: &Row, place: Place) -> Result<MapPoint> {
+        let xyz = Vector3::new(self.get(row, 1, place)?, self.get(row, 2, place)?, self.get(row, 3, place)?);
+        if !xyz.iter().all(|v: &f64| v.is_finite()) {
+            return Err(self.damaged(place(), "the position is not finite"));
+        }
+        Ok(MapPoint {
+            xyz,
+            rgb: [self.get(row, 4, place)?, self.get(row, 5, place)?, self.get(row, 6, place)?],
+            reprojection_error: self.get(row, 7, place)?,
+            label: self.get(row, 8, place)?,
+            vote_share: self.get::<f64>(row, 9, place)? as f32,
+            num_observations: self.get(row, 10, place)?,
+        })
+    }
+
+    /// The 3D point `id`, which a keypoint named by `referrer` carries.
+    pub(super) fn point(&self, id: i64, referrer: Place) -> Result<MapPoint> {
+        let place = || format!("table points3d, point {id}");
+        let sql_err = |e: rusqlite::Error| self.damaged(place(), e.to_string());
+        let mut stmt = self.db.prepare_cached(&format!("SELECT {POINT_COLUMNS} FROM points3d WHERE point_id = ?1")).map_err(sql_err)?;
+        let mut rows = stmt.query([id]).map_err(sql_err)?;
+        match rows.next().map_err(sql_err)? {
+            Some(row) => self.point_from_row(row, &place),
+            None => Err(self.damaged(place(), format!("no such row, but {} carries it", referrer()))),
+        }
     }
 
     fn points(&self) -> Result<Vec<MapPoint>> {
         let mut points: Vec<MapPoint> = Vec::new();
-        let sql = "SELECT point_id, x, y, z, r, g, b, reprojection_error, label, vote_share, num_observations FROM points3d ORDER BY point_id";
-        self.for_each_row("points3d", sql, |row| {
+        self.for_each_row("points3d", &format!("SELECT {POINT_COLUMNS} FROM points3d ORDER BY point_id"), |row| {
             let (_, name) = self.sequential_id(row, "points3d", "point", points.len())?;
-            let place = || name.clone();
-            let xyz = Vector3::new(self.get(row, 1, &place)?, self.get(row, 2, &place)?, self.get(row, 3, &place)?);
-            if !xyz.iter().all(|v: &f64| v.is_finite()) {
-                return Err(self.damaged(place(), "the position is not finite"));
-            }
-            points.push(MapPoint {
-                xyz,
-                rgb: [self.get(row, 4, &place)?, self.get(row, 5, &place)?, self.get(row, 6, &place)?],
-                reprojection_error: self.get(row, 7, &place)?,
-                label: self.get(row, 8, &place)?,
-                vote_share: self.get::<f64>(row, 9, &place)? as f32,
-                num_observations: self.get(row, 10, &place)?,
-            });
+            points.push(self.point_from_row(row, &|| name.clone())?);
             Ok(())
         })?;
         Ok(points)
@@ -322,15 +335,14 @@ impl Reader<'_> {
     }
 }
 
-impl MapBundle {
-    /// Opens a bundle, checking that it is one, of this schema version, and whole.
-    pub fn open(path: &Path) -> Result<Self> {
+impl Reader<'_> {
+    /// A read-only connection to the bundle at `path`, of this schema version.
+    fn connect(path: &Path) -> Result<Connection> {
         if !path.is_file() {
             return Err(Error::Invalid(format!("map bundle {} does not exist (build one with `mapper build`)", path.display())));
         }
         let not_bundle = |why: String| Error::Invalid(format!("{} is not a readable map bundle: {why}", path.display()));
         let db = Connection::open_with_flags(path, OpenFlags::SQLITE_OPEN_READ_ONLY).map_err(|e| not_bundle(e.to_string()))?;
-        let reader = Reader { db: &db, path };
         let version: Option<String> =
             db.query_row("SELECT value FROM metadata WHERE key = 'schema_version'", [], |r| r.get(0)).optional().map_err(|e| not_bundle(e.to_string()))?;
         let version: u32 = version.as_deref().and_then(|v| v.parse().ok()).ok_or_else(|| not_bundle("table metadata has no schema_version".into()))?;
@@ -340,44 +352,105 @@ impl MapBundle {
                 path.display()
             )));
         }
-        let check: String = db.query_row("PRAGMA quick_check", [], |r| r.get(0)).map_err(|e| reader.damaged("the SQLite file", e.to_string()))?;
-        if check != "ok" {
-            return Err(reader.damaged("the SQLite file", format!("integrity check failed ({check}); the file is truncated or damaged")));
-        }
-        let meta = reader.metadata()?;
-        reader.check_row_counts(&meta)?;
-        let json = |key: &str| -> Result<serde_json::Value> { serde_json::from_str(&meta[key]).map_err(|e| reader.damaged(format!("table metadata, key {key}"), e.to_string())) };
-        let config: BuildConfig = serde_json::from_value(json("config")?).map_err(|e| reader.damaged("table metadata, key config", e.to_string()))?;
-        let models: Vec<ModelRecord> = serde_json::from_value(json("models")?).map_err(|e| reader.damaged("table metadata, key models", e.to_string()))?;
+        Ok(db)
+    }
+
+    /// The catalog, every row of its tables checked, with the row counts of every table
+    /// and the recorded scene scale (absent in bundles written before it was recorded).
+    fn catalog(&self) -> Result<(MapCatalog, BTreeMap<String, usize>, Option<f64>)> {
+        let meta = self.metadata()?;
+        let rows = self.table_rows(&meta)?;
+        self.check_row_counts(&rows, &CATALOG_TABLES)?;
+        let json = |key: &str| -> Result<serde_json::Value> { serde_json::from_str(&meta[key]).map_err(|e| self.damaged(format!("table metadata, key {key}"), e.to_string())) };
+        let config: BuildConfig = serde_json::from_value(json("config")?).map_err(|e| self.damaged("table metadata, key config", e.to_string()))?;
+        let models: Vec<ModelRecord> = serde_json::from_value(json("models")?).map_err(|e| self.damaged("table metadata, key models", e.to_string()))?;
         let network_calibration: NetworkCalibration =
-            serde_json::from_value(json("network_calibration")?).map_err(|e| reader.damaged("table metadata, key network_calibration", e.to_string()))?;
+            serde_json::from_value(json("network_calibration")?).map_err(|e| self.damaged("table metadata, key network_calibration", e.to_string()))?;
         // Bundles written before lineage was recorded have none.
         let lineage: Vec<super::LineageEntry> = match meta.get("lineage") {
-            Some(text) => serde_json::from_str(text).map_err(|e| reader.damaged("table metadata, key lineage", e.to_string()))?,
+            Some(text) => serde_json::from_str(text).map_err(|e| self.damaged("table metadata, key lineage", e.to_string()))?,
             None => Vec::new(),
         };
-        let extractors = reader.extractors()?;
-        let mut images = reader.images()?;
-        reader.features(&mut images, &extractors)?;
-        let (global_descriptors, global_descriptor_dim) = reader.global_descriptors(images.len())?;
-        let bundle = MapBundle {
+        let scene_scale = match meta.get("scene_scale") {
+            Some(text) => Some(text.parse::<f64>().ok().filter(|s| s.is_finite() && *s > 0.0).ok_or_else(|| self.damaged("table metadata, key scene_scale", format!("'{text}' is not a positive number")))?),
+            None => None,
+        };
+        let images = self.images()?;
+        let (global_descriptors, global_descriptor_dim) = self.global_descriptors(images.len())?;
+        let catalog = MapCatalog {
             tool_version: meta["tool_version"].clone(),
             created_at: meta["created_at"].clone(),
             config,
             models,
-            labels: reader.labels()?,
-            cameras: reader.cameras()?,
-            extractors,
+            labels: self.labels()?,
+            cameras: self.cameras()?,
+            extractors: self.extractors()?,
             images,
-            points: reader.points()?,
-            observations: reader.observations()?,
             global_descriptor_kind: meta["global_descriptor_kind"].clone(),
             global_descriptor_dim,
             global_descriptors,
-            codebook: reader.codebook()?,
+            codebook: self.codebook()?,
             network_calibration,
             lineage,
         };
+        catalog.validate().map_err(|(place, reason)| self.damaged(place, reason))?;
+        Ok((catalog, rows, scene_scale))
+    }
+
+    /// The scene scale of a bundle that did not record it, from the observations that
+    /// [`MapBundle::scene_scale`] samples (row k of the table is observation k - 1), in
+    /// one pass over the observations table.
+    fn sampled_scene_scale(&self, catalog: &MapCatalog, observations: usize) -> Result<f64> {
+        let step = super::scene_scale_step(observations) as i64;
+        let sql = "SELECT o.image_id, p.x, p.y, p.z FROM observations o JOIN points3d p ON p.point_id = o.point_id WHERE (o.rowid - 1) % ?1 = 0 ORDER BY o.rowid";
+        let sql_err = |e: rusqlite::Error| self.damaged("table observations", e.to_string());
+        let mut stmt = self.db.prepare(sql).map_err(sql_err)?;
+        let mut rows = stmt.query([step]).map_err(sql_err)?;
+        let mut pairs = Vec::new();
+        while let Some(row) = rows.next().map_err(sql_err)? {
+            let place = || "table observations".to_string();
+            let image: i64 = self.get(row, 0, &place)?;
+            let xyz = Vector3::new(self.get(row, 1, &place)?, self.get(row, 2, &place)?, self.get(row, 3, &place)?);
+            if let Some(pose) = usize::try_from(image).ok().and_then(|i| catalog.images.get(i)).and_then(|im| im.pose) {
+                pairs.push((pose, xyz));
+            }
+        }
+        Ok(super::median_camera_distance(pairs.into_iter()))
+    }
+}
+
+impl MapCatalog {
+    /// Opens a bundle for queries: reads and checks its catalog, and hands back a store
+    /// that reads each image's features when they are asked for, in time and memory
+    /// that do not grow with the map's other images.
+    pub fn open(path: &Path) -> Result<OpenedMap> {
+        let db = Reader::connect(path)?;
+        let reader = Reader { db: &db, path };
+        let (catalog, table_rows, recorded_scale) = reader.catalog()?;
+        let scene_scale = match recorded_scale {
+            Some(s) => s,
+            None => reader.sampled_scene_scale(&catalog, table_rows.get("observations").copied().unwrap_or(0))?,
+        };
+        let features = FeatureStore::new(db, path, &catalog, &table_rows);
+        Ok(OpenedMap { catalog, features, scene_scale, table_rows })
+    }
+}
+
+impl MapBundle {
+    /// Opens a whole bundle, checking that it is one, of this schema version, and whole:
+    /// the SQLite file's integrity, every row of every table, and what the tables say
+    /// about each other.
+    pub fn open(path: &Path) -> Result<Self> {
+        let db = Reader::connect(path)?;
+        let reader = Reader { db: &db, path };
+        let check: String = db.query_row("PRAGMA quick_check", [], |r| r.get(0)).map_err(|e| reader.damaged("the SQLite file", e.to_string()))?;
+        if check != "ok" {
+            return Err(reader.damaged("the SQLite file", format!("integrity check failed ({check}); the file is truncated or damaged")));
+        }
+        let (catalog, table_rows, _) = reader.catalog()?;
+        reader.check_row_counts(&table_rows, &["keypoints", "descriptors", "points3d", "observations"])?;
+        let features = (0..catalog.images.len()).map(|i| reader.image_features(i, &catalog.extractors)).collect::<Result<Vec<_>>>()?;
+        let bundle = MapBundle { catalog, features, points: reader.points()?, observations: reader.observations()? };
         bundle.validate().map_err(|(place, reason)| reader.damaged(place, reason))?;
         Ok(bundle)
     }

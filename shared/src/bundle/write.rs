@@ -52,6 +52,8 @@ impl MapBundle {
             ("table_rows", encode("table rows", serde_json::to_string(&self.table_rows()))?),
             ("network_calibration", encode("network calibration", serde_json::to_string(&self.network_calibration))?),
             ("lineage", encode("lineage", serde_json::to_string(&self.lineage))?),
+            // Shortest round-trip text of the f64: read back, it is the same number.
+            ("scene_scale", self.scene_scale().to_string()),
         ];
         for (k, v) in meta {
             tx.execute("INSERT INTO metadata VALUES (?1, ?2)", params![k, v]).map_err(e)?;
@@ -80,14 +82,14 @@ impl MapBundle {
         let mut ins_kp = tx.prepare("INSERT INTO keypoints VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8)")?;
         let mut ins_desc = tx.prepare("INSERT INTO descriptors VALUES (?1, ?2, ?3, ?4)")?;
         let mut ins_g = tx.prepare("INSERT INTO global_descriptors VALUES (?1, ?2)")?;
-        for (id, im) in self.images.iter().enumerate() {
+        for (id, (im, features)) in self.images.iter().zip(&self.features).enumerate() {
             let (q, t) = match &im.pose {
                 Some(p) => (p.qvec().map(Some), p.tvec().map(Some)),
                 None => ([None; 4], [None; 3]),
             };
             let source = im.intrinsics_source.name();
             ins_img.execute(params![id as i64, im.name, im.camera_id, im.pose.is_some() as i64, q[0], q[1], q[2], q[3], t[0], t[1], t[2], im.content_sha256, source, im.exif_camera])?;
-            for (x, f) in im.features.iter().enumerate() {
+            for (x, f) in features.iter().enumerate() {
                 let k = &f.features.keypoints;
                 let xy: Vec<f32> = k.iter().flat_map(|p| [p.x, p.y]).collect();
                 let scale: Vec<f32> = k.iter().map(|p| p.scale).collect();

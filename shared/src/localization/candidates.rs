@@ -5,6 +5,8 @@
 use super::networks::{NetworkOutputs, QueryModels};
 use super::stages::{select_candidates, semantic_consistency_weight};
 use super::{LocalizerConfig, MapIndex};
+use crate::bundle::ImageData;
+use std::sync::Arc;
 use crate::estimators::{estimate_homography, RansacOptions};
 use crate::features::FeatureSet;
 use crate::matching::{match_feature_sets, Match, MatchOptions};
@@ -18,7 +20,7 @@ const HOMOGRAPHY_MAX_ITERATIONS: usize = 2000;
 /// The `top_k` database images most similar to the query, with their cosine similarity:
 /// by the global descriptor model's output, else by VLAD over the codebook's extractor.
 pub fn retrieve(map: &MapIndex, outputs: &NetworkOutputs, top_k: usize) -> Result<Vec<(usize, f32)>> {
-    let query_global = match (&outputs.global, &map.codebook, &map.bundle.codebook) {
+    let query_global = match (&outputs.global, &map.codebook, &map.catalog.codebook) {
         (Some(v), _, _) => v.clone(),
         (None, Some(cb), Some(record)) => {
             let set = outputs.features.iter().chain(&outputs.retrieval_features).find(|f| f.extractor == record.extractor);
@@ -35,6 +37,8 @@ pub fn retrieve(map: &MapIndex, outputs: &NetworkOutputs, top_k: usize) -> Resul
 pub struct CandidateMatches {
     /// Index of the database image.
     pub image: usize,
+    /// Its features and their 3D points, as read from the map.
+    pub data: Arc<ImageData>,
     pub global_score: f32,
     /// Mutual nearest-neighbour matches per extractor (query keypoint, database keypoint).
     pub per_extractor: Vec<Vec<Match>>,
@@ -83,21 +87,21 @@ pub fn score_pair(query: &[(&FeatureSet, &[u8])], database: &[(&FeatureSet, &[u8
 
 /// Matches the query to each retrieved image with the first `extractors` of the query's
 /// extractors (each against the map's extractor of `models.map_extractors`), and scores
-/// each candidate by SCW (Eq. 1).
-pub fn match_candidates(map: &MapIndex, models: &QueryModels, outputs: &NetworkOutputs, retrieved: &[(usize, f32)], extractors: usize, config: &LocalizerConfig) -> Vec<CandidateMatches> {
+/// each candidate by SCW (Eq. 1). An error is a map row that could not be read.
+pub fn match_candidates(map: &MapIndex, models: &QueryModels, outputs: &NetworkOutputs, retrieved: &[(usize, f32)], extractors: usize, config: &LocalizerConfig) -> Result<Vec<CandidateMatches>> {
     let query: Vec<(&FeatureSet, &[u8])> = outputs.features.iter().zip(&outputs.labels).take(extractors).map(|(f, l)| (f, l.as_slice())).collect();
     let options = models.match_options();
     retrieved
         .iter()
         .map(|&(image, global_score)| {
-            let db = &map.bundle.images[image];
-            let database: Vec<(&FeatureSet, &[u8])> = models.map_extractors.iter().take(extractors).map(|&x| (&db.features[x].features, db.features[x].labels.as_slice())).collect();
+            let data = map.features.image(image)?;
+            let database: Vec<(&FeatureSet, &[u8])> = models.map_extractors.iter().take(extractors).map(|&x| (&data.features[x].features, data.features[x].labels.as_slice())).collect();
             // The transfer error is in the database image's pixels; the threshold is given
             // at the resolution its features were found at.
-            let db_camera = &map.bundle.cameras[&db.camera_id];
-            let scale = crate::image::resize_factor(db_camera.width, db_camera.height, map.bundle.config.max_image_size);
+            let db_camera = &map.catalog.cameras[&map.catalog.images[image].camera_id];
+            let scale = crate::image::resize_factor(db_camera.width, db_camera.height, map.catalog.config.max_image_size);
             let scores = score_pair(&query, &database, &options, config.homography_threshold_px * scale, config);
-            CandidateMatches { image, global_score, per_extractor: scores.per_extractor, matches: scores.matches, s_c: scores.s_c, s_f: scores.s_f, s_r: scores.s_r }
+            Ok(CandidateMatches { image, data: data.clone(), global_score, per_extractor: scores.per_extractor, matches: scores.matches, s_c: scores.s_c, s_f: scores.s_f, s_r: scores.s_r })
         })
         .collect()
 }

@@ -8,8 +8,7 @@ use nalgebra::Vector3;
 use super::candidates::CandidateMatches;
 use super::networks::NetworkOutputs;
 use super::rules::{SccVerdict, SemanticRules};
-use crate::semantics::UNLABELED;
-use crate::bundle::MapBundle;
+use crate::semantics::{LabelSet, UNLABELED};
 
 /// One 2D-3D correspondence and where it came from.
 #[derive(Clone, Copy, Debug)]
@@ -46,26 +45,25 @@ pub struct Correspondences {
 /// The 2D-3D matches of the `kept` candidates: each 2D-2D match whose database keypoint
 /// belongs to a 3D point, checked by SCC with `rules` (none: SCC is off). The query's
 /// extractor x was matched against the map's extractor `map_extractors[x]`.
-pub fn correspondences(bundle: &MapBundle, map_extractors: &[usize], outputs: &NetworkOutputs, candidates: &[CandidateMatches], kept: &[usize], rules: Option<&SemanticRules>) -> Correspondences {
+pub fn correspondences(labels: &LabelSet, map_extractors: &[usize], outputs: &NetworkOutputs, candidates: &[CandidateMatches], kept: &[usize], rules: Option<&SemanticRules>) -> Correspondences {
     let mut out = Correspondences { per_candidate: vec![Vec::new(); candidates.len()], ..Default::default() };
     let best_image = kept.first().map(|&c| candidates[c].image);
     for &c in kept {
-        let db = &bundle.images[candidates[c].image];
+        let db = &candidates[c].data;
         for (x, matches) in candidates[c].per_extractor.iter().enumerate() {
             for m in matches {
                 let (qk, dk) = (m.query as usize, m.train as usize);
                 let pid = db.features[map_extractors[x]].point_ids[dk];
-                let (query_label, point_label) = (outputs.labels[x][qk], if pid >= 0 { bundle.points[pid as usize].label } else { UNLABELED });
+                let point = db.point(pid);
+                let (query_label, point_label) = (outputs.labels[x][qk], point.map_or(UNLABELED, |p| p.label));
                 let verdict = match rules {
-                    Some(rules) if pid >= 0 => rules.check(query_label, point_label),
+                    Some(rules) if point.is_some() => rules.check(query_label, point_label),
                     _ => SccVerdict::Keep,
                 };
                 if Some(candidates[c].image) == best_image {
                     out.best_matches.push((qk, dk, x, verdict));
                 }
-                if pid < 0 {
-                    continue;
-                }
+                let Some(point) = point else { continue };
                 *out.per_extractor.entry(outputs.features[x].extractor.clone()).or_default() += 1;
                 out.before_scc += 1;
                 match verdict {
@@ -73,13 +71,13 @@ pub fn correspondences(bundle: &MapBundle, map_extractors: &[usize], outputs: &N
                     SccVerdict::LabelMismatch => out.scc_label_mismatch += 1,
                     SccVerdict::Keep | SccVerdict::KeptByMap => {
                         if verdict == SccVerdict::KeptByMap {
-                            out.scc_dynamic_kept += bundle.labels.is_dynamic(query_label) as usize;
+                            out.scc_dynamic_kept += labels.is_dynamic(query_label) as usize;
                             out.scc_compatible_kept += (point_label != UNLABELED && point_label != query_label) as usize;
                         }
                         let k = outputs.features[x].keypoints[qk];
                         out.per_candidate[c].push(Correspondence {
                             pixel: (k.x as f64, k.y as f64),
-                            point: bundle.points[pid as usize].xyz,
+                            point: point.xyz,
                             point_id: pid as u32,
                             extractor: x,
                             query_keypoint: qk,

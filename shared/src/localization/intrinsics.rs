@@ -5,12 +5,12 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use crate::bundle::MapBundle;
+use crate::bundle::MapCatalog;
 use crate::camera::{camera_for_image, exif_camera_key, Camera, IntrinsicsSource};
 use crate::Result;
 
 /// The camera of query `name` (file `path`, `width` x `height`) and where it came from.
-pub fn query_camera(bundle: &MapBundle, name: &str, path: &Path, width: u32, height: u32, intrinsics: &BTreeMap<String, Camera>) -> Result<(Camera, IntrinsicsSource)> {
+pub fn query_camera(bundle: &MapCatalog, name: &str, path: &Path, width: u32, height: u32, intrinsics: &BTreeMap<String, Camera>) -> Result<(Camera, IntrinsicsSource)> {
     if !intrinsics.contains_key(name) {
         if let Some(camera) = exif_camera_key(path, width, height).and_then(|key| map_camera(bundle, &key, width, height)) {
             return Ok((camera.clone(), IntrinsicsSource::Map));
@@ -20,7 +20,7 @@ pub fn query_camera(bundle: &MapBundle, name: &str, path: &Path, width: u32, hei
 }
 
 /// The camera of a registered map image taken with the camera `exif_key` names, at this size.
-pub fn map_camera<'b>(bundle: &'b MapBundle, exif_key: &str, width: u32, height: u32) -> Option<&'b Camera> {
+pub fn map_camera<'b>(bundle: &'b MapCatalog, exif_key: &str, width: u32, height: u32) -> Option<&'b Camera> {
     bundle
         .images
         .iter()
@@ -37,7 +37,7 @@ mod tests {
     use crate::geometry::Pose;
 
     /// A bundle of two registered images, one from a camera with distortion the EXIF names.
-    fn bundle_with(exif_key: Option<String>, camera: Camera) -> MapBundle {
+    fn bundle_with(exif_key: Option<String>, camera: Camera) -> MapCatalog {
         let image = |name: &str, camera_id: u32, exif_camera: Option<String>| MapImage {
             name: name.into(),
             camera_id,
@@ -45,9 +45,8 @@ mod tests {
             content_sha256: String::new(),
             intrinsics_source: IntrinsicsSource::Exif,
             exif_camera,
-            features: Vec::new(),
         };
-        MapBundle {
+        MapCatalog {
             tool_version: String::new(),
             created_at: String::new(),
             config: BuildConfig {
@@ -71,8 +70,6 @@ mod tests {
             cameras: [(1, Camera::simple_radial(64, 48, 70.0)), (2, camera)].into(),
             extractors: Vec::new(),
             images: vec![image("other.jpg", 1, None), image("same.jpg", 2, exif_key)],
-            points: Vec::new(),
-            observations: Vec::new(),
             global_descriptor_kind: String::new(),
             global_descriptor_dim: 0,
             global_descriptors: Vec::new(),

@@ -34,10 +34,11 @@ pub mod rules;
 pub mod stages;
 pub mod verification;
 
-use std::collections::BTreeSet;
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::Path;
 use std::time::Instant;
 
-use crate::bundle::MapBundle;
+use crate::bundle::{FeatureStore, MapCatalog, OpenedMap};
 use crate::camera::Camera;
 use crate::geometry::Pose;
 use crate::retrieval::VladCodebook;
@@ -49,23 +50,37 @@ pub use intrinsics::query_camera;
 pub use networks::{QueryImage, QueryModels};
 pub use report::{CandidateReport, MatchCounts, QueryDetails, QueryReport};
 
-/// The map, with what the pipeline derives from it once.
+/// The map opened for queries, with what the pipeline derives from it once.
 pub struct MapIndex {
-    pub bundle: MapBundle,
+    /// What every query needs. Its global descriptors are moved into the retrieval
+    /// matrix (one copy of them in memory), so `catalog.global_descriptors` is empty.
+    pub catalog: MapCatalog,
+    /// The retrieved images' features and points, read on demand.
+    pub features: FeatureStore,
     pub(crate) codebook: Option<VladCodebook>,
+    /// The global descriptors, one row per image (zeros for an image without one).
     pub(crate) global_matrix: Vec<f32>,
     /// Median camera-to-point distance: the unit of pose clustering distances.
     pub scene_scale: f64,
+    /// The row count of every table of the bundle.
+    pub table_rows: BTreeMap<String, usize>,
 }
 
 impl MapIndex {
-    pub fn new(bundle: MapBundle) -> Self {
-        let codebook = bundle.codebook.as_ref().map(|c| VladCodebook { dim: c.dim, centroids: c.centroids.clone() });
-        let dim = bundle.global_descriptor_dim;
-        let global_matrix: Vec<f32> =
-            bundle.global_descriptors.iter().flat_map(|g| if g.len() == dim { g.clone() } else { vec![0.0; dim] }).collect();
-        let scene_scale = bundle.scene_scale();
-        MapIndex { bundle, codebook, global_matrix, scene_scale }
+    /// Opens the bundle at `path` for queries ([`MapCatalog::open`]).
+    pub fn open(path: &Path) -> Result<Self> {
+        let OpenedMap { mut catalog, features, scene_scale, table_rows } = MapCatalog::open(path)?;
+        let codebook = catalog.codebook.as_ref().map(|c| VladCodebook { dim: c.dim, centroids: c.centroids.clone() });
+        let dim = catalog.global_descriptor_dim;
+        let mut global_matrix = Vec::with_capacity(dim * catalog.images.len());
+        for g in std::mem::take(&mut catalog.global_descriptors) {
+            if g.len() == dim {
+                global_matrix.extend_from_slice(&g);
+            } else {
+                global_matrix.extend(std::iter::repeat_n(0.0, dim));
+            }
+        }
+        Ok(MapIndex { catalog, features, codebook, global_matrix, scene_scale, table_rows })
     }
 }
 
@@ -94,16 +109,16 @@ pub fn localize(
 
     let t = Instant::now();
     let extractors = if on(Stage::Multi) { outputs.features.len() } else { 1 };
-    let matched = candidates::match_candidates(map, models, &outputs, &retrieved, extractors, config);
+    let matched = candidates::match_candidates(map, models, &outputs, &retrieved, extractors, config)?;
     let kept = candidates::rank_candidates(&matched, on(Stage::Scw), config);
     let weights: Vec<f64> = matched.iter().map(|c| c.s_r).collect();
-    report.candidates = report::candidate_reports(&map.bundle, &matched, &kept);
+    report.candidates = report::candidate_reports(&map.catalog, &matched, &kept);
     report.timings_ms.insert("matching_scw".into(), ms(t));
 
     let t = Instant::now();
-    let semantic_rules = rules::SemanticRules::for_map(&map.bundle.labels, &map.bundle.network_calibration, config.semantic_rules, config);
-    let depth_rules = rules::DepthRules::for_map(&map.bundle.network_calibration, config.depth_rules, config);
-    let found = correspondences::correspondences(&map.bundle, &models.map_extractors, &outputs, &matched, &kept, on(Stage::Scc).then_some(&semantic_rules));
+    let semantic_rules = rules::SemanticRules::for_map(&map.catalog.labels, &map.catalog.network_calibration, config.semantic_rules, config);
+    let depth_rules = rules::DepthRules::for_map(&map.catalog.network_calibration, config.depth_rules, config);
+    let found = correspondences::correspondences(&map.catalog.labels, &models.map_extractors, &outputs, &matched, &kept, on(Stage::Scc).then_some(&semantic_rules));
     for &c in &kept {
         report.candidates[c].matches_2d3d = found.per_candidate[c].len();
     }
@@ -113,7 +128,7 @@ pub fn localize(
 
     let t = Instant::now();
     // Pixel thresholds are given at the resolution the query's features were found at.
-    let ransac = config.pnp_ransac(crate::image::resize_factor(camera.width, camera.height, map.bundle.config.max_image_size));
+    let ransac = config.pnp_ransac(crate::image::resize_factor(camera.width, camera.height, map.catalog.config.max_image_size));
     let (with_matches, without_matches): (Vec<usize>, Vec<usize>) = kept.iter().partition(|&&c| !found.per_candidate[c].is_empty());
     let with_dcv = on(Stage::Dcv) && outputs.depth.is_some() && depth_rules.active;
     let need_poses = on(Stage::Cluster) || with_dcv;

@@ -7,7 +7,7 @@ use ::image::RgbImage;
 
 use super::{ms, QueryReport};
 use super::LocalizerConfig;
-use crate::bundle::{ExtractorRecord, MapBundle, ModelRecord};
+use crate::bundle::{ExtractorRecord, MapCatalog, ModelRecord};
 use crate::depth::{DepthMap, DepthPredictor};
 use crate::features::{build_extractors, ExtractionConfig, FeatureSet, LocalFeatureExtractor};
 use crate::matching::MatchOptions;
@@ -63,7 +63,7 @@ impl QueryModels {
     /// with `with_depth` the depth model the map measured (else the catalog's first),
     /// each in `config.network_precision` where the catalog has that variant, and R2D2's
     /// pyramid as `config` asks (else the map's).
-    pub fn for_map(bundle: &MapBundle, catalog: Option<&ModelCatalog>, config: &LocalizerConfig, with_depth: bool, cache: Option<NetworkOutputCache>) -> Result<Self> {
+    pub fn for_map(bundle: &MapCatalog, catalog: Option<&ModelCatalog>, config: &LocalizerConfig, with_depth: bool, cache: Option<NetworkOutputCache>) -> Result<Self> {
         let c = &bundle.config;
         let extraction = ExtractionConfig {
             min_pyramid_scale: config.query_min_pyramid_scale.unwrap_or(c.min_pyramid_scale),

@@ -8,7 +8,7 @@ use serde::Serialize;
 use super::candidates::CandidateMatches;
 use super::correspondences::Correspondences;
 use super::Correspondence;
-use crate::bundle::{MapBundle, ModelRecord};
+use crate::bundle::{MapCatalog, ModelRecord};
 use crate::depth::DepthMap;
 use crate::features::FeatureSet;
 use super::rules::{DepthRules, SccVerdict, SemanticRulesReport};
@@ -112,7 +112,7 @@ pub struct QueryDetails {
 
 /// The report of each retrieved candidate after SCW: `kept` went on, the others were
 /// left out by SCW.
-pub fn candidate_reports(bundle: &MapBundle, matched: &[CandidateMatches], kept: &[usize]) -> Vec<CandidateReport> {
+pub fn candidate_reports(bundle: &MapCatalog, matched: &[CandidateMatches], kept: &[usize]) -> Vec<CandidateReport> {
     matched
         .iter()
         .enumerate()

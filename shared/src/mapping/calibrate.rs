@@ -14,7 +14,7 @@ pub fn calibrate_networks(bundle: &MapBundle, keypoint_depths: &[Vec<Vec<f32>>])
     let segmentation = (!bundle.labels.names.is_empty()).then(|| {
         let mut tracks = vec![Vec::new(); bundle.points.len()];
         for o in &bundle.observations {
-            let label = bundle.images[o.image as usize].features[o.extractor as usize].labels[o.keypoint as usize];
+            let label = bundle.features[o.image as usize][o.extractor as usize].labels[o.keypoint as usize];
             if label != UNLABELED {
                 tracks[o.point_id as usize].push(label);
             }
@@ -22,8 +22,9 @@ pub fn calibrate_networks(bundle: &MapBundle, keypoint_depths: &[Vec<Vec<f32>>])
         let images: Vec<ImageKeypointLabels> = bundle
             .images
             .iter()
-            .filter(|im| im.pose.is_some())
-            .flat_map(|im| im.features.iter().map(|f| ImageKeypointLabels { labels: &f.labels, on_point: f.point_ids.iter().map(|&p| p >= 0).collect() }))
+            .zip(&bundle.features)
+            .filter(|(im, _)| im.pose.is_some())
+            .flat_map(|(_, features)| features.iter().map(|f| ImageKeypointLabels { labels: &f.labels, on_point: f.point_ids.iter().map(|&p| p >= 0).collect() }))
             .collect();
         measure_segmentation(&bundle.labels, &tracks, &images)
     });

@@ -384,7 +384,7 @@ pub fn scene_changes(old: &MapBundle, new: &MapBundle, settings: &ChangeSettings
             let camera = &new.cameras[&im.camera_id];
             let radius = (settings.search_radius_fraction * ((camera.width as f64).powi(2) + (camera.height as f64).powi(2)).sqrt()).max(2.0);
             let (mut occluder_xy, mut occluder_depths) = (Vec::new(), Vec::new());
-            for f in &im.features {
+            for f in &new.features[j] {
                 for (k, &p) in f.point_ids.iter().enumerate() {
                     if let (Some(point), Some(kp)) = (usize::try_from(p).ok().and_then(|p| new.points.get(p)), f.features.keypoints.get(k)) {
                         occluder_xy.push((kp.x, kp.y));
@@ -474,12 +474,12 @@ pub fn scene_changes(old: &MapBundle, new: &MapBundle, settings: &ChangeSettings
     let found: Vec<(usize, usize, usize, bool)> = groups
         .par_iter()
         .flat_map_iter(|(&(v, ne), list)| {
-            let set = &new.images[new_views[v]].features[ne].features;
+            let set = &new.features[new_views[v]][ne].features;
             let dim = set.dim;
             let mut queries = Vec::with_capacity(list.len() * dim);
             let mut usable = Vec::with_capacity(list.len());
             for x in list {
-                let old_set = &old.images[x.old_image].features[x.old_extractor].features;
+                let old_set = &old.features[x.old_image][x.old_extractor].features;
                 if old_set.dim == dim && x.keypoint < old_set.len() {
                     queries.extend_from_slice(old_set.descriptor(x.keypoint));
                     usable.push(*x);

@@ -49,7 +49,7 @@ pub use update::{
     update_settings, updated_bundle, HeldMap, Registration, UpdatePlan, UpdateReport, UpdateStep, MIN_SHARED_POINTS,
 };
 
-use crate::bundle::{BuildConfig, ExtractorRecord, ImageFeatures, LineageEntry, LineageOperation, MapBundle, MapImage, ModelRecord};
+use crate::bundle::{BuildConfig, ExtractorRecord, ImageFeatures, LineageEntry, LineageOperation, MapBundle, MapCatalog, MapImage, ModelRecord};
 use crate::camera::COLMAP_PIXEL_OFFSET;
 use crate::colmap::{ColmapImage, ColmapModel, ColmapPoint, INVALID_POINT3D_ID};
 use crate::depth::DepthPredictor;
@@ -227,9 +227,10 @@ pub fn assemble_bundle(
     let mut keypoint_depths = Vec::with_capacity(images.len());
     let mut global_descriptors = Vec::with_capacity(images.len());
     let mut map_images = Vec::with_capacity(images.len());
+    let mut features = Vec::with_capacity(images.len());
     for ((i, im), point_ids) in images.into_iter().enumerate().zip(points.point_ids) {
         keypoint_depths.push(im.keypoint_depths);
-        let features = im.features.into_iter().zip(im.labels).zip(point_ids).map(|((features, labels), point_ids)| ImageFeatures { features, labels, point_ids }).collect();
+        features.push(im.features.into_iter().zip(im.labels).zip(point_ids).map(|((features, labels), point_ids)| ImageFeatures { features, labels, point_ids }).collect());
         map_images.push(MapImage {
             name: im.name,
             camera_id: reconstruction.cameras.of_image[i],
@@ -237,11 +238,10 @@ pub fn assemble_bundle(
             content_sha256: im.sha256,
             intrinsics_source: im.intrinsics_source,
             exif_camera: im.exif_camera,
-            features,
         });
         global_descriptors.push(im.global);
     }
-    let mut bundle = MapBundle {
+    let catalog = MapCatalog {
         tool_version: env!("CARGO_PKG_VERSION").to_string(),
         created_at: chrono::Utc::now().to_rfc3339_opts(chrono::SecondsFormat::Secs, true),
         config,
@@ -250,8 +250,6 @@ pub fn assemble_bundle(
         cameras: reconstruction.refined_cameras(),
         extractors: models.extractors.iter().map(|e| ExtractorRecord { name: e.name().into(), dim: e.descriptor_dim(), fingerprint: e.fingerprint(), descriptor_space: e.descriptor_space() }).collect(),
         images: map_images,
-        points: points.points,
-        observations: points.observations,
         global_descriptor_kind: global.kind,
         global_descriptor_dim,
         global_descriptors,
@@ -259,6 +257,7 @@ pub fn assemble_bundle(
         network_calibration: Default::default(),
         lineage: Vec::new(),
     };
+    let mut bundle = MapBundle { catalog, features, points: points.points, observations: points.observations };
     let mut build = LineageEntry::now(LineageOperation::Build, None);
     build.images_added = bundle.images.iter().map(|im| im.name.clone()).collect();
     build.images_folder = Some(bundle.config.images_folder.clone());
@@ -270,12 +269,11 @@ pub fn assemble_bundle(
 /// The bundle as a COLMAP model: every extractor's keypoints concatenated per image, as
 /// the build gave them to COLMAP (image ids are indices + 1).
 pub fn to_colmap(bundle: &MapBundle) -> ColmapModel {
-    let layout = KeypointLayout::new(bundle.images.iter().map(|im| im.features.iter().map(|f| f.features.len()).collect()).collect());
+    let layout = KeypointLayout::new(bundle.features.iter().map(|sets| sets.iter().map(|f| f.features.len()).collect()).collect());
     let mut model = ColmapModel { cameras: bundle.cameras.clone(), ..Default::default() };
     for (i, im) in bundle.images.iter().enumerate() {
         let Some(pose) = im.pose else { continue };
-        let points2d = im
-            .features
+        let points2d = bundle.features[i]
             .iter()
             .flat_map(|f| f.features.keypoints.iter().zip(&f.point_ids))
             .map(|(k, &p)| (k.x as f64 + COLMAP_PIXEL_OFFSET, k.y as f64 + COLMAP_PIXEL_OFFSET, if p >= 0 { p as u64 } else { INVALID_POINT3D_ID }))

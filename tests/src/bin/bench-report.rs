@@ -1,6 +1,7 @@
 //! `bench-report OUT_DIR`: turns what `scripts/benchmark.sh` measured under OUT_DIR into
 //! OUT_DIR/report.md with PNG plots beside it (PnP against COLMAP, MMA, per-stage query
-//! times, recall curves of the ablation, map scaling, and the `--viz` pictures).
+//! times, recall curves of the ablation, map scaling, city-scale maps, and the `--viz`
+//! pictures).
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -429,21 +430,74 @@ fn scaling_section(out: &Path, md: &mut String) -> Result<()> {
         let e = growth_exponent(points);
         let _ = writeln!(md, "- {name}: exponent {} ({})", fmt(e, 2), growth_words(e));
     }
-    let x_max = sizes.last().map(|(n, _)| *n as f64).unwrap_or(1.0) * 1.05;
     let plots: [(&str, &str, &[&str]); 3] = [
         ("scaling_build.png", "seconds", &["build s", "features s", "matching s", "COLMAP s"]),
         ("scaling_memory.png", "MB", &["peak build MB", "bundle MB", "peak query MB"]),
         ("scaling_query.png", "ms per query", &["query ms"]),
     ];
+    plot_against_images(out, md, &curves, &plots, "database images")
+}
+
+/// One line plot per (file, unit, curve names) of `curves` against the map's images,
+/// each linked in the report.
+fn plot_against_images(out: &Path, md: &mut String, curves: &BTreeMap<&str, Vec<(f64, f64)>>, plots: &[(&str, &str, &[&str])], x_label: &str) -> Result<()> {
+    let x_max = curves.values().flatten().map(|p| p.0).fold(1.0, f64::max) * 1.05;
     for (file, unit, names) in plots {
         let series: Vec<Series> = names.iter().filter_map(|n| curves.get(n).map(|p| Series { name: n.to_string(), points: p.clone() })).collect();
         let y_max = series.iter().flat_map(|s| s.points.iter().map(|p| p.1)).filter(|v| v.is_finite()).fold(0.0, f64::max) * 1.1;
         let panel = Panel { title: format!("{unit} against map images"), series };
-        line_panels(&out.join(file), &[panel], "database images", unit, (0.0, x_max), (0.0, y_max.max(1e-6)))?;
+        line_panels(&out.join(file), &[panel], x_label, unit, (0.0, x_max), (0.0, y_max.max(1e-6)))?;
         let _ = writeln!(md, "\n![{unit}]({file})");
     }
     let _ = writeln!(md);
     Ok(())
+}
+
+/// `scripts/scale_bench.sh`'s maps of growing size: opening, memory and query time.
+fn city_scale_section(out: &Path, md: &mut String) -> Result<()> {
+    let scale = read_json(&out.join("scale/scale.json"))?;
+    let maps = scale["maps"].as_array().context("scale.json has no maps")?;
+    let _ = writeln!(md, "## City-scale maps
+");
+    let _ = writeln!(
+        md,
+        "Maps tiled from one real map (`scale-bench tile`: the fast profile's Herz-Jesus-P25 map copied side by side, ids, poses and \
+         points moved per copy, each copy's global descriptors keyed so that copies are unrelated): real rows and sizes, a synthetic \
+         district. Opening as the localizer does (catalog only; features read per retrieved image), 5 runs in fresh processes, medians; \
+         {} queries with the networks' outputs cached, so the map's share of a query is what is timed.\n",
+        scale["queries"]
+    );
+    let _ = writeln!(md, "| images | file MB | open s | resident MiB after open | median query s | peak resident MiB over the queries | poses equal to the smallest map's |");
+    let _ = writeln!(md, "|---|---|---|---|---|---|---|");
+    let mut curves: BTreeMap<&str, Vec<(f64, f64)>> = BTreeMap::new();
+    for m in maps {
+        let f = |k: &str| m[k].as_f64().unwrap_or(f64::NAN);
+        let _ = writeln!(
+            md,
+            "| {} | {} | {} | {} | {} | {} | {} |",
+            m["images"],
+            fmt(f("file_bytes") / 1e6, 1),
+            fmt(f("open_s"), 3),
+            fmt(f("rss_mib_after_open"), 0),
+            fmt(f("median_query_s"), 3),
+            fmt(f("peak_rss_mib_queries"), 0),
+            m["poses_equal_smallest"].as_str().unwrap_or("?")
+        );
+        for (name, y) in [("open s", f("open_s")), ("median query s", f("median_query_s")), ("resident MiB after open", f("rss_mib_after_open")), ("peak resident MiB, queries", f("peak_rss_mib_queries"))] {
+            curves.entry(name).or_default().push((f("images"), y));
+        }
+    }
+    let r = &scale["retrieval"];
+    let _ = writeln!(
+        md,
+        "\nBrute-force retrieval (`top_k_cosine`) over {} random {}-d descriptors: {} s per query, a matrix of {} MiB.\n",
+        r["images"],
+        r["dim"],
+        fmt(r["median_query_s"].as_f64().unwrap_or(f64::NAN), 3),
+        fmt(r["matrix_mib"].as_f64().unwrap_or(f64::NAN), 0)
+    );
+    let plots: [(&str, &str, &[&str]); 2] = [("scale_time.png", "seconds", &["open s", "median query s"]), ("scale_memory.png", "MiB", &["resident MiB after open", "peak resident MiB, queries"])];
+    plot_against_images(out, md, &curves, &plots, "map images")
 }
 
 fn viz_section(out: &Path, md: &mut String) -> Result<()> {
@@ -488,13 +542,14 @@ fn run(out: &Path) -> Result<()> {
         let parts: Vec<String> = times.lines().map(|l| format!("{l} s")).collect();
         let _ = writeln!(md, "Suite sections: {}.\n", parts.join(", "));
     }
-    let sections: [(&str, Section); 7] = [
+    let sections: [(&str, Section); 8] = [
         ("PnP", pnp_section),
         ("MMA", mma_section),
         ("speed", speed_section),
         ("precision and profiles", profiles_section),
         ("ablation", ablation_section),
         ("scaling", scaling_section),
+        ("city scale", city_scale_section),
         ("pictures", viz_section),
     ];
     let mut missing = Vec::new();

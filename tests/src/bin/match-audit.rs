@@ -88,21 +88,22 @@ struct Audit {
 
 /// The audit of one query through the localizer's stages, with `config`.
 fn audit_query(map: &MapIndex, models: &QueryModels, query: &QueryImage, camera: &shared::camera::Camera, truth: &Pose, threshold_px: f64, config: &LocalizerConfig) -> Result<Audit> {
-    let bundle = &map.bundle;
+    let bundle = &map.catalog;
     let semantic_rules = SemanticRules::for_map(&bundle.labels, &bundle.network_calibration, config.semantic_rules, config);
     let depth_rules = DepthRules::for_map(&bundle.network_calibration, config.depth_rules, config);
     let mut report = QueryReport::default();
     let outputs = networks::run_networks(models, query, true, &mut report)?;
     let retrieved = candidates::retrieve(map, &outputs, config.top_k)?;
-    let matched = candidates::match_candidates(map, models, &outputs, &retrieved, outputs.features.len(), config);
+    let matched = candidates::match_candidates(map, models, &outputs, &retrieved, outputs.features.len(), config)?;
     let kept = candidates::rank_candidates(&matched, true, config);
     let scale = shared::image::resize_factor(camera.width, camera.height, bundle.config.max_image_size);
     let right = |m: &Correspondence| camera.project(&truth.transform(&m.point)).is_some_and(|p| (p.x - m.pixel.0).hypot(p.y - m.pixel.1) < threshold_px * scale);
     let mut audit = Audit::default();
     // SCC, judged on every 2D-3D match of the kept candidates.
-    let all = correspondences::correspondences(bundle, &models.map_extractors, &outputs, &matched, &kept, None);
+    let all = correspondences::correspondences(&bundle.labels, &models.map_extractors, &outputs, &matched, &kept, None);
     for m in all.per_candidate.iter().flatten() {
-        let verdict = semantic_rules.check(outputs.labels[m.extractor][m.query_keypoint], bundle.points[m.point_id as usize].label);
+        let point_label = matched[m.candidate].data.point(m.point_id as i64).map_or(shared::semantics::UNLABELED, |p| p.label);
+        let verdict = semantic_rules.check(outputs.labels[m.extractor][m.query_keypoint], point_label);
         match verdict {
             SccVerdict::Dynamic => audit.scc_dynamic.add(right(m)),
             SccVerdict::LabelMismatch => audit.scc_mismatch.add(right(m)),
@@ -110,7 +111,7 @@ fn audit_query(map: &MapIndex, models: &QueryModels, query: &QueryImage, camera:
         }
     }
     // DCV, on what SCC kept, per candidate that goes on, as the localizer does it.
-    let found = correspondences::correspondences(bundle, &models.map_extractors, &outputs, &matched, &kept, Some(&semantic_rules));
+    let found = correspondences::correspondences(&bundle.labels, &models.map_extractors, &outputs, &matched, &kept, Some(&semantic_rules));
     let ransac = shared::estimators::RansacOptions { max_error_px: config.pnp_threshold_px * scale, seed: config.seed, ..Default::default() };
     let with_matches: Vec<usize> = kept.iter().copied().filter(|&c| !found.per_candidate[c].is_empty()).collect();
     let poses = verification::candidate_poses(camera, &found.per_candidate, &with_matches, &ransac);
@@ -144,13 +145,12 @@ fn main() -> std::process::ExitCode {
 
 fn run() -> Result<()> {
     let args = parse_args()?;
-    let bundle = shared::bundle::MapBundle::open(&args.map)?;
+    let map = MapIndex::open(&args.map)?;
     let catalog = ModelCatalog::load(&args.models)?;
     let cache = args.cache.as_deref().map(NetworkOutputCache::open).transpose()?;
     let mut config = LocalizerConfig::default();
     config.set(&args.overrides)?;
-    let models = QueryModels::for_map(&bundle, Some(&catalog), &config, true, cache)?;
-    let map = MapIndex::new(bundle);
+    let models = QueryModels::for_map(&map.catalog, Some(&catalog), &config, true, cache)?;
     let truth = shared::geometry::read_poses(&args.gt)?;
     let intrinsics: BTreeMap<String, shared::camera::Camera> = args.intrinsics.as_deref().map(shared::camera::read_intrinsics).transpose()?.unwrap_or_default();
     println!("Right / wrong 2D-3D matches by ground truth (reprojection within {} px at the features' resolution):\n", args.threshold_px);
@@ -162,7 +162,7 @@ fn run() -> Result<()> {
         let Some(pose) = truth.get(&name) else { continue };
         let bytes = std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
         let image = shared::image::decode_rgb(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-        let (camera, _) = shared::localization::query_camera(&map.bundle, &name, &path, image.width(), image.height(), &intrinsics)?;
+        let (camera, _) = shared::localization::query_camera(&map.catalog, &name, &path, image.width(), image.height(), &intrinsics)?;
         let query = QueryImage { name: &name, image: &image, sha256: Some(sha256_hex(&bytes)) };
         let a = audit_query(&map, &models, &query, &camera, pose, args.threshold_px, &config)?;
         println!("| {name} | {} | {} | {} | {} | {} |", a.scc_dynamic, a.scc_mismatch, a.scc_kept, a.dcv_flagged, a.dcv_removed);
