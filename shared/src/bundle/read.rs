@@ -401,20 +401,18 @@ impl Reader<'_> {
     /// [`MapBundle::scene_scale`] samples (row k of the table is observation k - 1), in
     /// one pass over the observations table.
     fn sampled_scene_scale(&self, catalog: &MapCatalog, observations: usize) -> Result<f64> {
-        let step = super::scene_scale_step(observations) as i64;
-        let sql = "SELECT o.image_id, p.x, p.y, p.z FROM observations o JOIN points3d p ON p.point_id = o.point_id WHERE (o.rowid - 1) % ?1 = 0 ORDER BY o.rowid";
-        let sql_err = |e: rusqlite::Error| self.damaged("table observations", e.to_string());
-        let mut stmt = self.db.prepare(sql).map_err(sql_err)?;
-        let mut rows = stmt.query([step]).map_err(sql_err)?;
+        let step = super::scene_scale_step(observations);
+        let sql = format!("SELECT o.image_id, p.x, p.y, p.z FROM observations o JOIN points3d p ON p.point_id = o.point_id WHERE (o.rowid - 1) % {step} = 0 ORDER BY o.rowid");
         let mut pairs = Vec::new();
-        while let Some(row) = rows.next().map_err(sql_err)? {
+        self.for_each_row("observations", &sql, |row| {
             let place = || "table observations".to_string();
             let image: i64 = self.get(row, 0, &place)?;
             let xyz = Vector3::new(self.get(row, 1, &place)?, self.get(row, 2, &place)?, self.get(row, 3, &place)?);
             if let Some(pose) = usize::try_from(image).ok().and_then(|i| catalog.images.get(i)).and_then(|im| im.pose) {
                 pairs.push((pose, xyz));
             }
-        }
+            Ok(())
+        })?;
         Ok(super::median_camera_distance(pairs.into_iter()))
     }
 }

@@ -119,18 +119,22 @@ impl FeatureStore {
 
     /// The features of map image `image`, with their points, from the cache or the file.
     pub fn image(&self, image: usize) -> Result<Arc<ImageData>> {
-        let poisoned = || Error::Invalid(format!("map bundle {}: a query failed while reading it", self.path.display()));
-        if let Some(data) = self.cache.lock().map_err(|_| poisoned())?.get(image) {
+        if let Some(data) = self.cache.lock().map_err(|_| self.poisoned())?.get(image) {
             return Ok(data);
         }
         let data = Arc::new(self.read(image)?);
-        self.cache.lock().map_err(|_| poisoned())?.insert(image, data.clone());
+        self.cache.lock().map_err(|_| self.poisoned())?.insert(image, data.clone());
         Ok(data)
+    }
+
+    /// The error for a lock that a query panicked while holding.
+    fn poisoned(&self) -> Error {
+        Error::Invalid(format!("map bundle {}: a query failed while reading it", self.path.display()))
     }
 
     /// Reads and checks one image's rows.
     fn read(&self, image: usize) -> Result<ImageData> {
-        let mut db = self.db.lock().map_err(|_| Error::Invalid(format!("map bundle {}: a query failed while reading it", self.path.display())))?;
+        let mut db = self.db.lock().map_err(|_| self.poisoned())?;
         // One read transaction for the image's rows: SQLite then takes its file lock and
         // checks the file once, not once per point looked up.
         let tx = db.transaction().map_err(|e| Error::Bundle { path: self.path.clone(), place: format!("image {image}"), reason: e.to_string() })?;
@@ -165,7 +169,7 @@ pub struct BulkStatistics {
 
 impl FeatureStore {
     pub fn statistics(&self) -> Result<BulkStatistics> {
-        let db = self.db.lock().map_err(|_| Error::Invalid(format!("map bundle {}: a query failed while reading it", self.path.display())))?;
+        let db = self.db.lock().map_err(|_| self.poisoned())?;
         let reader = Reader { db: &db, path: &self.path };
         let mut out = BulkStatistics { keypoints_per_extractor: vec![0; self.extractors.len()], ..Default::default() };
         reader.for_each_row("points3d", "SELECT label, COUNT(*), TOTAL(reprojection_error) FROM points3d GROUP BY label", |row| {
