@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # One-time, idempotent set-up: a project-local Python environment (.venv, git-ignored)
-# with the pinned onnxruntime and pycolmap, and a release build of the Rust workspace.
+# with the pinned onnxruntime, pycolmap and ray, and a release build of the Rust workspace.
 # Re-running it only redoes what changed.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -28,7 +28,7 @@ if [ -z "$lib" ]; then
   echo "setup: onnxruntime's shared library is missing from .venv; delete .venv and run scripts/setup.sh again" >&2
   exit 1
 fi
-.venv/bin/python -c "import pycolmap, onnxruntime, onnx, PIL; print('setup: pycolmap', pycolmap.__version__, '/ onnxruntime', onnxruntime.__version__, '/ onnx', onnx.__version__)"
+.venv/bin/python -c "import pycolmap, onnxruntime, onnx, PIL, ray; print('setup: pycolmap', pycolmap.__version__, '/ onnxruntime', onnxruntime.__version__, '/ onnx', onnx.__version__, '/ ray', ray.__version__)"
 
 echo "setup: building the Rust workspace (release)"
 cargo build --release --workspace --quiet

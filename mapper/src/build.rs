@@ -8,6 +8,7 @@ use clap::Args;
 
 use shared::camera::read_intrinsics;
 use shared::image::file_name;
+use shared::features::ExtractionConfig;
 use shared::mapping::{self, KnownPoses, MapSettings, MappingModels, PairSelection, SfmStart};
 use shared::model_runtime::ModelCatalog;
 use shared::network_cache::NetworkOutputCache;
@@ -23,12 +24,8 @@ pub struct BuildArgs {
     /// The bundle to write (SQLite). Replaced only when the new one is complete.
     #[arg(long)]
     out: PathBuf,
-    /// Models directory with models.toml (else SEMLOC_MODELS; else the model-free `classic` extractor only).
-    #[arg(long)]
-    models: Option<PathBuf>,
-    /// Comma-separated local feature extractors (default: the profile's; `classic` without a models directory).
-    #[arg(long, value_delimiter = ',', value_parser = NonEmptyStringValueParser::new())]
-    features: Vec<String>,
+    #[command(flatten)]
+    networks: NetworkArgs,
     /// `name MODEL width height params...` per image (COLMAP camera models), used as given.
     #[arg(long)]
     intrinsics: Option<PathBuf>,
@@ -48,9 +45,22 @@ pub struct BuildArgs {
     /// or `hierarchical` (overlapping clusters reconstructed incrementally, then merged).
     #[arg(long, value_enum, default_value = "incremental", conflicts_with_all = ["poses", "from_colmap"])]
     sfm: SfmMethod,
-    /// `exhaustive`, `retrieval:K` or `auto` (exhaustive up to 40 images).
-    #[arg(long, default_value = "auto")]
-    pairs: PairSelection,
+    #[command(flatten)]
+    pairs: PairArgs,
+    #[command(flatten)]
+    work: WorkArgs,
+}
+
+/// The networks of a map and their settings, for `build` and for the `describe` and
+/// `match` tasks of a distributed build (which must see the same).
+#[derive(Args, Debug)]
+pub struct NetworkArgs {
+    /// Models directory with models.toml (else SEMLOC_MODELS; else the model-free `classic` extractor only).
+    #[arg(long)]
+    models: Option<PathBuf>,
+    /// Comma-separated local feature extractors (default: the profile's; `classic` without a models directory).
+    #[arg(long, value_delimiter = ',', value_parser = NonEmptyStringValueParser::new())]
+    features: Vec<String>,
     #[command(flatten)]
     extraction: cli::ExtractionArgs,
     /// `accurate` (R2D2 and DISK), `fast` (XFeat, the segmentation on a smaller copy) or
@@ -59,11 +69,42 @@ pub struct BuildArgs {
     /// "Profiles"). A map serves the queries of every profile whose extractors it holds.
     #[arg(long, value_enum, default_value = "accurate")]
     profile: Profile,
+}
+
+impl NetworkArgs {
+    /// The extraction settings and the networks, loaded (a missing precision variant is
+    /// warned of: float32 runs instead).
+    pub fn load(&self) -> Result<(ExtractionConfig, MappingModels)> {
+        let catalog = ModelCatalog::resolve_dir(self.models.as_deref()).map(|d| ModelCatalog::load(&d)).transpose()?;
+        let names = self.profile.extractor_names(&self.features, catalog.as_ref())?;
+        let extraction = self.extraction.apply(self.profile.extraction());
+        let models = MappingModels::load(catalog.as_ref(), &names, &extraction)?;
+        let precision = extraction.precision;
+        let missing = shared::bundle::ModelRecord::without_variant(&models.records, precision);
+        if !missing.is_empty() {
+            eprintln!("warning: the models directory has no {} variant of {}: float32 runs instead (scripts/quantize_models.py writes variants)", precision.as_str(), missing.join(", "));
+        }
+        Ok((extraction, models))
+    }
+}
+
+/// Which image pairs are matched, for `build` and the `match` tasks.
+#[derive(Args, Debug)]
+pub struct PairArgs {
+    /// `exhaustive`, `retrieval:K` or `auto` (exhaustive up to 40 images).
+    #[arg(long, default_value = "auto")]
+    pub pairs: PairSelection,
     /// Words of the VLAD codebook (when no global descriptor model is configured).
     #[arg(long, default_value_t = 64)]
-    vlad_words: usize,
-    #[command(flatten)]
-    work: WorkArgs,
+    pub vlad_words: usize,
+}
+
+impl PairArgs {
+    /// The global descriptor of every image (stage 3) and the pairs they choose (stage 4).
+    pub fn select(&self, images: &mut [mapping::DescribedImage], models: &MappingModels) -> Result<(mapping::GlobalDescriptors, Vec<(usize, usize)>)> {
+        let global = mapping::global_descriptors(images, models, self.vlad_words, None)?;
+        Ok((global, mapping::select_pairs(self.pairs, images)))
+    }
 }
 
 /// Where a mapping run keeps its work and what it says, for `build` and `update`.
@@ -126,15 +167,8 @@ pub fn run(args: BuildArgs) -> Result<()> {
     if folder.images.len() < 2 {
         bail!("{} holds {} images; a map needs at least 2", args.images.display(), folder.images.len());
     }
-    let catalog = ModelCatalog::resolve_dir(args.models.as_deref()).map(|d| ModelCatalog::load(&d)).transpose()?;
-    let names = args.profile.extractor_names(&args.features, catalog.as_ref())?;
-    let settings = MapSettings { images_folder: args.images.clone(), extraction: args.extraction.apply(args.profile.extraction()), pairs: args.pairs, vlad_words: args.vlad_words };
-    let models = MappingModels::load(catalog.as_ref(), &names, &settings.extraction)?;
-    let precision = settings.extraction.precision;
-    let missing = shared::bundle::ModelRecord::without_variant(&models.records, precision);
-    if !missing.is_empty() {
-        eprintln!("warning: the models directory has no {} variant of {}: float32 runs instead (scripts/quantize_models.py writes variants)", precision.as_str(), missing.join(", "));
-    }
+    let (extraction, models) = args.networks.load()?;
+    let settings = MapSettings { images_folder: args.images.clone(), extraction, pairs: args.pairs.pairs, vlad_words: args.pairs.vlad_words };
     let (intrinsics, known_poses) = match reference_model {
         Some((intrinsics, poses)) => (intrinsics, Some(poses)),
         None => (
@@ -160,13 +194,12 @@ pub fn run(args: BuildArgs) -> Result<()> {
     clock.done("features");
 
     let mut images = described.images;
-    let global = mapping::global_descriptors(&mut images, &models, settings.vlad_words, None)?;
+    let (global, pairs) = args.pairs.select(&mut images, &models)?;
     clock.done("global descriptors");
-    let pairs = mapping::select_pairs(settings.pairs, &images);
-    let spinner = cli::spinner("matching", args.work.quiet);
-    spinner.set_message(format!("{} pairs x {} extractors", pairs.len(), models.extractors.len()));
-    let matches = mapping::match_images(&images, &pairs, &models);
-    spinner.finish_and_clear();
+    let matched = match_with_progress(&images, &pairs, &models, &cache, args.work.quiet)?;
+    say(format!("matches: {} pairs x {} extractors ({} pairs from the cache)", pairs.len(), models.extractors.len(), matched.from_cache));
+    let from_cache = mapping::CacheUse { feature_sets: sets, feature_sets_from_cache: from_cache, pairs: pairs.len(), pairs_from_cache: matched.from_cache };
+    let matches = matched.matches;
     clock.done("matching");
 
     let (work_dir, _temporary_work) = args.work.work_dir(&args.out)?;
@@ -181,7 +214,7 @@ pub fn run(args: BuildArgs) -> Result<()> {
     bundle.write(&args.out).with_context(|| format!("cannot write the bundle {}", args.out.display()))?;
     clock.done("write bundle");
 
-    let report = mapping::BuildReport::new(&args.out, &bundle, &reconstruction, unreadable, &clock.stages, clock.total_seconds());
+    let report = mapping::BuildReport::new(&args.out, &bundle, &reconstruction, unreadable, from_cache, &clock.stages, clock.total_seconds());
     args.work.write_report(&report)?;
     say(report.to_string());
     say(format!("stage times: {}", clock.summary()));
@@ -237,6 +270,21 @@ pub(crate) fn describe_with_progress(
     let described = mapping::describe_images(models, cache, paths, intrinsics, &mut on_image);
     bar.finish_and_clear();
     Ok(described?)
+}
+
+/// [`mapping::match_images`] with a spinner.
+pub(crate) fn match_with_progress(
+    images: &[mapping::DescribedImage],
+    pairs: &[(usize, usize)],
+    models: &MappingModels,
+    cache: &NetworkOutputCache,
+    quiet: bool,
+) -> Result<mapping::PairMatches> {
+    let spinner = cli::spinner("matching", quiet);
+    spinner.set_message(format!("{} pairs x {} extractors", pairs.len(), models.extractors.len()));
+    let matched = mapping::match_images(images, pairs, models, Some(cache));
+    spinner.finish_and_clear();
+    Ok(matched?)
 }
 
 /// [`mapping::reconstruct`] with a spinner showing the helper's progress lines (printed

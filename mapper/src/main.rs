@@ -5,6 +5,7 @@
 mod align;
 mod build;
 mod changes;
+mod distributed;
 mod inspect;
 mod update;
 
@@ -24,6 +25,14 @@ struct Cli {
 enum Command {
     /// Extract features, run COLMAP, label the 3D points, write one SQLite bundle.
     Build(Box<build::BuildArgs>),
+    /// Run the networks on some of a map's images into a cache of their own (a task of a
+    /// distributed build, scripts/ray_map.py).
+    Describe(Box<distributed::DescribeArgs>),
+    /// Match one share of a map's image pairs into a cache of their own, the pairs chosen
+    /// from a merged cache as `build` chooses them (a task of a distributed build).
+    Match(Box<distributed::MatchArgs>),
+    /// Unite network-output caches written apart into one, for `build --cache`.
+    MergeCaches(distributed::MergeCachesArgs),
     /// Change a map after a scene change without moving it: register new images into it
     /// (its poses and cameras fixed), retire removed ones and the points only they saw.
     Update(Box<update::UpdateArgs>),
@@ -70,6 +79,9 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::Build(args) => build::run(*args),
+        Command::Describe(args) => distributed::describe(*args),
+        Command::Match(args) => distributed::match_pairs(*args),
+        Command::MergeCaches(args) => distributed::merge_caches(args),
         Command::Align(args) => align::run(args),
         Command::Changes(args) => changes::run(args),
         Command::Update(args) => update::run(*args),

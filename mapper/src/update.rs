@@ -15,7 +15,7 @@ use shared::image::file_name;
 use shared::mapping::{self, MappingModels, SfmStart, UpdateReport, UpdateStep};
 use shared::model_runtime::ModelCatalog;
 
-use crate::build::{describe_with_progress, reconstruct_with_progress, WorkArgs};
+use crate::build::{describe_with_progress, match_with_progress, reconstruct_with_progress, WorkArgs};
 
 #[derive(Args, Debug)]
 pub struct UpdateArgs {
@@ -106,10 +106,7 @@ pub fn run(args: UpdateArgs) -> Result<()> {
     let global = mapping::global_descriptors(&mut images, &models, settings.vlad_words, old.codebook.as_ref())?;
     clock.done("global descriptors");
     let pairs = mapping::new_pairs(&mapping::select_pairs(settings.pairs, &images), first_new);
-    let spinner = cli::spinner("matching", args.work.quiet);
-    spinner.set_message(format!("{} pairs with a new image x {} extractors", pairs.len(), models.extractors.len()));
-    let matches = mapping::match_images(&images, &pairs, &models);
-    spinner.finish_and_clear();
+    let matches = match_with_progress(&images, &pairs, &models, &cache, args.work.quiet)?.matches;
     clock.done("matching");
 
     let (start, points_retired) = mapping::kept_model(&old, &plan);

@@ -41,7 +41,7 @@ pub use calibrate::calibrate_networks;
 pub use changes::{scene_changes, ChangeReport, ChangeSettings, ChangedArea, PointFate, ViewChange};
 pub use images::{describe_image, describe_images, read_image, DescribedImage, DescribedImages, ReadImage};
 pub use keypoint_layout::KeypointLayout;
-pub use pairs::{global_descriptors, match_images, select_pairs, GlobalDescriptors, PairSelection, DEFAULT_RETRIEVAL_PAIRS, EXHAUSTIVE_PAIRS_MAX_IMAGES};
+pub use pairs::{global_descriptors, match_images, select_pairs, GlobalDescriptors, PairMatches, PairSelection, Share, DEFAULT_RETRIEVAL_PAIRS, EXHAUSTIVE_PAIRS_MAX_IMAGES};
 pub use points::{attach_points, MapPoints};
 pub use reconstruct::{group_cameras, reconstruct, KnownPoses, MapCameras, Reconstruction, SfmStart};
 pub use update::{
@@ -138,12 +138,31 @@ pub struct BuildReport {
     pub depth_rank_correlation: Option<f64>,
     /// Files left out because they are not whole images.
     pub unreadable_images: Vec<String>,
+    /// What came from the network-output cache instead of being computed.
+    pub from_cache: CacheUse,
     pub stage_seconds: std::collections::BTreeMap<String, f64>,
     pub total_seconds: f64,
 }
 
+/// How much of a build's network outputs and matches the cache held.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize)]
+pub struct CacheUse {
+    pub feature_sets: usize,
+    pub feature_sets_from_cache: usize,
+    pub pairs: usize,
+    pub pairs_from_cache: usize,
+}
+
 impl BuildReport {
-    pub fn new(path: &std::path::Path, bundle: &MapBundle, reconstruction: &Reconstruction, unreadable_images: Vec<String>, stage_seconds: &[(&str, f64)], total_seconds: f64) -> Self {
+    pub fn new(
+        path: &std::path::Path,
+        bundle: &MapBundle,
+        reconstruction: &Reconstruction,
+        unreadable_images: Vec<String>,
+        from_cache: CacheUse,
+        stage_seconds: &[(&str, f64)],
+        total_seconds: f64,
+    ) -> Self {
         BuildReport {
             bundle: path.to_path_buf(),
             images: bundle.images.len(),
@@ -154,6 +173,7 @@ impl BuildReport {
             segmentation_agreement: bundle.network_calibration.segmentation.as_ref().map(|s| s.agreement_rate),
             depth_rank_correlation: bundle.network_calibration.depth.as_ref().map(|d| d.median_rank_correlation),
             unreadable_images,
+            from_cache,
             stage_seconds: stage_seconds.iter().map(|(n, t)| (n.to_string(), *t)).collect(),
             total_seconds,
         }

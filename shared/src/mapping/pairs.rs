@@ -8,6 +8,7 @@ use super::{DescribedImage, MappingModels};
 use crate::bundle::Codebook;
 use crate::features::FeatureSet;
 use crate::matching::{match_pairs, Match, MatchOptions};
+use crate::network_cache::{matches_fingerprint, NetworkOutputCache};
 use crate::retrieval::{exhaustive_pairs, retrieval_pairs, VladCodebook, VLAD_KIND};
 use crate::{Error, Result};
 
@@ -100,18 +101,110 @@ pub fn select_pairs(selection: PairSelection, images: &[DescribedImage]) -> Vec<
     }
 }
 
+/// One of `count` shares of a list of work (the `match` tasks of a distributed build):
+/// `index/count`, `index` from 0.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Share {
+    pub index: usize,
+    pub count: usize,
+}
+
+impl Share {
+    pub const WHOLE: Share = Share { index: 0, count: 1 };
+
+    /// The items of this share: every `count`-th from `index`, so that shares of pairs
+    /// ordered by image get work of the same size.
+    pub fn of<T: Clone>(&self, items: &[T]) -> Vec<T> {
+        items.iter().skip(self.index).step_by(self.count.max(1)).cloned().collect()
+    }
+}
+
+impl FromStr for Share {
+    type Err = String;
+
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        let parsed = s.split_once('/').and_then(|(i, n)| Some((i.trim().parse::<usize>().ok()?, n.trim().parse::<usize>().ok()?)));
+        match parsed {
+            Some((index, count)) if count > 0 && index < count => Ok(Share { index, count }),
+            _ => Err(format!("expected K/N with 0 <= K < N (the K-th of N shares, from 0), not '{s}'")),
+        }
+    }
+}
+
+impl fmt::Display for Share {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}/{}", self.index, self.count)
+    }
+}
+
+/// The matches of image pairs: per pair, one list per extractor.
+pub struct PairMatches {
+    pub matches: Vec<Vec<Vec<Match>>>,
+    /// How many pairs' matches came from the cache.
+    pub from_cache: usize,
+}
+
 /// Mutual nearest-neighbour matches of each pair, per extractor (each matched as its
-/// extractor says, [`crate::features::LocalFeatureExtractor::match_options`]).
-pub fn match_images(images: &[DescribedImage], pairs: &[(usize, usize)], models: &MappingModels) -> Vec<Vec<Vec<Match>>> {
+/// extractor says, [`crate::features::LocalFeatureExtractor::match_options`]): from the
+/// cache when it holds a pair's matches of every extractor, else matched and stored there.
+pub fn match_images(images: &[DescribedImage], pairs: &[(usize, usize)], models: &MappingModels, cache: Option<&NetworkOutputCache>) -> Result<PairMatches> {
+    let options: Vec<MatchOptions> = models.extractors.iter().map(|e| e.match_options()).collect();
+    let fingerprints: Vec<String> = models.extractors.iter().zip(&options).map(|(e, o)| matches_fingerprint(&e.fingerprint(), o)).collect();
+    // Looked up first (the cache's connection belongs to one thread), then the missing
+    // pairs matched in parallel, then stored in one transaction.
+    let lookup = |&(i, j): &(usize, usize)| -> Result<Option<Vec<Vec<Match>>>> {
+        let Some(cache) = cache else { return Ok(None) };
+        let (a, b) = (&images[i], &images[j]);
+        let mut lists = Vec::with_capacity(fingerprints.len());
+        for (e, fingerprint) in fingerprints.iter().enumerate() {
+            match cache.get_matches(&a.sha256, &b.sha256, fingerprint, a.features[e].len(), b.features[e].len())? {
+                Some(m) => lists.push(m),
+                None => return Ok(None),
+            }
+        }
+        Ok(Some(lists))
+    };
+    let mut found: Vec<Option<Vec<Vec<Match>>>> = pairs.iter().map(lookup).collect::<Result<_>>()?;
+    let from_cache = found.iter().filter(|f| f.is_some()).count();
+    let missing: Vec<usize> = (0..pairs.len()).filter(|&p| found[p].is_none()).collect();
+    if let Some(cache) = cache.filter(|c| c.is_read_only() && !missing.is_empty()) {
+        return Err(Error::Cache { path: cache.path().to_path_buf(), reason: format!("it holds no matches of {} of the {} pairs, and it is read-only", missing.len(), pairs.len()) });
+    }
     // Borrowed, not copied: the descriptor sets of a map are tens of megabytes.
     let features: Vec<&[FeatureSet]> = images.iter().map(|im| im.features.as_slice()).collect();
-    let options: Vec<MatchOptions> = models.extractors.iter().map(|e| e.match_options()).collect();
-    match_pairs(&features, pairs, &options)
+    let missing_pairs: Vec<(usize, usize)> = missing.iter().map(|&p| pairs[p]).collect();
+    let matched = match_pairs(&features, &missing_pairs, &options);
+    if let Some(cache) = cache {
+        let mut rows = Vec::with_capacity(matched.len() * fingerprints.len());
+        for (&(i, j), lists) in missing_pairs.iter().zip(&matched) {
+            for (fingerprint, list) in fingerprints.iter().zip(lists) {
+                rows.push((images[i].sha256.as_str(), images[j].sha256.as_str(), fingerprint.as_str(), list.as_slice()));
+            }
+        }
+        cache.put_matches(&rows)?;
+    }
+    for (p, lists) in missing.into_iter().zip(matched) {
+        found[p] = Some(lists);
+    }
+    Ok(PairMatches { matches: found.into_iter().map(Option::unwrap_or_default).collect(), from_cache })
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn shares_split_the_work_without_overlap() {
+        let items: Vec<usize> = (0..10).collect();
+        let shares: Vec<Vec<usize>> = (0..3).map(|k| Share { index: k, count: 3 }.of(&items)).collect();
+        assert_eq!(shares, vec![vec![0, 3, 6, 9], vec![1, 4, 7], vec![2, 5, 8]]);
+        assert_eq!(Share::WHOLE.of(&items), items);
+        assert_eq!("1/3".parse::<Share>().unwrap(), Share { index: 1, count: 3 });
+        assert_eq!(Share { index: 1, count: 3 }.to_string(), "1/3");
+        for bad in ["3/3", "1/0", "1", "a/b", "-1/2"] {
+            assert!(bad.parse::<Share>().is_err(), "{bad}");
+        }
+    }
 
     #[test]
     fn pair_selection_parses_what_it_prints() {
