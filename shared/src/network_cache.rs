@@ -103,16 +103,15 @@ impl NetworkOutputCache {
     /// it lacks is an error ([`ImageOutputs`] computes nothing). [`NetworkOutputCache::merge_from`]
     /// leaves its file in this state.
     pub fn open_read_only(path: &Path) -> Result<Self> {
-        let err = |reason: String| Error::Cache { path: path.to_path_buf(), reason };
         if !path.is_file() {
-            return Err(err("no such file".into()));
+            return Err(Error::Invalid(format!("network-output cache {} does not exist (`mapper merge-caches` writes one)", path.display())));
         }
         // A URI, with the characters that URIs reserve escaped.
         let escaped: String = path.to_string_lossy().chars().map(|c| match c { '%' => "%25".into(), '?' => "%3f".into(), '#' => "%23".into(), c => c.to_string() }).collect();
         let flags = rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY | rusqlite::OpenFlags::SQLITE_OPEN_URI | rusqlite::OpenFlags::SQLITE_OPEN_NO_MUTEX;
-        let db = Connection::open_with_flags(format!("file:{escaped}?immutable=1"), flags).map_err(|e| err(e.to_string()))?;
+        let db = Connection::open_with_flags(format!("file:{escaped}?immutable=1"), flags).map_err(|e| Error::Invalid(format!("cannot open {}: {e}", path.display())))?;
         let cache = NetworkOutputCache { db, path: path.to_path_buf(), read_only: true };
-        cache.check_tables("main")?;
+        cache.check_tables("main", path)?;
         Ok(cache)
     }
 
@@ -124,15 +123,14 @@ impl NetworkOutputCache {
         self.read_only
     }
 
-    /// That schema `schema` has every table of a cache.
-    fn check_tables(&self, schema: &str) -> Result<()> {
+    /// That schema `schema` (the file `file`) has every table of a cache.
+    fn check_tables(&self, schema: &str, file: &Path) -> Result<()> {
         for (table, _, _) in TABLES {
-            let found: i64 = self
-                .db
-                .query_row(&format!("SELECT count(*) FROM {schema}.sqlite_master WHERE type = 'table' AND name = ?1"), [table], |r| r.get(0))
-                .map_err(self.err())?;
-            if found == 0 {
-                return Err(Error::Cache { path: self.path.clone(), reason: format!("not a network-output cache (it has no table {table})") });
+            let found = self.db.query_row(&format!("SELECT count(*) FROM {schema}.sqlite_master WHERE type = 'table' AND name = ?1"), [table], |r| r.get::<_, i64>(0));
+            match found {
+                Ok(n) if n > 0 => {}
+                Ok(_) => return Err(Error::Invalid(format!("{} is not a network-output cache (it has no table {table})", file.display()))),
+                Err(e) => return Err(Error::Invalid(format!("{} is not a network-output cache ({e})", file.display()))),
             }
         }
         Ok(())
@@ -143,24 +141,19 @@ impl NetworkOutputCache {
     /// rollback-journal mode, whole in one file, for [`NetworkOutputCache::open_read_only`].
     /// Rows both hold with different values are counted, and this cache's are kept.
     pub fn merge_from(&self, other: &Path) -> Result<MergeCounts> {
-        let other_err = |reason: String| Error::Cache { path: other.to_path_buf(), reason };
         if !other.is_file() {
-            return Err(other_err("no such file".into()));
+            return Err(Error::Invalid(format!("{} does not exist", other.display())));
         }
-        self.db.execute("ATTACH DATABASE ?1 AS part", [other.to_string_lossy()]).map_err(|e| other_err(e.to_string()))?;
-        let merged = self.merge_attached();
+        self.db.execute("ATTACH DATABASE ?1 AS part", [other.to_string_lossy()]).map_err(|e| Error::Invalid(format!("{} is not a network-output cache ({e})", other.display())))?;
+        let merged = self.check_tables("part", other).and_then(|()| self.merge_attached());
         let detached = self.db.execute("DETACH DATABASE part", []).map_err(self.err());
-        let counts = merged.map_err(|e| match e {
-            Error::Cache { reason, .. } => Error::Cache { path: other.to_path_buf(), reason },
-            e => e,
-        })?;
+        let counts = merged?;
         detached?;
         self.db.execute_batch("PRAGMA wal_checkpoint(TRUNCATE); PRAGMA journal_mode = DELETE;").map_err(self.err())?;
         Ok(counts)
     }
 
     fn merge_attached(&self) -> Result<MergeCounts> {
-        self.check_tables("part")?;
         let tx = self.db.unchecked_transaction().map_err(self.err())?;
         let mut counts = MergeCounts::default();
         for (table, key, values) in TABLES {
@@ -319,7 +312,7 @@ impl<'a> ImageOutputs<'a> {
             return Ok(v);
         }
         if let Some((c, _)) = self.cache.filter(|(c, _)| c.is_read_only()) {
-            return Err(Error::Cache { path: c.path.clone(), reason: format!("it holds no {what} of this image; describe the image into it first (`mapper describe`)") });
+            return Err(Error::Invalid(format!("the network-output cache {} holds no {what} of this image; describe the image into it first (`mapper describe`)", c.path.display())));
         }
         self.computed += 1;
         let v = compute(self)?;

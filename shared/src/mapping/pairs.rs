@@ -168,7 +168,7 @@ pub fn match_images(images: &[DescribedImage], pairs: &[(usize, usize)], models:
     let from_cache = found.iter().filter(|f| f.is_some()).count();
     let missing: Vec<usize> = (0..pairs.len()).filter(|&p| found[p].is_none()).collect();
     if let Some(cache) = cache.filter(|c| c.is_read_only() && !missing.is_empty()) {
-        return Err(Error::Cache { path: cache.path().to_path_buf(), reason: format!("it holds no matches of {} of the {} pairs, and it is read-only", missing.len(), pairs.len()) });
+        return Err(Error::Invalid(format!("the network-output cache {} holds no matches of {} of the {} pairs, and it is opened read-only", cache.path().display(), missing.len(), pairs.len())));
     }
     // Borrowed, not copied: the descriptor sets of a map are tens of megabytes.
     let features: Vec<&[FeatureSet]> = images.iter().map(|im| im.features.as_slice()).collect();
