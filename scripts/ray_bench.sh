@@ -10,19 +10,22 @@
 # on the driver with every core) and the total; and whether every bundle has the same
 # rows as the first single-process one (dates aside).
 #
-#   scripts/ray_bench.sh [WORK_DIR] [--scene Herz-Jesus-P25] [--profile fast] [--runs 3]
+#   scripts/ray_bench.sh [WORK_DIR] [--scene Herz-Jesus-P25] [--profile fast] [--runs 5]
+#       [--configs "single_1thread single_all ray_1node ray_2nodes"] (single_all is the reference)
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 work="${1:-$root/ray_bench}"
 shift || true
 scene=Herz-Jesus-P25
 profile=fast
-runs=3
+runs=5
+configs="single_1thread single_all ray_1node ray_2nodes"
 while [ $# -gt 0 ]; do
   case "$1" in
     --scene) scene="$2"; shift 2 ;;
     --profile) profile="$2"; shift 2 ;;
     --runs) runs="$2"; shift 2 ;;
+    --configs) configs="$2"; shift 2 ;;
     *) echo "ray_bench.sh: unknown option $1" >&2; exit 2 ;;
   esac
 done
@@ -38,12 +41,11 @@ export RAY_AUTH_TOKEN_PATH="$work/auth_token" RAY_USAGE_STATS_ENABLED=0
 [ -s "$RAY_AUTH_TOKEN_PATH" ] || "$py" -c "import secrets; print(secrets.token_hex(32))" > "$RAY_AUTH_TOKEN_PATH"
 
 nodes=()
+# Each node's whole process group at once (`ray start --block` takes more than 20 s to act
+# on SIGTERM), waited for.
 stop_cluster() {
-  for pid in "${nodes[@]}"; do kill -s TERM -- "-$pid" 2> /dev/null || true; done
-  for pid in "${nodes[@]}"; do
-    for _ in $(seq 100); do kill -0 "$pid" 2> /dev/null || break; sleep 0.2; done
-    kill -s KILL -- "-$pid" 2> /dev/null || true
-  done
+  for pid in "${nodes[@]}"; do kill -s KILL -- "-$pid" 2> /dev/null || true; done
+  for pid in "${nodes[@]}"; do wait "$pid" 2> /dev/null || true; done
   nodes=()
 }
 trap stop_cluster EXIT
@@ -68,7 +70,7 @@ start_cluster() {
 results="$work/results.jsonl"
 : > "$results"
 for run in $(seq 1 "$runs"); do
-  for config in single_1thread single_all ray_1node ray_2nodes; do
+  for config in $configs; do
     out="$work/$config.run$run"
     rm -rf "$out" && mkdir -p "$out"
     case "$config" in

@@ -79,13 +79,9 @@ impl LocalCluster {
 
 impl Drop for LocalCluster {
     fn drop(&mut self) {
-        // Workers first, the head last; each node's whole process group.
+        // Each node's whole process group, at once: `ray start --block` takes more than
+        // 20 s to act on SIGTERM or SIGINT, and the cluster holds nothing to save.
         for child in self.nodes.iter_mut().rev() {
-            let _ = Command::new("kill").args(["-s", "TERM", "--", &format!("-{}", child.id())]).status();
-            let deadline = Instant::now() + Duration::from_secs(20);
-            while child.try_wait().ok().flatten().is_none() && Instant::now() < deadline {
-                std::thread::sleep(Duration::from_millis(100));
-            }
             let _ = Command::new("kill").args(["-s", "KILL", "--", &format!("-{}", child.id())]).status();
             let _ = child.wait();
         }
