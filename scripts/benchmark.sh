@@ -4,7 +4,7 @@
 # 20), float against INT8 per network and the profiles end to end (accurate, int8, fast
 # and fast at 1024 px: builds, queries and serve's p50 on Herz-Jesus-P25:
 # scripts/profiles.sh), the ablation of the query pipeline with recall curves, and map scaling (50, 200
-# and 1,000 synthetic images). Everything it measures goes under OUT_DIR, and
+# and 1,000 synthetic images), and the field page in a browser (screenshots). Everything it measures goes under OUT_DIR, and
 # `bench-report` turns it into OUT_DIR/report.md with PNG plots.
 #
 #   scripts/benchmark.sh [OUT_DIR]          (default: ./benchmark; about 45 minutes here)
@@ -121,6 +121,11 @@ section "city scale: maps of about 100, 1,000 and 10,000 images tiled from the f
 SEMLOC_MODELS="$root/../shared/models-xfeat" "$root/scripts/scale_bench.sh" "$out/scale"
 rm -f "$out"/scale/map_*.db
 done_section scale
+
+section "field page: the browser test's screenshots (tests/tests/field_page.rs; needs scripts/setup_browser.sh)"
+mkdir -p "$out/field_page"
+(cd "$root" && FIELD_PAGE_SHOTS="$out/field_page" cargo test --release -q -p integration-tests --test field_page) > "$out/field_page/test.txt" 2>&1
+done_section field_page
 
 "$bin/bench-report" "$out"
 echo "benchmark: total $SECONDS s; report: $out/report.md" >&2

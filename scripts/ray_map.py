@@ -13,7 +13,7 @@ machine (the one running this driver) then runs SfM and writes the bundle.
 
 The bundle is the one a single `mapper build` writes from the same images and options.
 Every node needs the `mapper` binary, the models and the images at the same paths, and
-WORK on storage that all nodes share (README, "Mapping on a cluster").
+WORK on storage that all nodes share (docs/city-scale.md, "Mapping on a cluster").
 
   .venv/bin/python scripts/ray_map.py --images DIR --out MAP.db --work WORK
       [--address HOST:PORT] [--tasks N] [--task-cpus C] [--mapper PATH] [-- BUILD OPTIONS...]

@@ -2,6 +2,7 @@
 //! evaluation of localized poses against ground truth.
 //!
 mod eval;
+mod field;
 mod query;
 mod serve;
 mod timings;

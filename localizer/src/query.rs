@@ -34,7 +34,7 @@ pub struct PipelineArgs {
     #[arg(long, value_delimiter = ',')]
     disable: Vec<Stage>,
     /// `accurate` (the default) or `fast`: the extractors a query runs among the map's, and
-    /// the networks' settings (README, "Profiles"); --features, --config and --set apply on top.
+    /// the networks' settings (docs/speed.md, "Profiles and speed"); --features, --config and --set apply on top.
     #[arg(long, value_enum)]
     profile: Option<Profile>,
     /// Comma-separated local feature extractors to run, each one the map holds (default:
@@ -109,25 +109,31 @@ fn query_paths(inputs: &[PathBuf]) -> Result<Vec<(String, PathBuf)>> {
 /// At most this many match lines per picture, evenly sampled, so that a person can read it.
 const VIZ_MAX_LINES: usize = 150;
 
-fn write_viz(dir: &Path, name: &str, query: &image::RgbImage, map: &MapIndex, details: &QueryDetails) -> Result<()> {
-    use shared::viz::{depth_figure, matches_figure, CYAN, RED, YELLOW};
-    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    let stem = Path::new(name).file_stem().map(|s| s.to_string_lossy().replace('/', "_")).unwrap_or_default();
-    if let Some(best) = details.best_candidate {
-        let db = &map.catalog.images[best];
+/// What the SCC picture shows (Fig. 2): the query's matches against its best candidate,
+/// kept (cyan), kept by the map's calibration where the paper's plain rules would remove
+/// them (yellow) and removed (red).
+#[derive(Clone, Debug)]
+pub struct SccMatches {
+    /// The candidate: its name in the map and where its image file is.
+    pub database_name: String,
+    pub database_path: PathBuf,
+    pub lines: Vec<shared::viz::MatchLine>,
+}
+
+impl SccMatches {
+    /// The lines to draw of a query's best candidate; `None` when no candidate was kept.
+    pub fn of(map: &MapIndex, details: &QueryDetails) -> Result<Option<SccMatches>> {
+        use shared::viz::{CYAN, RED, YELLOW};
+        let Some(best) = details.best_candidate else { return Ok(None) };
         let db_features = map.features.image(best)?;
-        let db_path = map.catalog.image_paths().remove(&db.name).unwrap_or_else(|| map.catalog.config.images_folder.join(&db.name));
-        let db_image = shared::image::load_rgb(&db_path).with_context(|| format!("the map's image {} is not readable", db_path.display()))?;
         let step = (details.best_matches.len() / VIZ_MAX_LINES).max(1);
-        let lines: Vec<_> = details
+        let lines = details
             .best_matches
             .iter()
             .step_by(step)
             .map(|&(qk, dk, x, verdict)| {
                 let q = details.features[x].keypoints[qk];
                 let d = db_features.features[details.map_extractors[x]].features.keypoints[dk];
-                // Cyan: kept; yellow: kept by the map's calibration where the paper's
-                // plain rules would remove it; red: removed.
                 let colour = match verdict {
                     SccVerdict::Keep => CYAN,
                     SccVerdict::KeptByMap => YELLOW,
@@ -136,7 +142,24 @@ fn write_viz(dir: &Path, name: &str, query: &image::RgbImage, map: &MapIndex, de
                 ((q.x, q.y), (d.x, d.y), colour)
             })
             .collect();
-        matches_figure(query, &db_image, &lines, 480).save(dir.join(format!("{stem}_scc.png")))?;
+        let database_name = map.catalog.images[best].name.clone();
+        let database_path = map.catalog.image_paths().remove(&database_name).unwrap_or_else(|| map.catalog.config.images_folder.join(&database_name));
+        Ok(Some(SccMatches { database_name, database_path, lines }))
+    }
+
+    /// The picture: the query beside the candidate, read from the map's images folder.
+    pub fn figure(&self, query: &image::RgbImage) -> Result<image::RgbImage> {
+        let db_image = shared::image::load_rgb(&self.database_path).with_context(|| format!("the map's image {} is not readable", self.database_path.display()))?;
+        Ok(shared::viz::matches_figure(query, &db_image, &self.lines, 480))
+    }
+}
+
+fn write_viz(dir: &Path, name: &str, query: &image::RgbImage, details: &QueryDetails, matches: Option<&SccMatches>) -> Result<()> {
+    use shared::viz::{depth_figure, CYAN, RED};
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let stem = Path::new(name).file_stem().map(|s| s.to_string_lossy().replace('/', "_")).unwrap_or_default();
+    if let Some(matches) = matches {
+        matches.figure(query)?.save(dir.join(format!("{stem}_scc.png")))?;
     }
     if let Some(depth) = &details.depth {
         let points: Vec<_> = details.dcv.iter().map(|(c, _, ok)| ((c.pixel.0 as f32, c.pixel.1 as f32), if *ok { CYAN } else { RED })).collect();
@@ -205,7 +228,7 @@ impl Pipeline {
 
     /// A run of this pipeline, with `intrinsics` for the queries' cameras.
     pub fn run<'a>(&'a self, intrinsics: &'a BTreeMap<String, shared::camera::Camera>, viz: Option<&'a Path>) -> QueryRun<'a> {
-        QueryRun { map: &self.map, models: &self.models, config: &self.config, disabled: &self.disabled, intrinsics, viz }
+        QueryRun { map: &self.map, models: &self.models, config: &self.config, disabled: &self.disabled, intrinsics, viz, keep_matches: false }
     }
 }
 
@@ -217,6 +240,16 @@ pub struct QueryRun<'a> {
     disabled: &'a BTreeSet<Stage>,
     intrinsics: &'a BTreeMap<String, shared::camera::Camera>,
     viz: Option<&'a Path>,
+    /// Hand back the SCC picture's lines with each answer ([`Localized::matches`]).
+    pub keep_matches: bool,
+}
+
+/// One query's outcome.
+pub struct Localized {
+    pub report: QueryReport,
+    pub pose: Option<shared::geometry::Pose>,
+    /// The SCC picture's lines, when asked for and a candidate was kept.
+    pub matches: Option<SccMatches>,
 }
 
 /// A query that could not even be tried: its file is not a whole image, or its
@@ -227,7 +260,7 @@ pub struct BadInput(pub String);
 impl QueryRun<'_> {
     /// Localizes one query file. An error is a failure of the machinery (a network, the
     /// cache), which ends the command.
-    pub fn localize_file(&self, name: &str, path: &Path, bar: &indicatif::ProgressBar) -> Result<std::result::Result<(QueryReport, Option<shared::geometry::Pose>), BadInput>> {
+    pub fn localize_file(&self, name: &str, path: &Path, bar: &indicatif::ProgressBar) -> Result<std::result::Result<Localized, BadInput>> {
         let decode_started = std::time::Instant::now();
         let read = std::fs::read(path).map_err(|e| e.to_string()).and_then(|bytes| Ok((shared::image::decode_rgb(&bytes)?, bytes)));
         let decode_ms = decode_started.elapsed().as_secs_f64() * 1e3;
@@ -247,15 +280,22 @@ impl QueryRun<'_> {
         report.timings_ms.insert("decode".into(), decode_ms);
         // Decode to pose, without the pictures of --viz.
         report.timings_ms.insert("total".into(), decode_started.elapsed().as_secs_f64() * 1e3);
+        let mut matches = None;
+        if self.viz.is_some() || self.keep_matches {
+            match SccMatches::of(self.map, &details) {
+                Ok(m) => matches = m,
+                Err(e) => bar.suspend(|| eprintln!("{name}: no matches picture: {e:#}")),
+            }
+        }
         if let Some(dir) = self.viz {
-            if let Err(e) = write_viz(dir, name, &image, self.map, &details) {
+            if let Err(e) = write_viz(dir, name, &image, &details, matches.as_ref()) {
                 bar.suspend(|| eprintln!("{name}: no pictures: {e:#}"));
             }
         }
         if report.focal_source.is_empty() {
             report.focal_source = source.name().to_string();
         }
-        Ok(Ok((report, pose)))
+        Ok(Ok(Localized { report, pose, matches: matches.filter(|_| self.keep_matches) }))
     }
 }
 
@@ -269,7 +309,7 @@ pub fn run(args: QueryArgs) -> Result<()> {
     for (name, path) in &queries {
         bar.set_message(name.clone());
         match run.localize_file(name, path, &bar)? {
-            Ok((report, pose)) => {
+            Ok(Localized { report, pose, .. }) => {
                 if let Some(why) = &report.failure {
                     bar.suspend(|| eprintln!("{name}: not localized: {why}"));
                 }

@@ -9,6 +9,15 @@
 //!   localized (the reason is in the answer); 500 a failure of the machinery (a panic
 //!   included: the server answers it and serves the next request); 503 the queue is full;
 //!   504 the per-request time limit passed.
+//!   With `?wait=false` the answer is 202 at once, with the request's `id` and its place
+//!   in the queue, and the result is fetched from `GET /localize/{id}`.
+//! - `GET /localize/{id}`: a request's state: waiting (with how many are ahead of it),
+//!   running, or finished with its status and answer (the latest 16 answers are kept).
+//! - `GET /localize/{id}/matches.png`: the query beside its best candidate with the
+//!   matches SCC kept (cyan) and removed (red), as `localizer query --viz` draws it, made
+//!   on request.
+//! - `GET /`: the field page (a photo from a phone to a place on the plan;
+//!   [`crate::field`]); `GET /map/overview`: the plan view it draws, computed at start.
 //! - `GET /health`: the map, its image and point counts, the models and their hashes, uptime.
 //! - `GET /metrics`: requests by status, failures and latency quantiles, in the Prometheus
 //!   text format.
@@ -28,7 +37,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result};
 use axum::body::Bytes;
-use axum::extract::{DefaultBodyLimit, FromRequest, Multipart, Request, State};
+use axum::extract::{DefaultBodyLimit, FromRequest, Multipart, Path, Request, State};
 use axum::http::{header, HeaderMap, StatusCode};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
@@ -37,8 +46,10 @@ use clap::Args;
 use serde::Serialize;
 use tokio::sync::{mpsc, oneshot};
 
-use crate::query::{BadInput, Pipeline, PipelineArgs};
+use crate::field::{plan_camera, MapOverview, PlanCamera};
+use crate::query::{BadInput, Localized, Pipeline, PipelineArgs, SccMatches};
 use shared::localization::QueryReport;
+use shared::plan::PlanFrame;
 
 #[derive(Args, Debug)]
 pub struct ServeArgs {
@@ -62,8 +73,12 @@ pub struct ServeArgs {
 }
 
 /// The answer to `POST /localize`.
-#[derive(Serialize)]
+#[derive(Clone, Serialize)]
 struct Answer {
+    /// The request's number, for `GET /localize/{id}` (none for one refused before it was
+    /// queued).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    id: Option<u64>,
     name: String,
     localized: bool,
     /// Why not, when not localized (or the request was refused).
@@ -72,6 +87,14 @@ struct Answer {
     /// World-to-camera rotation (qw, qx, qy, qz) and translation, and the camera centre.
     #[serde(skip_serializing_if = "Option::is_none")]
     pose: Option<PoseAnswer>,
+    /// Where the camera stands on the plan of `GET /map/overview`, and its heading.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    plan: Option<PlanCamera>,
+    /// The matches picture, when a candidate was kept, and the map image it shows.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    matches_png: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    best_candidate: Option<String>,
     #[serde(skip_serializing_if = "Option::is_none")]
     inliers: Option<usize>,
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -86,7 +109,7 @@ struct Answer {
     report: Option<QueryReport>,
 }
 
-#[derive(Serialize)]
+#[derive(Clone, Serialize)]
 struct PoseAnswer {
     qvec: [f64; 4],
     tvec: [f64; 3],
@@ -95,11 +118,15 @@ struct PoseAnswer {
 
 impl Answer {
     fn refused(name: &str, why: String) -> Answer {
-        Answer { name: name.to_string(), localized: false, failure: Some(why), pose: None, inliers: None, mean_reprojection_error_px: None, focal_px: None, focal_source: None, timings_ms: BTreeMap::new(), report: None }
+        Answer { id: None, name: name.to_string(), localized: false, failure: Some(why), pose: None, plan: None, matches_png: None, best_candidate: None, inliers: None, mean_reprojection_error_px: None, focal_px: None, focal_source: None, timings_ms: BTreeMap::new(), report: None }
     }
 
-    fn of(report: QueryReport, pose: Option<shared::geometry::Pose>) -> Answer {
+    fn of(id: u64, report: QueryReport, pose: Option<shared::geometry::Pose>, frame: &PlanFrame, matches: Option<&SccMatches>) -> Answer {
         Answer {
+            id: Some(id),
+            plan: pose.as_ref().map(|p| plan_camera(frame, &report.name, p)),
+            matches_png: matches.map(|_| format!("/localize/{id}/matches.png")),
+            best_candidate: matches.map(|m| m.database_name.clone()),
             name: report.name.clone(),
             localized: report.localized,
             failure: report.failure.clone(),
@@ -119,6 +146,7 @@ impl Answer {
 
 /// One request for the worker.
 struct Job {
+    id: u64,
     name: String,
     bytes: Bytes,
     camera: Option<shared::camera::Camera>,
@@ -134,8 +162,71 @@ struct Metrics {
 
 const LATENCY_WINDOW: usize = 1024;
 
+/// How many finished requests are kept for `GET /localize/{id}` and their pictures: a
+/// few pages' latest answers (each keeps its query's file, a few MB).
+const KEPT_ANSWERS: usize = 16;
+
+/// A finished request.
+struct Finished {
+    status: StatusCode,
+    answer: Answer,
+    /// The query's file and the lines of its matches picture, drawn on request.
+    query: Bytes,
+    matches: Option<SccMatches>,
+}
+
+/// Where each request is: the queue in order, the one being localized, the latest answers.
+#[derive(Default)]
+struct Board {
+    next_id: u64,
+    waiting: VecDeque<u64>,
+    running: Option<u64>,
+    finished: VecDeque<(u64, Arc<Finished>)>,
+}
+
+enum JobState {
+    Waiting { ahead: usize },
+    Running,
+    Finished(Arc<Finished>),
+    Unknown,
+}
+
+impl Board {
+    fn state(&self, id: u64) -> JobState {
+        if let Some(i) = self.waiting.iter().position(|&w| w == id) {
+            return JobState::Waiting { ahead: i + self.running.is_some() as usize };
+        }
+        if self.running == Some(id) {
+            return JobState::Running;
+        }
+        self.finished.iter().find(|(f, _)| *f == id).map_or(JobState::Unknown, |(_, f)| JobState::Finished(f.clone()))
+    }
+
+    fn start(&mut self, id: u64) {
+        self.waiting.retain(|&w| w != id);
+        self.running = Some(id);
+    }
+
+    fn finish(&mut self, id: u64, finished: Finished) {
+        if self.running == Some(id) {
+            self.running = None;
+        }
+        self.finished.push_back((id, Arc::new(finished)));
+        while self.finished.len() > KEPT_ANSWERS {
+            self.finished.pop_front();
+        }
+    }
+}
+
+fn lock(board: &Mutex<Board>) -> std::sync::MutexGuard<'_, Board> {
+    board.lock().unwrap_or_else(|p| p.into_inner())
+}
+
 struct AppState {
     jobs: mpsc::Sender<Job>,
+    board: Arc<Mutex<Board>>,
+    /// `GET /map/overview`'s body.
+    overview: Bytes,
     metrics: Mutex<Metrics>,
     health: serde_json::Value,
     started: Instant,
@@ -155,11 +246,21 @@ pub fn run(args: ServeArgs) -> Result<()> {
         "points": map.table_rows.get("points3d").copied().unwrap_or(0),
         "models": pipeline.models.records.iter().map(|r| serde_json::json!({"name": r.describe(), "task": r.task, "sha256": r.sha256})).collect::<Vec<_>>(),
     });
+    let map_name = args.pipeline.map_path().file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let overview = MapOverview::compute(map, &map_name)?;
+    let frame = overview.frame;
+    let overview = Bytes::from(serde_json::to_vec(&overview).context("cannot write the map's plan view")?);
     let (jobs, queue) = mpsc::channel::<Job>(args.queue);
-    let worker = std::thread::Builder::new().name("localize".into()).spawn(move || work(pipeline, queue)).context("cannot start the worker thread")?;
-    let state = Arc::new(AppState { jobs, metrics: Mutex::new(Metrics::default()), health, started: Instant::now(), timeout: Duration::from_secs_f64(args.timeout_s), max_pixels: args.max_pixels });
+    let board = Arc::new(Mutex::new(Board::default()));
+    let worker_board = board.clone();
+    let worker = std::thread::Builder::new().name("localize".into()).spawn(move || work(pipeline, frame, queue, &worker_board)).context("cannot start the worker thread")?;
+    let state = Arc::new(AppState { jobs, board, overview, metrics: Mutex::new(Metrics::default()), health, started: Instant::now(), timeout: Duration::from_secs_f64(args.timeout_s), max_pixels: args.max_pixels });
     let app = Router::new()
+        .route("/", get(page_handler))
+        .route("/map/overview", get(overview_handler))
         .route("/localize", post(localize))
+        .route("/localize/{id}", get(job_handler))
+        .route("/localize/{id}/matches.png", get(matches_handler))
         .route("/health", get(health_handler))
         .route("/metrics", get(metrics_handler))
         .layer(DefaultBodyLimit::max(args.max_body_mib * 1024 * 1024))
@@ -169,7 +270,7 @@ pub fn run(args: ServeArgs) -> Result<()> {
     runtime.block_on(async {
         let listener = tokio::net::TcpListener::bind(args.listen).await.with_context(|| format!("cannot listen on {}", args.listen))?;
         let address = listener.local_addr()?;
-        eprintln!("listening on http://{address} (queue {}, time limit {} s); POST /localize, GET /health, GET /metrics", args.queue, args.timeout_s);
+        eprintln!("listening on http://{address} (queue {}, time limit {} s); the field page at /, POST /localize, GET /health, GET /metrics", args.queue, args.timeout_s);
         axum::serve(listener, app).with_graceful_shutdown(shutdown_signal()).await.context("the server stopped")
     })?;
     // The router (and with it the queue's sender) is gone: the worker finishes and stops.
@@ -197,7 +298,7 @@ async fn shutdown_signal() {
 
 /// The worker: one localization at a time, in arrival order. The query goes through
 /// `localizer query`'s own code (from a file, so that EXIF is read the same way).
-fn work(pipeline: Pipeline, mut queue: mpsc::Receiver<Job>) {
+fn work(pipeline: Pipeline, frame: PlanFrame, mut queue: mpsc::Receiver<Job>, board: &Mutex<Board>) {
     // A folder for the queries being localized, removed when the worker stops.
     let dir = match tempfile::Builder::new().prefix("semloc-serve-").tempdir() {
         Ok(d) => d,
@@ -208,6 +309,8 @@ fn work(pipeline: Pipeline, mut queue: mpsc::Receiver<Job>) {
     };
     let hidden = indicatif::ProgressBar::hidden();
     while let Some(job) = queue.blocking_recv() {
+        lock(board).start(job.id);
+        let mut matches = None;
         let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| -> Result<(StatusCode, Answer)> {
             let path = dir.path().join(&job.name);
             std::fs::write(&path, &job.bytes).with_context(|| format!("cannot write {}", path.display()))?;
@@ -215,18 +318,21 @@ fn work(pipeline: Pipeline, mut queue: mpsc::Receiver<Job>) {
             if let Some(camera) = job.camera.clone() {
                 intrinsics.insert(job.name.clone(), camera);
             }
-            let result = pipeline.run(&intrinsics, None).localize_file(&job.name, &path, &hidden);
+            let mut run = pipeline.run(&intrinsics, None);
+            run.keep_matches = true;
+            let result = run.localize_file(&job.name, &path, &hidden);
             let _ = std::fs::remove_file(&path);
             Ok(match result? {
-                Ok((report, pose)) => {
+                Ok(Localized { report, pose, matches: m }) => {
                     let status = if report.localized { StatusCode::OK } else { StatusCode::UNPROCESSABLE_ENTITY };
-                    (status, Answer::of(report, pose))
+                    matches = m;
+                    (status, Answer::of(job.id, report, pose, &frame, matches.as_ref()))
                 }
                 // The message names the request, not the worker's temporary file.
                 Err(BadInput(why)) => (StatusCode::BAD_REQUEST, Answer::refused(&job.name, why.replace(&path.display().to_string(), &job.name))),
             })
         }));
-        let answer = match outcome {
+        let (status, mut answer) = match outcome {
             Ok(Ok(answer)) => answer,
             Ok(Err(e)) => (StatusCode::INTERNAL_SERVER_ERROR, Answer::refused(&job.name, format!("{e:#}"))),
             Err(panic) => {
@@ -234,7 +340,10 @@ fn work(pipeline: Pipeline, mut queue: mpsc::Receiver<Job>) {
                 (StatusCode::INTERNAL_SERVER_ERROR, Answer::refused(&job.name, format!("internal error (a panic: {why}); the server goes on")))
             }
         };
-        let _ = job.reply.send(answer);
+        answer.id = Some(job.id);
+        lock(board).finish(job.id, Finished { status, answer: answer.clone(), query: job.bytes, matches });
+        // A request that does not wait (`?wait=false`) has dropped its receiver.
+        let _ = job.reply.send((status, answer));
     }
 }
 
@@ -250,7 +359,8 @@ fn json_response(status: StatusCode, answer: &Answer) -> Response {
 async fn localize(State(state): State<Arc<AppState>>, request: Request) -> Response {
     let started = Instant::now();
     let length = request.headers().get(header::CONTENT_LENGTH).and_then(|v| v.to_str().ok()).and_then(|v| v.parse::<u64>().ok()).unwrap_or(0);
-    let (status, answer) = localize_inner(&state, request).await;
+    let wait = !request.uri().query().is_some_and(|q| q.split('&').any(|kv| kv == "wait=false"));
+    let (status, answer) = localize_inner(&state, request, wait).await;
     let seconds = started.elapsed().as_secs_f64();
     {
         let mut m = state.metrics.lock().unwrap_or_else(|p| p.into_inner());
@@ -260,11 +370,30 @@ async fn localize(State(state): State<Arc<AppState>>, request: Request) -> Respo
             m.latencies.pop_front();
         }
     }
-    eprintln!("{} POST /localize {} bytes {} {:.1} ms {}", chrono::Utc::now().to_rfc3339_opts(chrono::SecondsFormat::Millis, true), length, status.as_u16(), seconds * 1e3, answer.name);
+    eprintln!("{} POST /localize {} bytes {} {:.1} ms {}", now(), length, status.as_u16(), seconds * 1e3, answer.name);
+    if status == StatusCode::ACCEPTED {
+        // Queued without waiting: where it stands, to be asked again at `GET /localize/{id}`.
+        let id = answer.id.unwrap_or_default();
+        let body = match lock(&state.board).state(id) {
+            JobState::Waiting { ahead } => serde_json::json!({"id": id, "name": answer.name, "state": "waiting", "ahead": ahead}),
+            _ => serde_json::json!({"id": id, "name": answer.name, "state": "running"}),
+        };
+        return json_value(status, &body);
+    }
     json_response(status, &answer)
 }
 
-async fn localize_inner(state: &AppState, request: Request) -> (StatusCode, Answer) {
+fn now() -> String {
+    chrono::Utc::now().to_rfc3339_opts(chrono::SecondsFormat::Millis, true)
+}
+
+fn json_value(status: StatusCode, body: &serde_json::Value) -> Response {
+    (status, [(header::CONTENT_TYPE, "application/json")], serde_json::to_string_pretty(body).unwrap_or_default() + "\n").into_response()
+}
+
+/// The request's answer; with `wait` false, 202 and an answer holding only its id and
+/// name once it is queued.
+async fn localize_inner(state: &AppState, request: Request, wait: bool) -> (StatusCode, Answer) {
     let content_type = request.headers().get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").to_ascii_lowercase();
     let name_header = request.headers().get("x-image-name").and_then(|v| v.to_str().ok()).map(str::to_string);
     let (bytes, camera_line, name) = if content_type.starts_with("multipart/form-data") {
@@ -303,16 +432,101 @@ async fn localize_inner(state: &AppState, request: Request) -> (StatusCode, Answ
         None => None,
     };
     let (reply, answer) = oneshot::channel();
-    match state.jobs.try_send(Job { name: name.clone(), bytes, camera, reply }) {
-        Ok(()) => {}
-        Err(mpsc::error::TrySendError::Full(_)) => return (StatusCode::SERVICE_UNAVAILABLE, Answer::refused(&name, "the queue is full: try again shortly".into())),
-        Err(mpsc::error::TrySendError::Closed(_)) => return (StatusCode::SERVICE_UNAVAILABLE, Answer::refused(&name, "the server is shutting down".into())),
+    let id = {
+        // Queued under the board's lock, so that the board's order is the queue's and the
+        // worker cannot start the request before the board knows it.
+        let mut board = lock(&state.board);
+        let id = board.next_id;
+        match state.jobs.try_send(Job { id, name: name.clone(), bytes, camera, reply }) {
+            Ok(()) => {}
+            Err(mpsc::error::TrySendError::Full(_)) => return (StatusCode::SERVICE_UNAVAILABLE, Answer::refused(&name, "the queue is full: try again shortly".into())),
+            Err(mpsc::error::TrySendError::Closed(_)) => return (StatusCode::SERVICE_UNAVAILABLE, Answer::refused(&name, "the server is shutting down".into())),
+        }
+        board.next_id += 1;
+        board.waiting.push_back(id);
+        id
+    };
+    let with_id = |(status, mut answer): (StatusCode, Answer)| {
+        answer.id = Some(id);
+        (status, answer)
+    };
+    if !wait {
+        return with_id((StatusCode::ACCEPTED, Answer { failure: None, ..Answer::refused(&name, String::new()) }));
     }
     match tokio::time::timeout(state.timeout, answer).await {
         Ok(Ok(answer)) => answer,
-        Ok(Err(_)) => (StatusCode::INTERNAL_SERVER_ERROR, Answer::refused(&name, "the worker stopped".into())),
-        Err(_) => (StatusCode::GATEWAY_TIMEOUT, Answer::refused(&name, format!("not done within the time limit of {:.0} s", state.timeout.as_secs_f64()))),
+        Ok(Err(_)) => with_id((StatusCode::INTERNAL_SERVER_ERROR, Answer::refused(&name, "the worker stopped".into()))),
+        Err(_) => with_id((StatusCode::GATEWAY_TIMEOUT, Answer::refused(&name, format!("not done within the time limit of {:.0} s", state.timeout.as_secs_f64())))),
     }
+}
+
+/// A request's id from the path, or the answer to give for one that is not a number.
+fn parse_id(text: &str) -> std::result::Result<u64, Response> {
+    text.parse().map_err(|_| json_value(StatusCode::BAD_REQUEST, &serde_json::json!({"failure": format!("'{text}' is not a request id (the `id` of a POST /localize answer)")})))
+}
+
+fn unknown_id(id: u64) -> Response {
+    json_value(StatusCode::NOT_FOUND, &serde_json::json!({"failure": format!("no request {id}: the server keeps the latest {KEPT_ANSWERS} answers since it started; send the image again")}))
+}
+
+/// The request named by the path and where it is now.
+fn lookup(state: &AppState, id: &str) -> std::result::Result<(u64, JobState), Response> {
+    let id = parse_id(id)?;
+    let now = lock(&state.board).state(id);
+    Ok((id, now))
+}
+
+async fn job_handler(State(state): State<Arc<AppState>>, Path(id): Path<String>) -> Response {
+    let (id, state_now) = match lookup(&state, &id) {
+        Ok(found) => found,
+        Err(r) => return r,
+    };
+    let response = match state_now {
+        JobState::Waiting { ahead } => json_value(StatusCode::OK, &serde_json::json!({"id": id, "state": "waiting", "ahead": ahead})),
+        JobState::Running => json_value(StatusCode::OK, &serde_json::json!({"id": id, "state": "running"})),
+        JobState::Finished(f) => json_value(StatusCode::OK, &serde_json::json!({"id": id, "state": "finished", "status": f.status.as_u16(), "answer": f.answer})),
+        JobState::Unknown => unknown_id(id),
+    };
+    eprintln!("{} GET /localize/{id} {}", now(), response.status().as_u16());
+    response
+}
+
+/// The SCC picture of a finished request, drawn now.
+async fn matches_handler(State(state): State<Arc<AppState>>, Path(id): Path<String>) -> Response {
+    let (id, state_now) = match lookup(&state, &id) {
+        Ok(found) => found,
+        Err(r) => return r,
+    };
+    let response = match state_now {
+        JobState::Waiting { .. } | JobState::Running => json_value(StatusCode::CONFLICT, &serde_json::json!({"failure": format!("request {id} is not finished yet: ask again when GET /localize/{id} says finished")})),
+        JobState::Unknown => unknown_id(id),
+        JobState::Finished(f) if f.matches.is_none() => json_value(StatusCode::NOT_FOUND, &serde_json::json!({"failure": format!("request {id} kept no candidate image, so there are no matches to draw")})),
+        JobState::Finished(f) => match tokio::task::spawn_blocking(move || draw_matches(&f)).await {
+            Ok(Ok(png)) => ([(header::CONTENT_TYPE, "image/png"), (header::CACHE_CONTROL, "max-age=3600")], png).into_response(),
+            Ok(Err(e)) => json_value(StatusCode::INTERNAL_SERVER_ERROR, &serde_json::json!({"failure": format!("cannot draw the matches of request {id}: {e:#}")})),
+            Err(e) => json_value(StatusCode::INTERNAL_SERVER_ERROR, &serde_json::json!({"failure": format!("cannot draw the matches of request {id}: {e}")})),
+        },
+    };
+    eprintln!("{} GET /localize/{id}/matches.png {}", now(), response.status().as_u16());
+    response
+}
+
+fn draw_matches(finished: &Finished) -> Result<Vec<u8>> {
+    let matches = finished.matches.as_ref().context("no matches")?;
+    let query = shared::image::decode_rgb(&finished.query).map_err(|why| anyhow::anyhow!("the query no longer decodes: {why}"))?;
+    let mut png = std::io::Cursor::new(Vec::new());
+    matches.figure(&query)?.write_to(&mut png, image::ImageFormat::Png).context("cannot encode the picture")?;
+    Ok(png.into_inner())
+}
+
+async fn page_handler() -> Response {
+    eprintln!("{} GET / 200", now());
+    ([(header::CONTENT_TYPE, "text/html; charset=utf-8"), (header::CACHE_CONTROL, "no-cache")], crate::field::PAGE).into_response()
+}
+
+async fn overview_handler(State(state): State<Arc<AppState>>) -> Response {
+    eprintln!("{} GET /map/overview 200", now());
+    ([(header::CONTENT_TYPE, "application/json")], state.overview.clone()).into_response()
 }
 
 fn body_error(status: StatusCode, text: String) -> (StatusCode, Answer) {
@@ -354,7 +568,7 @@ async fn health_handler(State(state): State<Arc<AppState>>, _headers: HeaderMap)
     let mut health = state.health.clone();
     health["uptime_s"] = serde_json::json!(state.started.elapsed().as_secs_f64());
     health["status"] = serde_json::json!("ok");
-    eprintln!("{} GET /health 200", chrono::Utc::now().to_rfc3339_opts(chrono::SecondsFormat::Millis, true));
+    eprintln!("{} GET /health 200", now());
     ([(header::CONTENT_TYPE, "application/json")], serde_json::to_string_pretty(&health).unwrap_or_default() + "\n").into_response()
 }
 

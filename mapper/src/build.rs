@@ -65,8 +65,8 @@ pub struct NetworkArgs {
     extraction: cli::ExtractionArgs,
     /// `accurate` (R2D2 and DISK), `fast` (XFeat, the segmentation on a smaller copy) or
     /// `int8` (R2D2 and DISK in their INT8 variants, a shorter R2D2 pyramid): the
-    /// extractors (unless --features names them) and the networks' settings (README,
-    /// "Profiles"). A map serves the queries of every profile whose extractors it holds.
+    /// extractors (unless --features names them) and the networks' settings
+    /// (docs/speed.md, "Profiles and speed"). A map serves the queries of every profile whose extractors it holds.
     #[arg(long, value_enum, default_value = "accurate")]
     profile: Profile,
 }

@@ -13,7 +13,8 @@
 //! - [`localization`]: a query image against a bundle to a pose, through retrieval,
 //!   SCW, SCC, pose clustering, weighted RANSAC and DCV.
 //!
-//! [`evaluation`] measures poses and matches; [`viz`] draws what the checks kept. The
+//! [`evaluation`] measures poses and matches; [`viz`] draws what the checks kept, and
+//! [`plan`] places a map and a pose on a view from above. The
 //! binaries `mapper` and `localizer` parse arguments and call these.
 
 pub mod error;
@@ -41,5 +42,6 @@ pub mod localization;
 pub mod profile;
 pub mod evaluation;
 pub mod viz;
+pub mod plan;
 
 pub use error::{Error, Result};

@@ -1,5 +1,5 @@
 //! The trade-offs between speed and accuracy the tools name (`--profile`), chosen by
-//! measurement (README, "Profiles"):
+//! measurement (docs/speed.md, "Profiles and speed"):
 //! - `accurate` (the default) describes images with R2D2 and DISK in float, R2D2 on its
 //!   whole pyramid: the pipeline as it has always run;
 //! - `fast` with XFeat, a network made for CPUs, at up to 1280 px, and the segmentation

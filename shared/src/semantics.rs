@@ -34,6 +34,43 @@ impl LabelSet {
     pub fn index_of(&self, name: &str) -> Option<u8> {
         self.names.iter().position(|n| n == name).map(|i| i as u8)
     }
+
+    /// The colour `label` is drawn in ([`label_colour`]); grey for none.
+    pub fn colour(&self, label: u8) -> [u8; 3] {
+        self.names.get(label as usize).map_or([160, 160, 160], |n| label_colour(n))
+    }
+}
+
+/// The colour a class is drawn in: the Cityscapes palette for its class names (those of
+/// the toolkit's segmentation model), so that pictures read like the benchmark's; for any
+/// other name a colour of its own, derived from the name so that it never changes.
+pub fn label_colour(name: &str) -> [u8; 3] {
+    const CITYSCAPES: [(&str, [u8; 3]); 19] = [
+        ("road", [128, 64, 128]),
+        ("sidewalk", [244, 35, 232]),
+        ("building", [70, 70, 70]),
+        ("wall", [102, 102, 156]),
+        ("fence", [190, 153, 153]),
+        ("pole", [153, 153, 153]),
+        ("traffic light", [250, 170, 30]),
+        ("traffic sign", [220, 220, 0]),
+        ("vegetation", [107, 142, 35]),
+        ("terrain", [152, 251, 152]),
+        ("sky", [70, 130, 180]),
+        ("person", [220, 20, 60]),
+        ("rider", [255, 0, 0]),
+        ("car", [0, 0, 142]),
+        ("truck", [0, 0, 70]),
+        ("bus", [0, 60, 100]),
+        ("train", [0, 80, 100]),
+        ("motorcycle", [0, 0, 230]),
+        ("bicycle", [119, 11, 32]),
+    ];
+    if let Some((_, c)) = CITYSCAPES.iter().find(|(n, _)| *n == name) {
+        return *c;
+    }
+    let hash = name.bytes().fold(0x811c_9dc5_u32, |h, b| (h ^ b as u32).wrapping_mul(0x0100_0193));
+    [64 + (hash & 0x7f) as u8, 64 + ((hash >> 8) & 0x7f) as u8, 64 + ((hash >> 16) & 0x7f) as u8]
 }
 
 /// The majority label of a 3D point's track and its vote share (fraction of the track's

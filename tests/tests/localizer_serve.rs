@@ -10,38 +10,13 @@
 //! status histogram and the resident memory.
 
 mod common;
+use common::server::{fast_street_map, request, Server};
 use common::*;
 
 use std::collections::BTreeMap;
-use std::io::{BufRead, BufReader, Read, Write};
-use std::net::TcpStream;
-use std::path::Path;
-use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use shared::geometry::read_poses;
-
-/// One HTTP/1.1 request on a fresh connection, the image named by `X-Image-Name` when
-/// `name` is given: (status, body).
-fn request(address: &str, method: &str, path: &str, content_type: Option<&str>, name: Option<&str>, body: &[u8]) -> (u16, String) {
-    let mut head = format!("{method} {path} HTTP/1.1\r\nHost: {address}\r\nConnection: close\r\nContent-Length: {}\r\n", body.len());
-    if let Some(t) = content_type {
-        head += &format!("Content-Type: {t}\r\n");
-    }
-    if let Some(n) = name {
-        head += &format!("X-Image-Name: {n}\r\n");
-    }
-    head += "\r\n";
-    let mut stream = TcpStream::connect(address).expect("connect");
-    stream.set_read_timeout(Some(Duration::from_secs(300))).unwrap();
-    stream.write_all(head.as_bytes()).unwrap();
-    stream.write_all(body).unwrap();
-    let mut response = Vec::new();
-    stream.read_to_end(&mut response).unwrap();
-    let text = String::from_utf8_lossy(&response).into_owned();
-    let status = text.split_whitespace().nth(1).and_then(|s| s.parse().ok()).unwrap_or(0);
-    (status, text.split_once("\r\n\r\n").map(|(_, b)| b.to_string()).unwrap_or_default())
-}
 
 fn multipart(image: &[u8], camera: &str) -> (String, Vec<u8>) {
     let boundary = "semlocboundary7f3a";
@@ -79,56 +54,10 @@ fn resident_kib(pid: u32) -> u64 {
     status.lines().find(|l| l.starts_with("VmRSS:")).and_then(|l| l.split_whitespace().nth(1)).and_then(|v| v.parse().ok()).unwrap_or(0)
 }
 
-struct Server {
-    child: Child,
-    address: String,
-}
-
-impl Server {
-    fn start(map: &Path, intrinsics: &Path, queue: &str) -> Server {
-        let mut child = Command::new(binary("localizer"))
-            .args(["serve", "--map", s(map), "--models", s(&xfeat_models()), "--profile", "fast", "--intrinsics", s(intrinsics), "--listen", "127.0.0.1:0", "--queue", queue])
-            .stderr(Stdio::piped())
-            .spawn()
-            .expect("start the server");
-        let mut lines = BufReader::new(child.stderr.take().unwrap()).lines();
-        let address = loop {
-            let line = lines.next().expect("the server printed its address").unwrap();
-            if let Some(rest) = line.strip_prefix("listening on http://") {
-                break rest.split_whitespace().next().unwrap().to_string();
-            }
-        };
-        // Keep reading the log so that the server never blocks on a full pipe.
-        std::thread::spawn(move || for _ in lines.map_while(Result::ok) {});
-        Server { child, address }
-    }
-}
-
-impl Drop for Server {
-    /// SIGTERM, as an operator stops it (it then removes its query folder), and SIGKILL
-    /// if it has not stopped within 10 s.
-    fn drop(&mut self) {
-        let _ = std::process::Command::new("kill").args(["-TERM", &self.child.id().to_string()]).status();
-        let deadline = std::time::Instant::now() + std::time::Duration::from_secs(10);
-        while std::time::Instant::now() < deadline {
-            if let Ok(Some(_)) = self.child.try_wait() {
-                return;
-            }
-            std::thread::sleep(std::time::Duration::from_millis(50));
-        }
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
 #[test]
 fn the_server_answers_as_localizer_query_under_load_and_bad_input() {
     let dir = temp_dir("serve");
-    let scene = dir.path().join("scene");
-    synthetic_scene(&scene, &["--seed", "7", "--no-depth-preview", "--queries", "4"]);
-    let map = dir.path().join("map.db");
-    let o = run("mapper", &["build", "--images", s(&scene.join("mapping")), "--out", s(&map), "--models", s(&xfeat_models()), "--profile", "fast", "--intrinsics", s(&scene.join("intrinsics.txt")), "--poses", s(&scene.join("mapping_poses.txt")), "--quiet"]);
-    assert!(o.status.success(), "{}", stderr(&o));
+    let (scene, map) = fast_street_map(dir.path(), "4");
     let intrinsics = scene.join("queries_intrinsics.txt");
     let reference = dir.path().join("reference.txt");
     let report = dir.path().join("reference.json");
@@ -165,7 +94,7 @@ fn the_server_answers_as_localizer_query_under_load_and_bad_input() {
         ("camera with 3 of 4 parameters", &multipart_type, bad_camera, "PINHOLE takes 4 parameters"),
     ];
 
-    let server = Server::start(&map, &intrinsics, "8");
+    let server = Server::start(&map, Some(&intrinsics), "8");
     let pid = server.child.id();
     let address = server.address.clone();
 
@@ -259,7 +188,7 @@ fn the_server_answers_as_localizer_query_under_load_and_bad_input() {
 
     // A queue of one: of four simultaneous good queries, one is localized while one
     // waits; the others find the queue full and are answered 503 at once.
-    let server = Server::start(&map, &intrinsics, "1");
+    let server = Server::start(&map, Some(&intrinsics), "1");
     let statuses: Vec<(u16, f64)> = std::thread::scope(|scope| {
         let handles: Vec<_> = (0..4)
             .map(|_| {

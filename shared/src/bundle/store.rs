@@ -156,6 +156,27 @@ impl FeatureStore {
     }
 }
 
+impl FeatureStore {
+    /// At most `max` of the map's 3D points, evenly spread over their ids (every k-th),
+    /// each checked as a query's reads are: a thinned point cloud to draw the map with.
+    /// One indexed lookup per point, so the cost is that of `max` points whatever the
+    /// map's size.
+    pub fn sample_points(&self, max: usize) -> Result<Vec<MapPoint>> {
+        let step = self.points.div_ceil(max.max(1)).max(1);
+        let mut db = self.db.lock().map_err(|_| self.poisoned())?;
+        let tx = db.transaction().map_err(|e| Error::Bundle { path: self.path.clone(), place: "table points3d".into(), reason: e.to_string() })?;
+        let reader = Reader { db: &tx, path: &self.path };
+        (0..self.points)
+            .step_by(step)
+            .map(|id| {
+                let point = reader.point(id as i64, &|| "the map's point count".to_string())?;
+                validate_point(id, &point, self.labels).map_err(|(place, reason)| reader.damaged(place, reason))?;
+                Ok(point)
+            })
+            .collect()
+    }
+}
+
 /// What `mapper inspect` reports of the bulk tables, aggregated in SQLite (one pass over
 /// the points and keypoints tables, nothing held).
 #[derive(Clone, Debug, Default, PartialEq)]

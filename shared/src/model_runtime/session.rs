@@ -20,7 +20,7 @@ pub const ORT_THREADS_ENV: &str = "SEMLOC_ORT_THREADS";
 /// ([`SessionSettings`]), for measuring them; the defaults are the measured best.
 pub const ORT_OPTIONS_ENV: &str = "SEMLOC_ORT_OPTIONS";
 
-/// How ONNX Runtime sessions are set up (README, "Speed", for the measurements).
+/// How ONNX Runtime sessions are set up (docs/speed.md, "The int8 profile, as measured before XFeat", for the measurements).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct SessionSettings {
     /// Intra-op threads spin while waiting for work (`spinning`).
@@ -38,7 +38,7 @@ impl Default for SessionSettings {
         // Memory patterns are planned per input shape: with R2D2's pyramid (a new shape per
         // level) ORT planned and allocated afresh, and the second query of a run took its
         // R2D2 2.7x as long as the later ones (13 s against 4.9 s on strecha at 1024 px, INT8);
-        // without them it took 7 s, and the later queries no longer (README, "Speed").
+        // without them it took 7 s, and the later queries no longer (docs/speed.md).
         SessionSettings { spinning: true, memory_pattern: false, arena: true, global_pool: false }
     }
 }

@@ -527,6 +527,26 @@ fn viz_section(out: &Path, md: &mut String) -> Result<()> {
     Ok(())
 }
 
+/// The field page as the browser test saw it (tests/tests/field_page.rs with
+/// FIELD_PAGE_SHOTS): a phone-sized and a desktop-sized page after localizing a photo.
+fn field_page_section(out: &Path, md: &mut String) -> Result<()> {
+    let dir = out.join("field_page");
+    let shots = ["phone", "desktop", "bad_file"].map(|w| format!("field_page_{w}.png"));
+    if let Some(missing) = shots.iter().find(|s| !dir.join(s).is_file()) {
+        bail!("{} is missing (the browser test did not run: scripts/setup_browser.sh)", dir.join(missing).display());
+    }
+    let _ = writeln!(
+        md,
+        "## The field page\n\n`localizer serve`'s page at `/`, in headless Chromium (`tests/tests/field_page.rs`): the synthetic street's map, \
+         one query photo uploaded through the form from a phone-sized (390 px) and a desktop-sized (1280 px) page at once, then a file \
+         that is not an image.\n"
+    );
+    for (shot, what) in shots.iter().zip(["Phone, 390 px wide", "Desktop, 1280 px wide", "A file that is not an image"]) {
+        let _ = writeln!(md, "### {what}\n\n![{what}](field_page/{shot})\n");
+    }
+    Ok(())
+}
+
 fn run(out: &Path) -> Result<()> {
     if !out.is_dir() {
         bail!("{} is not a folder of benchmark results; run scripts/benchmark.sh {} first", out.display(), out.display());
@@ -542,7 +562,7 @@ fn run(out: &Path) -> Result<()> {
         let parts: Vec<String> = times.lines().map(|l| format!("{l} s")).collect();
         let _ = writeln!(md, "Suite sections: {}.\n", parts.join(", "));
     }
-    let sections: [(&str, Section); 8] = [
+    let sections: [(&str, Section); 9] = [
         ("PnP", pnp_section),
         ("MMA", mma_section),
         ("speed", speed_section),
@@ -551,6 +571,7 @@ fn run(out: &Path) -> Result<()> {
         ("scaling", scaling_section),
         ("city scale", city_scale_section),
         ("pictures", viz_section),
+        ("field page", field_page_section),
     ];
     let mut missing = Vec::new();
     for (name, section) in sections {

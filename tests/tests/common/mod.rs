@@ -3,6 +3,8 @@
 
 pub use integration_tests::shared_dir;
 
+pub mod server;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
