@@ -28,6 +28,10 @@ pub struct ExtractionArgs {
     /// Use s as it is, in [detection threshold, 1], instead of rescaled to [0, 1].
     #[arg(long)]
     pub descriptor_score_raw: bool,
+    /// Refine the dense extractors' keypoints to sub-pixel position on their score maps
+    /// (being measured: issue 25; off by default).
+    #[arg(long)]
+    pub subpixel: bool,
 }
 
 impl ExtractionArgs {
@@ -39,6 +43,7 @@ impl ExtractionArgs {
             max_keypoints: self.max_keypoints.unwrap_or(base.max_keypoints),
             descriptor_score: self.descriptor_score,
             descriptor_score_rescaled: !self.descriptor_score_raw,
+            subpixel: self.subpixel || base.subpixel,
             ..base
         }
     }

@@ -4,7 +4,9 @@
 //! (MMA) of mutual nearest-neighbour matches at 1 to 10 px, as in the paper's Fig. 3.
 //!
 //! `cargo bench -p integration-tests --bench mma` writes target/mma/{mma.csv, mma.md, mma.png}
-//! (MMA_OUT=DIR to choose; MMA_SIZE=longest side, default 640).
+//! (MMA_OUT=DIR to choose; MMA_SIZE=longest side, default 640). MMA_SUBPIXEL=1 adds
+//! XFeat (../shared/models-xfeat) and each dense extractor again with its keypoints
+//! refined to sub-pixel positions (`--subpixel`), on the same pairs, named "... subpixel".
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -74,9 +76,17 @@ fn main() {
         pairs.push(Pair { category: "illumination", source: i, image: apply_photometric(img, &change, rng.random()), h: Matrix3::identity() });
     }
 
-    let catalog = ModelCatalog::load(&root.join("models")).expect("../shared/models");
+    let subpixel = std::env::var_os("MMA_SUBPIXEL").is_some();
+    let catalog = ModelCatalog::load(&root.join(if subpixel { "models-xfeat" } else { "models" })).expect("../shared/models");
     let config = ExtractionConfig { max_image_size: size, max_keypoints: 4096, ..Default::default() };
-    let extractors = build_extractors(&["r2d2".into(), "disk".into(), "classic".into()], Some(&catalog), &config).expect("extractors");
+    let mut extractors = build_extractors(&["r2d2".into(), "disk".into(), "classic".into()], Some(&catalog), &config).expect("extractors");
+    // The refined ones after the others: extractors 3.. are r2d2, disk, xfeat with
+    // sub-pixel keypoints, then xfeat as it is.
+    let refined = ExtractionConfig { subpixel: true, ..config.clone() };
+    if subpixel {
+        extractors.extend(build_extractors(&["r2d2".into(), "disk".into(), "xfeat".into()], Some(&catalog), &refined).expect("extractors"));
+        extractors.extend(build_extractors(&["xfeat".into()], Some(&catalog), &config).expect("extractors"));
+    }
     let t0 = Instant::now();
     // features[e][k]: extractor e on source image k (k < n) or pair image k - n.
     let n = images.len();
@@ -114,6 +124,9 @@ fn main() {
     let mut methods: Vec<(&str, Vec<&Vec<FeatureSet>>)> = vec![("r2d2", vec![&features[0]])];
     methods.extend(readings.iter().map(|(name, sets)| (name.as_str(), vec![sets])));
     methods.extend([("disk", vec![&features[1]]), ("r2d2+disk", vec![&features[0], &features[1]]), ("classic", vec![&features[2]])]);
+    if subpixel {
+        methods.extend([("r2d2 subpixel", vec![&features[3]]), ("disk subpixel", vec![&features[4]]), ("xfeat", vec![&features[6]]), ("xfeat subpixel", vec![&features[5]])]);
+    }
     // mma[method][category] = (sum of per-pair accuracies per threshold, pairs, matches)
     let mut mma: BTreeMap<(String, String), (Vec<f64>, usize, usize)> = BTreeMap::new();
     for (name, sets) in &methods {

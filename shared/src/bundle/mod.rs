@@ -73,6 +73,10 @@ pub struct BuildConfig {
     /// The precision the networks ran in (see `models` for each network's variant).
     #[serde(default)]
     pub precision: Precision,
+    /// Whether the keypoints were refined to sub-pixel positions (the queries' are then
+    /// too). Absent when off, so that maps without it read and hash as before.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub subpixel: bool,
     /// The pair selection (`auto`, `exhaustive`, `retrieval:K`) and the pairs it gave.
     pub pairs: String,
     pub num_pairs: usize,
@@ -96,6 +100,7 @@ impl BuildConfig {
             min_pyramid_scale: self.min_pyramid_scale,
             pyramid_step: self.pyramid_step,
             precision: self.precision,
+            subpixel: self.subpixel,
             ..Default::default()
         }
     }

@@ -16,7 +16,7 @@
 
 use ndarray::ArrayViewD;
 
-use super::nms::local_maxima;
+use super::nms::{local_maxima, refine_peak};
 use super::xfeat;
 use super::{l2_normalize_rows, top_k_by, ExtractionConfig, FeatureSet, Keypoint, LocalFeatureExtractor, ENHANCED_SUFFIX};
 use crate::image::{fit_longest_side, sample_bilinear, to_network_input, ImageSizes, Resized};
@@ -289,7 +289,8 @@ impl DenseExtractor {
                     if reliability < self.config.reliability_threshold {
                         continue;
                     }
-                    let (ox, oy) = level.to_original(x as f32, y as f32);
+                    let (dx, dy) = if self.config.subpixel { refine_peak(rep.0, width, lw as usize, lh as usize, x, y) } else { (0.0, 0.0) };
+                    let (ox, oy) = level.to_original(x as f32 + dx, y as f32 + dy);
                     let kp = Keypoint {
                         x: ox,
                         y: oy,
@@ -321,7 +322,10 @@ impl DenseExtractor {
             top_k_by(&mut peaks, self.config.max_keypoints, |p| p.2);
             Ok(peaks
                 .into_iter()
-                .map(|(x, y, v)| (keypoint(&base, x as f32, y as f32, v), descriptor_at(&desc, x, y)))
+                .map(|(x, y, v)| {
+                    let (dx, dy) = if self.config.subpixel { refine_peak(heat, width, bw as usize, bh as usize, x, y) } else { (0.0, 0.0) };
+                    (keypoint(&base, x as f32 + dx, y as f32 + dy, v), descriptor_at(&desc, x, y))
+                })
                 .collect::<Vec<_>>())
         })?;
         top_k_by(&mut candidates, self.config.max_keypoints, |c| c.0.score);
@@ -359,6 +363,7 @@ impl DenseExtractor {
                 xfeat::Grid { data: &desc_data, channels: dd, height: dh, width: dw },
                 xfeat::Grid { data: &rel_data, channels: 1, height: rh, width: rw },
                 self.config.max_keypoints,
+                self.config.subpixel,
             );
             Ok(found
                 .into_iter()
@@ -483,6 +488,10 @@ impl LocalFeatureExtractor for DenseExtractor {
         }
         if self.decoder == DenseDecoder::XFeat {
             f += ":enlarged";
+        }
+        // Spelled out only when on, so that features cached without it keep their key.
+        if c.subpixel && self.decoder != DenseDecoder::SuperPoint {
+            f += ":subpixel";
         }
         f + &self.enhancement()
     }

@@ -152,6 +152,11 @@ pub struct ExtractionConfig {
     /// changed no pose on strecha. Localization with it equals plain R2D2's within the
     /// seeds' spread on strecha and the synthetic scene.
     pub descriptor_score_rescaled: bool,
+    /// Refine each detection of the dense extractors (R2D2, DISK, XFeat) to sub-pixel
+    /// position on the detector's own score map ([`nms::refine_peak`]); descriptors are
+    /// read where they were (XFeat samples its grid at the refined position). Off by
+    /// default until it is measured on every set (issue 25).
+    pub subpixel: bool,
 }
 
 impl ExtractionConfig {
@@ -174,6 +179,7 @@ impl Default for ExtractionConfig {
             precision: Precision::Float32,
             descriptor_score: DescriptorScore::Reliability,
             descriptor_score_rescaled: true,
+            subpixel: false,
         }
     }
 }

@@ -105,15 +105,19 @@ fn sample<const N: usize>(rows: &[f32], grid: &Grid, gx: f32, gy: f32, weights: 
 /// one-channel grid of the network input's size; only its top-left `valid` = (width,
 /// height) (the image without padding) holds keypoints. The keypoint's `repeatability` is
 /// its heatmap value, its `reliability` the sampled reliability, its score their product.
-pub fn decode(heatmap: Grid, valid: (usize, usize), descriptors: Grid, reliability: Grid, max_keypoints: usize) -> Vec<(Keypoint, Vec<f32>)> {
+/// With `subpixel`, each peak is moved to the vertex of the heatmap's parabola through it
+/// ([`super::nms::refine_peak`]) and the grids are sampled there.
+pub fn decode(heatmap: Grid, valid: (usize, usize), descriptors: Grid, reliability: Grid, max_keypoints: usize, subpixel: bool) -> Vec<(Keypoint, Vec<f32>)> {
     let (input_width, input_height) = (heatmap.width, heatmap.height);
     let peaks = super::nms::local_maxima(heatmap.data, input_width, valid.0, valid.1, NMS_RADIUS, DETECTION_THRESHOLD);
     let reliability_rows = reliability.cell_rows();
-    let mut scored: Vec<(usize, usize, f32, f32, f32)> = peaks
+    let mut scored: Vec<(f32, f32, f32, f32, f32)> = peaks
         .into_iter()
         .filter(|p| p.2 > DETECTION_THRESHOLD)
         .map(|(x, y, heat)| {
-            let (gx, gy) = reliability.position(x as f32, y as f32, input_width, input_height);
+            let (dx, dy) = if subpixel { super::nms::refine_peak(heatmap.data, input_width, valid.0, valid.1, x, y) } else { (0.0, 0.0) };
+            let (x, y) = (x as f32 + dx, y as f32 + dy);
+            let (gx, gy) = reliability.position(x, y, input_width, input_height);
             let r = sample(&reliability_rows, &reliability, gx, gy, linear_weights, 0)[0];
             (x, y, heat * r, r, heat)
         })
@@ -124,9 +128,9 @@ pub fn decode(heatmap: Grid, valid: (usize, usize), descriptors: Grid, reliabili
     scored
         .into_iter()
         .map(|(x, y, score, r, heat)| {
-            let (gx, gy) = descriptors.position(x as f32, y as f32, input_width, input_height);
+            let (gx, gy) = descriptors.position(x, y, input_width, input_height);
             let d = sample(&descriptor_rows, &descriptors, gx, gy, cubic_weights, -1);
-            (Keypoint { x: x as f32, y: y as f32, scale: 1.0, score, reliability: r, repeatability: heat }, d)
+            (Keypoint { x, y, scale: 1.0, score, reliability: r, repeatability: heat }, d)
         })
         .collect()
 }
@@ -193,7 +197,7 @@ mod tests {
         }
         let descriptors = ramp(gw, gh);
         let heatmap = Grid { data: &heat, channels: 1, height: h, width: w };
-        let out = decode(heatmap, (56, 44), Grid { data: &descriptors, channels: 2, height: gh, width: gw }, Grid { data: &reliability, channels: 1, height: gh, width: gw }, 10);
+        let out = decode(heatmap, (56, 44), Grid { data: &descriptors, channels: 2, height: gh, width: gw }, Grid { data: &reliability, channels: 1, height: gh, width: gw }, 10, false);
         let at: Vec<(f32, f32)> = out.iter().map(|(k, _)| (k.x, k.y)).collect();
         assert_eq!(at, vec![(40.0, 20.0), (12.0, 10.0)], "the reliable peak first, the suppressed and padded ones gone");
         let (k, d) = &out[0];
@@ -201,6 +205,6 @@ mod tests {
         let grid = Grid { data: &descriptors, channels: 2, height: gh, width: gw };
         let expected = sample(&grid.cell_rows(), &grid, 40.0 * 8.0 / 63.0 - 0.5, 20.0 * 6.0 / 47.0 - 0.5, cubic_weights, -1);
         assert_eq!(d, &expected, "the descriptor grid read bicubically where grid_sample puts the keypoint");
-        assert_eq!(decode(heatmap, (56, 44), Grid { data: &descriptors, channels: 2, height: gh, width: gw }, Grid { data: &reliability, channels: 1, height: gh, width: gw }, 1).len(), 1);
+        assert_eq!(decode(heatmap, (56, 44), Grid { data: &descriptors, channels: 2, height: gh, width: gw }, Grid { data: &reliability, channels: 1, height: gh, width: gw }, 1, false).len(), 1);
     }
 }

@@ -59,6 +59,7 @@ mod tests {
                 min_pyramid_scale: 0.3,
                 pyramid_step: crate::features::R2D2_PYRAMID_STEP,
                 precision: Default::default(),
+                subpixel: false,
                 pairs: "auto".into(),
                 num_pairs: 0,
                 sfm_mode: crate::sfm::SfmMode::Incremental,

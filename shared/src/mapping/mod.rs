@@ -232,6 +232,7 @@ pub fn assemble_bundle(
         min_pyramid_scale: settings.extraction.min_pyramid_scale,
         pyramid_step: settings.extraction.pyramid_step,
         precision: settings.extraction.precision,
+        subpixel: settings.extraction.subpixel,
         pairs: settings.pairs.to_string(),
         num_pairs: pairs,
         sfm_mode: reconstruction.mode,
