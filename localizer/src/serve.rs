@@ -365,9 +365,13 @@ async fn localize(State(state): State<Arc<AppState>>, request: Request) -> Respo
     {
         let mut m = state.metrics.lock().unwrap_or_else(|p| p.into_inner());
         *m.by_status.entry(status.as_u16()).or_default() += 1;
-        m.latencies.push_back(seconds);
-        if m.latencies.len() > LATENCY_WINDOW {
-            m.latencies.pop_front();
+        // A request queued without waiting (202) took no time to answer: its latency
+        // would only pull the quantiles down.
+        if status != StatusCode::ACCEPTED {
+            m.latencies.push_back(seconds);
+            if m.latencies.len() > LATENCY_WINDOW {
+                m.latencies.pop_front();
+            }
         }
     }
     eprintln!("{} POST /localize {} bytes {} {:.1} ms {}", now(), length, status.as_u16(), seconds * 1e3, answer.name);
@@ -579,8 +583,8 @@ async fn metrics_handler(State(state): State<Arc<AppState>>) -> Response {
     for (status, n) in &m.by_status {
         out.push_str(&format!("semloc_requests_total{{status=\"{status}\"}} {n}\n"));
     }
-    let failures: u64 = m.by_status.iter().filter(|(s, _)| **s != 200).map(|(_, n)| n).sum();
-    out.push_str(&format!("# HELP semloc_failures_total Requests to POST /localize not answered 200.\n# TYPE semloc_failures_total counter\nsemloc_failures_total {failures}\n"));
+    let failures: u64 = m.by_status.iter().filter(|(s, _)| **s != 200 && **s != 202).map(|(_, n)| n).sum();
+    out.push_str(&format!("# HELP semloc_failures_total Requests to POST /localize answered neither 200 nor 202 (queued without waiting).\n# TYPE semloc_failures_total counter\nsemloc_failures_total {failures}\n"));
     let mut sorted: Vec<f64> = m.latencies.iter().copied().collect();
     sorted.sort_by(f64::total_cmp);
     out.push_str(&format!("# HELP semloc_request_duration_seconds Latency of POST /localize over the latest {LATENCY_WINDOW} requests.\n# TYPE semloc_request_duration_seconds summary\n"));
