@@ -6,6 +6,7 @@ use anyhow::{Context, Result};
 use serde::Serialize;
 
 use shared::bundle::MapCatalog;
+use shared::evaluation::quantile;
 use shared::geometry::Pose;
 use shared::localization::MapIndex;
 use shared::plan::{PlanFrame, UpSource};
@@ -67,11 +68,6 @@ pub struct PlanCamera {
 /// --poses`), or it was aligned to surveyed cameras or points (`mapper align`).
 fn surveyed(catalog: &MapCatalog) -> bool {
     catalog.config.sfm_mode == SfmMode::Triangulate || catalog.lineage.iter().any(|step| step.alignment.is_some())
-}
-
-/// The `q`-quantile of sorted values.
-fn quantile(sorted: &[f64], q: f64) -> Option<f64> {
-    (!sorted.is_empty()).then(|| sorted[((q * (sorted.len() - 1) as f64).round() as usize).min(sorted.len() - 1)])
 }
 
 fn hex(c: [u8; 3]) -> String {

@@ -352,8 +352,9 @@ fn query_name(given: Option<&str>) -> String {
     given.and_then(|n| std::path::Path::new(n).file_name()).map(|n| n.to_string_lossy().into_owned()).filter(|n| !n.is_empty() && n != "." && n != "..").unwrap_or_else(|| "query".into())
 }
 
-fn json_response(status: StatusCode, answer: &Answer) -> Response {
-    (status, [(header::CONTENT_TYPE, "application/json")], serde_json::to_string_pretty(answer).unwrap_or_default() + "\n").into_response()
+/// A JSON body: an [`Answer`], or the small objects of the other endpoints.
+fn json_response(status: StatusCode, body: &impl Serialize) -> Response {
+    (status, [(header::CONTENT_TYPE, "application/json")], serde_json::to_string_pretty(body).unwrap_or_default() + "\n").into_response()
 }
 
 async fn localize(State(state): State<Arc<AppState>>, request: Request) -> Response {
@@ -382,17 +383,13 @@ async fn localize(State(state): State<Arc<AppState>>, request: Request) -> Respo
             JobState::Waiting { ahead } => serde_json::json!({"id": id, "name": answer.name, "state": "waiting", "ahead": ahead}),
             _ => serde_json::json!({"id": id, "name": answer.name, "state": "running"}),
         };
-        return json_value(status, &body);
+        return json_response(status, &body);
     }
     json_response(status, &answer)
 }
 
 fn now() -> String {
     chrono::Utc::now().to_rfc3339_opts(chrono::SecondsFormat::Millis, true)
-}
-
-fn json_value(status: StatusCode, body: &serde_json::Value) -> Response {
-    (status, [(header::CONTENT_TYPE, "application/json")], serde_json::to_string_pretty(body).unwrap_or_default() + "\n").into_response()
 }
 
 /// The request's answer; with `wait` false, 202 and an answer holding only its id and
@@ -466,11 +463,11 @@ async fn localize_inner(state: &AppState, request: Request, wait: bool) -> (Stat
 
 /// A request's id from the path, or the answer to give for one that is not a number.
 fn parse_id(text: &str) -> std::result::Result<u64, Response> {
-    text.parse().map_err(|_| json_value(StatusCode::BAD_REQUEST, &serde_json::json!({"failure": format!("'{text}' is not a request id (the `id` of a POST /localize answer)")})))
+    text.parse().map_err(|_| json_response(StatusCode::BAD_REQUEST, &serde_json::json!({"failure": format!("'{text}' is not a request id (the `id` of a POST /localize answer)")})))
 }
 
 fn unknown_id(id: u64) -> Response {
-    json_value(StatusCode::NOT_FOUND, &serde_json::json!({"failure": format!("no request {id}: the server keeps the latest {KEPT_ANSWERS} answers since it started; send the image again")}))
+    json_response(StatusCode::NOT_FOUND, &serde_json::json!({"failure": format!("no request {id}: the server keeps the latest {KEPT_ANSWERS} answers since it started; send the image again")}))
 }
 
 /// The request named by the path and where it is now.
@@ -486,9 +483,9 @@ async fn job_handler(State(state): State<Arc<AppState>>, Path(id): Path<String>)
         Err(r) => return r,
     };
     let response = match state_now {
-        JobState::Waiting { ahead } => json_value(StatusCode::OK, &serde_json::json!({"id": id, "state": "waiting", "ahead": ahead})),
-        JobState::Running => json_value(StatusCode::OK, &serde_json::json!({"id": id, "state": "running"})),
-        JobState::Finished(f) => json_value(StatusCode::OK, &serde_json::json!({"id": id, "state": "finished", "status": f.status.as_u16(), "answer": f.answer})),
+        JobState::Waiting { ahead } => json_response(StatusCode::OK, &serde_json::json!({"id": id, "state": "waiting", "ahead": ahead})),
+        JobState::Running => json_response(StatusCode::OK, &serde_json::json!({"id": id, "state": "running"})),
+        JobState::Finished(f) => json_response(StatusCode::OK, &serde_json::json!({"id": id, "state": "finished", "status": f.status.as_u16(), "answer": f.answer})),
         JobState::Unknown => unknown_id(id),
     };
     eprintln!("{} GET /localize/{id} {}", now(), response.status().as_u16());
@@ -502,13 +499,13 @@ async fn matches_handler(State(state): State<Arc<AppState>>, Path(id): Path<Stri
         Err(r) => return r,
     };
     let response = match state_now {
-        JobState::Waiting { .. } | JobState::Running => json_value(StatusCode::CONFLICT, &serde_json::json!({"failure": format!("request {id} is not finished yet: ask again when GET /localize/{id} says finished")})),
+        JobState::Waiting { .. } | JobState::Running => json_response(StatusCode::CONFLICT, &serde_json::json!({"failure": format!("request {id} is not finished yet: ask again when GET /localize/{id} says finished")})),
         JobState::Unknown => unknown_id(id),
-        JobState::Finished(f) if f.matches.is_none() => json_value(StatusCode::NOT_FOUND, &serde_json::json!({"failure": format!("request {id} kept no candidate image, so there are no matches to draw")})),
+        JobState::Finished(f) if f.matches.is_none() => json_response(StatusCode::NOT_FOUND, &serde_json::json!({"failure": format!("request {id} kept no candidate image, so there are no matches to draw")})),
         JobState::Finished(f) => match tokio::task::spawn_blocking(move || draw_matches(&f)).await {
             Ok(Ok(png)) => ([(header::CONTENT_TYPE, "image/png"), (header::CACHE_CONTROL, "max-age=3600")], png).into_response(),
-            Ok(Err(e)) => json_value(StatusCode::INTERNAL_SERVER_ERROR, &serde_json::json!({"failure": format!("cannot draw the matches of request {id}: {e:#}")})),
-            Err(e) => json_value(StatusCode::INTERNAL_SERVER_ERROR, &serde_json::json!({"failure": format!("cannot draw the matches of request {id}: {e}")})),
+            Ok(Err(e)) => json_response(StatusCode::INTERNAL_SERVER_ERROR, &serde_json::json!({"failure": format!("cannot draw the matches of request {id}: {e:#}")})),
+            Err(e) => json_response(StatusCode::INTERNAL_SERVER_ERROR, &serde_json::json!({"failure": format!("cannot draw the matches of request {id}: {e}")})),
         },
     };
     eprintln!("{} GET /localize/{id}/matches.png {}", now(), response.status().as_u16());
@@ -589,8 +586,7 @@ async fn metrics_handler(State(state): State<Arc<AppState>>) -> Response {
     sorted.sort_by(f64::total_cmp);
     out.push_str(&format!("# HELP semloc_request_duration_seconds Latency of POST /localize over the latest {LATENCY_WINDOW} requests.\n# TYPE semloc_request_duration_seconds summary\n"));
     for q in [0.5, 0.9, 0.99] {
-        if !sorted.is_empty() {
-            let v = sorted[((q * (sorted.len() - 1) as f64).round() as usize).min(sorted.len() - 1)];
+        if let Some(v) = shared::evaluation::quantile(&sorted, q) {
             out.push_str(&format!("semloc_request_duration_seconds{{quantile=\"{q}\"}} {v:.6}\n"));
         }
     }

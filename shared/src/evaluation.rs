@@ -89,6 +89,12 @@ pub fn median(mut v: Vec<f64>) -> f64 {
     }
 }
 
+/// The `q`-quantile of values sorted ascending: the nearest rank, no interpolation;
+/// `None` when empty.
+pub fn quantile(sorted: &[f64], q: f64) -> Option<f64> {
+    (!sorted.is_empty()).then(|| sorted[((q * (sorted.len() - 1) as f64).round() as usize).min(sorted.len() - 1)])
+}
+
 /// Parses thresholds written `"0.25,2;0.5,5;5,10"` (metres,degrees pairs).
 pub fn parse_thresholds(text: &str) -> Option<Vec<(f64, f64)>> {
     text.split(';')

@@ -170,7 +170,7 @@ fn the_server_answers_as_localizer_query_under_load_and_bad_input() {
         v.sort_by(f64::total_cmp);
         v
     };
-    let pct = |v: &[f64], q: f64| v[((q * (v.len() - 1) as f64).round() as usize).min(v.len() - 1)];
+    let pct = |v: &[f64], q: f64| shared::evaluation::quantile(v, q).expect("latencies were measured");
     println!("status histogram: {histogram:?}");
     println!("latency of all 200 (ms): p50 {:.1}, p90 {:.1}, p99 {:.1}", pct(&all, 0.5), pct(&all, 0.9), pct(&all, 0.99));
     println!("latency of the 20 good queries under load (ms, queueing included): p50 {:.1}, p90 {:.1}", pct(&good_latency, 0.5), pct(&good_latency, 0.9));

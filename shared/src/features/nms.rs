@@ -46,9 +46,10 @@ pub fn local_maxima(
 
 /// The sub-pixel offset of the peak at integer `(x, y)` of a score map (row length
 /// `width`, valid region `valid_width` x `valid_height`): on each axis, the vertex of the
-/// parabola through the peak and its two neighbours, `(s[-1] - s[+1]) / (2 (s[-1] - 2 s[0]
-/// + s[+1]))`, clamped to half a pixel. An axis on the map's border, or where the three
-/// values do not curve down (a plateau), keeps the integer position.
+/// parabola through the peak and its two neighbours,
+/// `(s[-1] - s[+1]) / (2 (s[-1] - 2 s[0] + s[+1]))`, clamped to half a pixel. An axis on
+/// the map's border, or where the three values do not curve down (a plateau), keeps the
+/// integer position.
 pub fn refine_peak(map: &[f32], width: usize, valid_width: usize, valid_height: usize, x: usize, y: usize) -> (f32, f32) {
     let at = |xx: usize, yy: usize| map[yy * width + xx];
     let vertex = |before: f32, peak: f32, after: f32| {
