@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# The benchmark suite: PnP beside COLMAP's, MMA of the extractors, end-to-end query speed
+# The benchmark suite: PnP beside COLMAP's, MMA of the extractors, keypoint repeatability
+# on the synthetic street (integer and sub-pixel keypoints), end-to-end query speed
 # per stage (sacre_coeur and the synthetic scene, longest side 640 and 1024, top-K 5, 10,
 # 20), float against INT8 per network and the profiles end to end (accurate, int8, fast
 # and fast at 1024 px: builds, queries and serve's p50 on Herz-Jesus-P25:
@@ -41,6 +42,10 @@ done_section pnp
 section "MMA of the extractors (tests/benches/mma.rs)"
 (cd "$root" && MMA_OUT="$out/mma" cargo bench -q -p integration-tests --bench mma) > "$out/mma.txt"
 done_section mma
+
+section "keypoint repeatability on the synthetic street (tests/benches/repeatability.rs)"
+(cd "$root" && REPEATABILITY_OUT="$out/repeatability" cargo bench -q -p integration-tests --bench repeatability) > "$out/repeatability.txt"
+done_section repeatability
 
 section "PyTorch comparison"
 if "$root/.venv/bin/python" -c "import torch" 2> /dev/null || python3 -c "import torch" 2> /dev/null; then

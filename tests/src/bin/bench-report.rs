@@ -1,7 +1,7 @@
 //! `bench-report OUT_DIR`: turns what `scripts/benchmark.sh` measured under OUT_DIR into
-//! OUT_DIR/report.md with PNG plots beside it (PnP against COLMAP, MMA, per-stage query
-//! times, recall curves of the ablation, map scaling, city-scale maps, and the `--viz`
-//! pictures).
+//! OUT_DIR/report.md with PNG plots beside it (PnP against COLMAP, MMA, keypoint
+//! repeatability, per-stage query times, recall curves of the ablation, map scaling,
+//! city-scale maps, and the `--viz` pictures).
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -159,8 +159,14 @@ fn pnp_section(out: &Path, md: &mut String) -> Result<()> {
 
 fn mma_section(out: &Path, md: &mut String) -> Result<()> {
     let table = read_text(&out.join("mma/mma.md"))?;
-    let _ = writeln!(md, "## Mean matching accuracy\n\n`cargo bench -p shared --bench mma`: image pairs from ../shared/data under random homographies and photometric changes, at 640 px.\n");
+    let _ = writeln!(md, "## Mean matching accuracy\n\n`cargo bench -p integration-tests --bench mma`: image pairs from ../shared/data under random homographies and photometric changes, at 640 px.\n");
     let _ = writeln!(md, "![MMA](mma/mma.png)\n\n{table}\n");
+    Ok(())
+}
+
+fn repeatability_section(out: &Path, md: &mut String) -> Result<()> {
+    let table = read_text(&out.join("repeatability/repeatability.md"))?;
+    let _ = writeln!(md, "## Keypoint repeatability\n\n`cargo bench -p integration-tests --bench repeatability`: each extractor's keypoints with integer and sub-pixel positions, carried between views of the synthetic street by its exact geometry.\n\n{table}\n");
     Ok(())
 }
 
@@ -562,9 +568,10 @@ fn run(out: &Path) -> Result<()> {
         let parts: Vec<String> = times.lines().map(|l| format!("{l} s")).collect();
         let _ = writeln!(md, "Suite sections: {}.\n", parts.join(", "));
     }
-    let sections: [(&str, Section); 9] = [
+    let sections: [(&str, Section); 10] = [
         ("PnP", pnp_section),
         ("MMA", mma_section),
+        ("repeatability", repeatability_section),
         ("speed", speed_section),
         ("precision and profiles", profiles_section),
         ("ablation", ablation_section),
