@@ -22,6 +22,7 @@ use std::time::Instant;
 
 use data_samples::{build_scene, render_ss, CarSet, Lighting, Options, World};
 use nalgebra::Vector3;
+use shared::evaluation::accuracy_at;
 use shared::features::{build_extractors, ExtractionConfig, FeatureSet};
 use shared::model_runtime::ModelCatalog;
 
@@ -111,22 +112,22 @@ fn main() {
             let label = format!("{name}{}", if subpixel { " subpixel" } else { "" });
             println!("extracted {label} on {} views in {:.1} s", views.len(), t.elapsed().as_secs_f64());
             let keypoints = features.iter().map(|f| f.keypoints.len()).sum::<usize>() as f64 / features.len() as f64;
+            // Each pair's errors (both directions), computed once for its category and "all".
+            let per_pair: Vec<(&str, Vec<f64>)> = pairs
+                .iter()
+                .map(|&(c, a, b)| {
+                    let mut e = carried_errors(views[a], &features[a], views[b], &features[b], &worlds);
+                    e.extend(carried_errors(views[b], &features[b], views[a], &features[a], &worlds));
+                    (c, e)
+                })
+                .collect();
             for category in ["map to next map view", "query to nearest map view", "all"] {
-                let mut errors = Vec::new();
-                let mut count = 0;
-                for &(c, a, b) in &pairs {
-                    if category != "all" && c != category {
-                        continue;
-                    }
-                    count += 1;
-                    errors.extend(carried_errors(views[a], &features[a], views[b], &features[b], &worlds));
-                    errors.extend(carried_errors(views[b], &features[b], views[a], &features[a], &worlds));
-                }
-                let share = |e: f64| errors.iter().filter(|&&d| d <= e).count() as f64 / errors.len().max(1) as f64;
+                let chosen: Vec<&Vec<f64>> = per_pair.iter().filter(|(c, _)| category == "all" || *c == category).map(|(_, e)| e).collect();
+                let errors: Vec<f64> = chosen.iter().flat_map(|e| e.iter().copied()).collect();
                 let repeated: Vec<f64> = errors.iter().copied().filter(|&d| d <= 3.0).collect();
                 let mean = repeated.iter().sum::<f64>() / repeated.len().max(1) as f64;
-                let shares: Vec<String> = THRESHOLDS.iter().map(|&e| format!("{:.3}", share(e))).collect();
-                md += &format!("| {label} ({category}) | {keypoints:.0} | {count} | {} | {} | {mean:.3} |\n", errors.len(), shares.join(" | "));
+                let shares: Vec<String> = accuracy_at(&errors, &THRESHOLDS).iter().map(|s| format!("{s:.3}")).collect();
+                md += &format!("| {label} ({category}) | {keypoints:.0} | {} | {} | {} | {mean:.3} |\n", chosen.len(), errors.len(), shares.join(" | "));
             }
         }
     }
