@@ -119,8 +119,8 @@ pub fn run(a: EvalArgs<'_>) -> Result<()> {
         writeln!(out, "({m:.2} {unit}, {d:.1} deg): {r}%")?;
     }
     let total = runs[0].total;
-    let largest = over(&|e| e.max_position_error_m, 4);
-    writeln!(out, "median errors: {position} {unit}, {rotation} deg (largest position error {largest} {unit}); {missing} of {total} missing")?;
+    let (largest, rms) = (over(&|e| e.max_position_error_m, 4), over(&|e| e.rms_position_error_m, 4));
+    writeln!(out, "median errors: {position} {unit}, {rotation} deg (largest position error {largest} {unit}, root mean square {rms} {unit}); {missing} of {total} missing")?;
     if let Some(a) = alignment {
         writeln!(
             out,

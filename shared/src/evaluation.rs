@@ -67,11 +67,16 @@ pub struct PoseEvaluation {
     pub median_rotation_error_deg: f64,
     /// The largest position error of a localized query; NaN when none.
     pub max_position_error_m: f64,
+    /// The root mean square of the localized queries' position errors; NaN when none.
+    /// Over a handful of queries the median is whichever query falls in the middle (on
+    /// strecha Herz-Jesus-P25 one query of eight moving by 3 mm moved it by 1 mm); this
+    /// weighs every query.
+    pub rms_position_error_m: f64,
     /// Ground-truth queries without an estimate (they count as failures).
     pub missing: usize,
     pub total: usize,
     /// Per query: (position error m, rotation error deg), for those localized.
-    #[serde(skip)]
+    #[serde(rename = "per_query")]
     pub errors: BTreeMap<String, (f64, f64)>,
 }
 
@@ -129,6 +134,7 @@ pub fn evaluate_poses(estimates: &BTreeMap<String, Pose>, ground_truth: &BTreeMa
         median_position_error_m: median(errors.values().map(|e| e.0).collect()),
         median_rotation_error_deg: median(errors.values().map(|e| e.1).collect()),
         max_position_error_m: errors.values().map(|e| e.0).fold(f64::NAN, f64::max),
+        rms_position_error_m: if errors.is_empty() { f64::NAN } else { (errors.values().map(|e| e.0 * e.0).sum::<f64>() / errors.len() as f64).sqrt() },
         missing: total - errors.len(),
         total,
         errors,
@@ -155,6 +161,11 @@ mod tests {
         assert!((ev.recall[1].fraction - 2.0 / 3.0).abs() < 1e-12);
         assert!((ev.median_position_error_m - 0.15).abs() < 1e-12);
         assert!((ev.max_position_error_m - 0.3).abs() < 1e-12);
+        // sqrt((0^2 + 0.3^2) / 2)
+        assert!((ev.rms_position_error_m - 0.3 / 2f64.sqrt()).abs() < 1e-12);
+        let json = serde_json::to_value(&ev).unwrap();
+        assert_eq!(json["per_query"]["b"][0].as_f64(), Some(0.3), "{json}");
+        assert!(json["per_query"].get("zzz").is_none() && json["per_query"].get("c").is_none());
         assert!(parse_thresholds("0.25;2").is_none());
         assert!(parse_thresholds("a,b").is_none());
     }
