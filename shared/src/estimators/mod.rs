@@ -42,4 +42,4 @@ pub use p3p::p3p;
 pub use pnp::{estimate_absolute_pose, AbsolutePoseEstimator, PoseHypothesis};
 pub use ransac::{evaluate_model, ransac, required_iterations, Estimator, RansacOptions, RansacReport, Scoring};
 pub use similarity::{estimate_similarity, SimilarityEstimator};
-pub use refine::{mean_reprojection_error, refine_pose, refine_pose_weighted, refine_pose_with, RefineOptions, RobustLoss};
+pub use refine::{mean_reprojection_error, refine_pose, refine_pose_with, RefineOptions, RobustLoss};

@@ -132,12 +132,12 @@ impl Estimator for AbsolutePoseEstimator<'_> {
 
     fn estimate_nonminimal(&self, inliers: &[usize], initial: &PoseHypothesis) -> Option<PoseHypothesis> {
         let opts = RefineOptions { max_iterations: LO_REFINE_ITERATIONS, loss: RobustLoss::Trivial };
-        Some(PoseHypothesis::new(refine_pose_indexed(self.camera, self.pixels, self.points, None, inliers, &initial.pose, &opts)))
+        Some(PoseHypothesis::new(refine_pose_indexed(self.camera, self.pixels, self.points, inliers, &initial.pose, &opts)))
     }
 
     fn refine_final(&self, inliers: &[usize], initial: &PoseHypothesis) -> Option<PoseHypothesis> {
         let opts = RefineOptions { max_iterations: FINAL_REFINE_ITERATIONS, loss: RobustLoss::Trivial };
-        Some(PoseHypothesis::new(refine_pose_indexed(self.camera, self.pixels, self.points, None, inliers, &initial.pose, &opts)))
+        Some(PoseHypothesis::new(refine_pose_indexed(self.camera, self.pixels, self.points, inliers, &initial.pose, &opts)))
     }
 
     #[inline]

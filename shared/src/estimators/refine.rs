@@ -88,18 +88,7 @@ pub fn refine_pose(camera: &Camera, pixels: &[(f64, f64)], points: &[Vector3<f64
 pub fn refine_pose_with(camera: &Camera, pixels: &[(f64, f64)], points: &[Vector3<f64>], initial: &Pose, opts: &RefineOptions) -> Pose {
     let n = pixels.len().min(points.len());
     let all: Vec<usize> = (0..n).collect();
-    refine_pose_indexed(camera, pixels, points, None, &all, initial, opts)
-}
-
-/// [`refine_pose_with`] where pixel `i` is known to within `sigmas[i]` (relative: 1 for
-/// the most precise): each residual is divided by its sigma, the maximum-likelihood pose
-/// for independent Gaussian pixel noise of those spreads, and the robust loss applies to
-/// the divided residual (its scale is in pixels of sigma 1). A keypoint found on a
-/// pyramid level k times coarser than another is k times less precise.
-pub fn refine_pose_weighted(camera: &Camera, pixels: &[(f64, f64)], points: &[Vector3<f64>], sigmas: &[f64], initial: &Pose, opts: &RefineOptions) -> Pose {
-    let n = pixels.len().min(points.len()).min(sigmas.len());
-    let all: Vec<usize> = (0..n).collect();
-    refine_pose_indexed(camera, pixels, points, Some(sigmas), &all, initial, opts)
+    refine_pose_indexed(camera, pixels, points, &all, initial, opts)
 }
 
 /// Mean Euclidean pixel reprojection error of `pose` over the correspondences; infinite if
@@ -143,26 +132,23 @@ fn project_with_jacobian(camera: &Camera, xc: &Vector3<f64>) -> Option<(Vector2<
     Some((p, dpix * duv))
 }
 
-/// Total robust cost, each squared residual times its `inverse_variance`; infinite if a
-/// participating point is behind the camera.
-fn total_cost(camera: &Camera, pixels: &[(f64, f64)], points: &[Vector3<f64>], inverse_variance: &[f64], idx: &[usize], r: &Matrix3<f64>, t: &Vector3<f64>, loss: RobustLoss) -> f64 {
+/// Total robust cost; infinite if a participating point is behind the camera.
+fn total_cost(camera: &Camera, pixels: &[(f64, f64)], points: &[Vector3<f64>], idx: &[usize], r: &Matrix3<f64>, t: &Vector3<f64>, loss: RobustLoss) -> f64 {
     let mut cost = 0.0;
     for &i in idx {
         match camera.project(&(r * points[i] + t)) {
-            Some(p) => cost += loss.rho(inverse_variance[i] * ((p.x - pixels[i].0).powi(2) + (p.y - pixels[i].1).powi(2))),
+            Some(p) => cost += loss.rho((p.x - pixels[i].0).powi(2) + (p.y - pixels[i].1).powi(2)),
             None => return f64::INFINITY,
         }
     }
     cost
 }
 
-/// The refinement on the correspondences `indices` (each below both lengths, and below
-/// that of `sigmas` when given: see [`refine_pose_weighted`]).
+/// The refinement on the correspondences `indices` (each below both lengths).
 pub(crate) fn refine_pose_indexed(
     camera: &Camera,
     pixels: &[(f64, f64)],
     points: &[Vector3<f64>],
-    sigmas: Option<&[f64]>,
     indices: &[usize],
     initial: &Pose,
     opts: &RefineOptions,
@@ -182,11 +168,7 @@ pub(crate) fn refine_pose_indexed(
         return *initial;
     }
     let loss = opts.loss;
-    let inverse_variance: Vec<f64> = match sigmas {
-        Some(s) => (0..pixels.len()).map(|i| s.get(i).map_or(1.0, |&v| if v > 0.0 && v.is_finite() { 1.0 / (v * v) } else { 1.0 })).collect(),
-        None => vec![1.0; pixels.len()],
-    };
-    let mut cost = total_cost(camera, pixels, points, &inverse_variance, &idx, &r, &t, loss);
+    let mut cost = total_cost(camera, pixels, points, &idx, &r, &t, loss);
     if !cost.is_finite() {
         return *initial;
     }
@@ -204,8 +186,7 @@ pub(crate) fn refine_pose_indexed(
             let xc = xr + t;
             let Some((p, jp)) = project_with_jacobian(camera, &xc) else { continue };
             let (r0, r1) = (p.x - pixels[i].0, p.y - pixels[i].1);
-            let iv = inverse_variance[i];
-            let w = iv * loss.weight(iv * (r0 * r0 + r1 * r1));
+            let w = loss.weight(r0 * r0 + r1 * r1);
             // d x_cam / d(omega, dt) = [-[xr]_x | I].
             let jr = jp * Matrix3::new(0.0, xr.z, -xr.y, -xr.z, 0.0, xr.x, xr.y, -xr.x, 0.0);
             let j0 = [jr[(0, 0)], jr[(0, 1)], jr[(0, 2)], jp[(0, 0)], jp[(0, 1)], jp[(0, 2)]];
@@ -240,7 +221,7 @@ pub(crate) fn refine_pose_indexed(
             let q_new = UnitQuaternion::new_normalize((UnitQuaternion::from_scaled_axis(omega) * q).into_inner());
             let r_new = q_new.to_rotation_matrix().into_inner();
             let t_new = t + dt;
-            let new_cost = total_cost(camera, pixels, points, &inverse_variance, &idx, &r_new, &t_new, loss);
+            let new_cost = total_cost(camera, pixels, points, &idx, &r_new, &t_new, loss);
             if new_cost < cost {
                 converged = cost - new_cost <= 1e-10 * cost || (omega.norm() < 1e-14 && dt.norm() <= 1e-14 * (1.0 + t.norm()));
                 q = q_new;
@@ -321,40 +302,6 @@ mod tests {
         assert!(cauchy.rotation_error_deg(&s.pose) < plain.rotation_error_deg(&s.pose));
         assert!(cauchy.rotation_error_deg(&s.pose) < 0.1, "{}", cauchy.rotation_error_deg(&s.pose));
         assert!(huber.rotation_error_deg(&s.pose) < plain.rotation_error_deg(&s.pose));
-    }
-
-    #[test]
-    fn weighting_by_the_pixels_spread_beats_plain_least_squares_on_mixed_noise() {
-        // A third of the pixels 0.5 px noisy, the rest 4 px (a fine and a coarse pyramid
-        // level): dividing each residual by its spread is the maximum-likelihood pose,
-        // and closer to the truth than the plain one over many scenes.
-        let mut rng = ChaCha8Rng::seed_from_u64(25);
-        let cam = &cameras()[1];
-        let (mut plain_sum, mut weighted_sum, mut weighted_wins) = (0.0, 0.0, 0);
-        let trials = 40;
-        for _ in 0..trials {
-            let mut s = scene(&mut rng, cam, 150, 0.0, 0.0);
-            let sigmas: Vec<f64> = (0..s.pixels.len()).map(|i| if i % 3 == 0 { 0.5 } else { 4.0 }).collect();
-            for (p, &sigma) in s.pixels.iter_mut().zip(&sigmas) {
-                let noise = rand_distr::Normal::new(0.0, sigma).unwrap();
-                p.0 += rand_distr::Distribution::sample(&noise, &mut rng);
-                p.1 += rand_distr::Distribution::sample(&noise, &mut rng);
-            }
-            let start = perturb(&mut rng, &s.pose, 0.5, 0.05);
-            let plain = refine_pose(cam, &s.pixels, &s.points, &start, 50).position_error(&s.pose);
-            let weighted = refine_pose_weighted(cam, &s.pixels, &s.points, &sigmas, &start, &RefineOptions { max_iterations: 50, loss: RobustLoss::Trivial }).position_error(&s.pose);
-            plain_sum += plain;
-            weighted_sum += weighted;
-            weighted_wins += (weighted < plain) as usize;
-        }
-        assert!(weighted_sum < 0.7 * plain_sum, "mean position error weighted {} plain {}", weighted_sum / trials as f64, plain_sum / trials as f64);
-        assert!(weighted_wins > trials * 2 / 3, "{weighted_wins} of {trials}");
-        // Equal spreads: the same pose as the plain refinement.
-        let s = scene(&mut rng, cam, 80, 0.0, 1.0);
-        let start = perturb(&mut rng, &s.pose, 0.5, 0.05);
-        let plain = refine_pose(cam, &s.pixels, &s.points, &start, 50);
-        let equal = refine_pose_weighted(cam, &s.pixels, &s.points, &vec![1.0; 80], &start, &RefineOptions { max_iterations: 50, loss: RobustLoss::Trivial });
-        assert!(plain.position_error(&equal) < 1e-9 * s.mean_depth && plain.rotation_error_deg(&equal) < 1e-7);
     }
 
     #[test]

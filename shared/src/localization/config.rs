@@ -104,11 +104,6 @@ pub struct LocalizerConfig {
     /// The precision of the query's networks: `float32`, or `int8` for the INT8 variants
     /// the models directory has (`scripts/quantize_models.py`; float where it has none).
     pub network_precision: Precision,
-    /// The longest side of the copy of the query that the local feature extractors see;
-    /// unset, the map's `max_image_size`. A map may be described at a larger size than
-    /// its queries (its points triangulated from finer keypoints, the queries as fast as
-    /// before); the segmentation, depth and global descriptor networks keep the map's sizes.
-    pub query_max_image_size: Option<u32>,
     /// R2D2's pyramid for queries: the smallest level (1 for one scale) and the factor
     /// between levels; unset, the map's.
     pub query_min_pyramid_scale: Option<f32>,
@@ -116,11 +111,6 @@ pub struct LocalizerConfig {
     /// The longest side of the copy of the query the segmentation network labels; unset,
     /// the map's.
     pub query_segmentation_max_image_size: Option<u32>,
-    /// The final refinement divides each inlier's residual by the spread of its query
-    /// keypoint's position, the keypoint's scale relative to the finest among the
-    /// inliers ([`crate::estimators::refine_pose_weighted`]): R2D2 finds two thirds of
-    /// its keypoints on pyramid levels 1.2 to 2.8 times coarser than its finest.
-    pub scale_weighted_refinement: bool,
 }
 
 impl Default for LocalizerConfig {
@@ -152,11 +142,9 @@ impl Default for LocalizerConfig {
             focal_tolerance: 0.0,
             weighted_sampling: true,
             network_precision: Precision::Float32,
-            query_max_image_size: None,
             query_min_pyramid_scale: None,
             query_pyramid_step: None,
             query_segmentation_max_image_size: None,
-            scale_weighted_refinement: false,
         }
     }
 }

@@ -128,7 +128,7 @@ pub fn localize(
 
     let t = Instant::now();
     // Pixel thresholds are given at the resolution the query's features were found at.
-    let ransac = config.pnp_ransac(crate::image::resize_factor(camera.width, camera.height, models.feature_image_size));
+    let ransac = config.pnp_ransac(crate::image::resize_factor(camera.width, camera.height, map.catalog.config.max_image_size));
     let (with_matches, without_matches): (Vec<usize>, Vec<usize>) = kept.iter().partition(|&&c| !found.per_candidate[c].is_empty());
     let with_dcv = on(Stage::Dcv) && outputs.depth.is_some() && depth_rules.active;
     let need_poses = on(Stage::Cluster) || with_dcv;
@@ -166,7 +166,6 @@ pub fn localize(
     let t = Instant::now();
     let pool = correspondences::pool_correspondences(&per_candidate, &clustering.used);
     report.counts.pooled = pool.len();
-    let keypoint_scales: Option<Vec<f64>> = config.scale_weighted_refinement.then(|| pool.iter().map(|m| outputs.features[m.extractor].keypoints[m.query_keypoint].scale as f64).collect());
     details.features = outputs.features;
     details.depth = outputs.depth;
     if pool.len() < config.min_inliers.max(4) {
@@ -194,7 +193,7 @@ pub fn localize(
     report.timings_ms.insert("ransac".into(), ms(t));
     report.counts.ransac_inliers = estimate.result.inliers.iter().filter(|&&inlier| inlier).count();
 
-    let checked = pose::final_pose(camera, &pool, &estimate.result, &ransac, keypoint_scales.as_deref());
+    let checked = pose::final_pose(camera, &pool, &estimate.result, &ransac);
     report.counts.final_inliers = checked.inliers.len();
     report.mean_reprojection_error_px = Some(checked.mean_reprojection_error);
     if checked.inliers.len() < config.min_inliers {

@@ -38,10 +38,6 @@ pub struct QueryModels {
     pub cache: Option<NetworkOutputCache>,
     /// The networks that run, with the variant of each (for reports).
     pub records: Vec<ModelRecord>,
-    /// The longest side of the copy the local features are found on (the map's, unless
-    /// [`LocalizerConfig::query_max_image_size`] says otherwise): pixel thresholds of the
-    /// query's matches are given at that resolution.
-    pub feature_image_size: u32,
 }
 
 /// The map's extractors a query runs (indices into the map's `extractors`, in the map's
@@ -70,12 +66,10 @@ impl QueryModels {
     pub fn for_map(bundle: &MapCatalog, catalog: Option<&ModelCatalog>, config: &LocalizerConfig, with_depth: bool, cache: Option<NetworkOutputCache>) -> Result<Self> {
         let c = &bundle.config;
         let extraction = ExtractionConfig {
-            max_image_size: config.query_max_image_size.unwrap_or(c.max_image_size),
             min_pyramid_scale: config.query_min_pyramid_scale.unwrap_or(c.min_pyramid_scale),
             pyramid_step: config.query_pyramid_step.unwrap_or(c.pyramid_step),
             precision: config.network_precision,
-            // The segmentation keeps the map's size when only the local features' changes.
-            segmentation_max_image_size: config.query_segmentation_max_image_size.or(c.segmentation_max_image_size).or(config.query_max_image_size.map(|_| c.max_image_size)),
+            segmentation_max_image_size: config.query_segmentation_max_image_size.or(c.segmentation_max_image_size),
             ..c.extraction()
         };
         let (map_extractors, extractor_note) = select_map_extractors(&bundle.extractors, &config.extractors);
@@ -99,8 +93,7 @@ impl QueryModels {
             }
             _ => None,
         };
-        // Depth and global descriptors at the map's size, whatever size the local features take.
-        let (size, precision) = (c.max_image_size, extraction.precision);
+        let (size, precision) = (extraction.max_image_size, extraction.precision);
         let recorded = |task: Task| bundle.models.iter().find(|m| m.task == task.as_str());
         let segmenter = match (catalog, recorded(Task::SemanticSegmentation)) {
             (Some(c), Some(m)) => Segmenter::from_catalog(c, Some(&m.name), extraction.segmentation_image_size(), precision)?,
@@ -139,7 +132,7 @@ impl QueryModels {
                 records.push(record);
             }
         }
-        Ok(QueryModels { extractors, map_extractors, retrieval_extractor, extractor_note, segmenter, depth, global, cache, records, feature_image_size: extraction.max_image_size })
+        Ok(QueryModels { extractors, map_extractors, retrieval_extractor, extractor_note, segmenter, depth, global, cache, records })
     }
 
     /// How each extractor's descriptors are matched, in the order of `extractors`.

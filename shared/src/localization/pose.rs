@@ -6,7 +6,7 @@ use nalgebra::Vector3;
 use super::correspondences::Correspondence;
 use super::LocalizerConfig;
 use crate::camera::Camera;
-use crate::estimators::{estimate_absolute_pose, focal_search_ranges, mean_reprojection_error, refine_pose_weighted, refine_pose_with, search_distortion, search_focal, RansacOptions, RansacReport, RefineOptions, RobustLoss, Scoring};
+use crate::estimators::{estimate_absolute_pose, focal_search_ranges, mean_reprojection_error, refine_pose_with, search_distortion, search_focal, RansacOptions, RansacReport, RefineOptions, RobustLoss, Scoring};
 use crate::geometry::Pose;
 
 /// Smallest reduction ratio mu of weighted RANSAC: no match's threshold shrinks below
@@ -66,21 +66,12 @@ const FINAL_REFINE_ITERATIONS: usize = 100;
 
 /// The final pose: the pooled RANSAC's, refined on its inliers with a Cauchy loss of
 /// [`FINAL_CAUCHY_SCALE`] x e_t (`ransac.max_error_px`), with the inliers and their mean
-/// reprojection error. With `keypoint_scales` (per pool correspondence, its query
-/// keypoint's scale), each residual is divided by its keypoint's scale relative to the
-/// finest inlier's ([`refine_pose_weighted`]).
-pub fn final_pose(camera: &Camera, pool: &[Correspondence], estimate: &RansacReport<Pose>, ransac: &RansacOptions, keypoint_scales: Option<&[f64]>) -> FinalPose {
+/// reprojection error.
+pub fn final_pose(camera: &Camera, pool: &[Correspondence], estimate: &RansacReport<Pose>, ransac: &RansacOptions) -> FinalPose {
     let inliers: Vec<usize> = (0..pool.len()).filter(|&i| estimate.inliers[i]).collect();
     let (pixels, points): (Vec<(f64, f64)>, Vec<Vector3<f64>>) = inliers.iter().map(|&i| (pool[i].pixel, pool[i].point)).unzip();
     let opts = RefineOptions { max_iterations: FINAL_REFINE_ITERATIONS, loss: RobustLoss::Cauchy(FINAL_CAUCHY_SCALE * ransac.max_error_px) };
-    let pose = match keypoint_scales {
-        Some(scales) => {
-            let finest = inliers.iter().map(|&i| scales[i]).filter(|s| *s > 0.0).fold(f64::INFINITY, f64::min);
-            let sigmas: Vec<f64> = inliers.iter().map(|&i| if finest.is_finite() { scales[i] / finest } else { 1.0 }).collect();
-            refine_pose_weighted(camera, &pixels, &points, &sigmas, &estimate.model, &opts)
-        }
-        None => refine_pose_with(camera, &pixels, &points, &estimate.model, &opts),
-    };
+    let pose = refine_pose_with(camera, &pixels, &points, &estimate.model, &opts);
     FinalPose { pose, mean_reprojection_error: mean_reprojection_error(camera, &pixels, &points, &pose), inliers }
 }
 
