@@ -24,7 +24,8 @@
 # little from run to run, so comparisons of localizer settings are fairer on one set).
 #
 # --features and --mapper-args describe the folds' maps (the reference reconstruction of all
-# 10 is always r2d2+disk, so that every method is judged against the same pseudo ground truth).
+# 10 is always r2d2+disk with integer keypoints, as before issue 25 made sub-pixel ones the
+# default, so that every method is judged against the same pseudo ground truth).
 # --reference sift judges against a reconstruction that shares no feature with any
 # extractor of the toolkit instead: plain COLMAP SIFT (scripts/colmap_sift_reference.py);
 # the r2d2+disk reference favours r2d2+disk folds, whose maps are built from the same
@@ -70,7 +71,7 @@ mkdir -p "$work"
 common=(--models "$models" --cache "$work/network_outputs.sqlite" --quiet)
 tag="$(echo "$features $mapper_args" | tr -c 'A-Za-z0-9,\n' '_')"
 
-[ "$reuse" = 1 ] && [ -f "$work/full.db" ] || "$bin/mapper" build --images "$images" --out "$work/full.db" --features r2d2,disk --max-image-size "${size:-1024}" "${common[@]}"
+[ "$reuse" = 1 ] && [ -f "$work/full.db" ] || "$bin/mapper" build --images "$images" --out "$work/full.db" --features r2d2,disk --max-image-size "${size:-1024}" --subpixel false "${common[@]}"
 "$bin/mapper" export-poses "$work/full.db" --out "$work/full_poses.txt"
 case "$reference" in
   r2d2) truth="$work/full_poses.txt" ;;
@@ -107,7 +108,15 @@ localize_fold() {
   local fold="$1" out="$2"; shift 2
   "$bin/localizer" query --map "$fold/map_$tag.db" --images "$fold/query" --out "$out" --cache "$work/network_outputs.sqlite" \
     --models "$models" --report "${out%.txt}.json" ${query_intrinsics[@]+"${query_intrinsics[@]}"} ${LOCALIZER_ARGS:-} --quiet "$@"
-  "$bin/localizer" eval --poses "$out" --gt "$truth" --align-to-map "$fold/map_$tag.db" --relative --thresholds "0.02,2" --json \
+  local judged
+  # A map that shares fewer than 3 registered images with the reference cannot be
+  # brought into its frame: its fold counts as not localized.
+  if ! judged="$("$bin/localizer" eval --poses "$out" --gt "$truth" --align-to-map "$fold/map_$tag.db" --relative --thresholds "0.02,2" --json)"; then
+    echo "leave_one_out.sh: $(basename "$fold"): its map cannot be aligned to the reference; the fold counts as not localized" >&2
+    echo "nan nan"
+    return 0
+  fi
+  printf '%s\n' "$judged" \
     | awk -F': ' '/"median_position_error_m"/ {gsub(/[ ,]/, "", $2); p = $2} /"median_rotation_error_deg"/ {gsub(/[ ,]/, "", $2); r = $2} END {print (p == "" || p == "null" ? "nan" : p), (r == "" || r == "null" ? "nan" : r)}'
 }
 

@@ -29,9 +29,10 @@ pub struct ExtractionArgs {
     #[arg(long)]
     pub descriptor_score_raw: bool,
     /// Refine the dense extractors' keypoints to sub-pixel position on their score maps
-    /// (being measured: issue 25; off by default).
-    #[arg(long)]
-    pub subpixel: bool,
+    /// (default: the profile's, on for `accurate` only); `--subpixel false` keeps
+    /// them on integer pixels.
+    #[arg(long, num_args = 0..=1, default_missing_value = "true", value_name = "true|false")]
+    pub subpixel: Option<bool>,
 }
 
 impl ExtractionArgs {
@@ -43,7 +44,7 @@ impl ExtractionArgs {
             max_keypoints: self.max_keypoints.unwrap_or(base.max_keypoints),
             descriptor_score: self.descriptor_score,
             descriptor_score_rescaled: !self.descriptor_score_raw,
-            subpixel: self.subpixel || base.subpixel,
+            subpixel: self.subpixel.unwrap_or(base.subpixel),
             ..base
         }
     }
@@ -116,5 +117,31 @@ pub fn exit_code(tool: &str, result: anyhow::Result<()>) -> ExitCode {
             eprintln!("{tool}: error: {e:#}");
             ExitCode::FAILURE
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Flags {
+        #[command(flatten)]
+        extraction: ExtractionArgs,
+    }
+
+    fn subpixel_with(args: &[&str], profile_default: bool) -> bool {
+        let flags = Flags::try_parse_from(std::iter::once("mapper").chain(args.iter().copied())).unwrap();
+        flags.extraction.apply(ExtractionConfig { subpixel: profile_default, ..Default::default() }).subpixel
+    }
+
+    #[test]
+    fn subpixel_follows_the_profile_unless_the_flag_says_otherwise() {
+        assert!(subpixel_with(&[], true) && !subpixel_with(&[], false));
+        assert!(subpixel_with(&["--subpixel"], false));
+        assert!(!subpixel_with(&["--subpixel", "false"], true));
+        assert!(subpixel_with(&["--subpixel=true"], false));
+        assert!(Flags::try_parse_from(["mapper", "--subpixel", "maybe"]).is_err());
     }
 }

@@ -112,7 +112,13 @@ impl Profile {
     pub fn extraction(self) -> ExtractionConfig {
         let base = ExtractionConfig::default();
         match self {
-            Profile::Accurate => base,
+            // Sub-pixel keypoints (issue 25, docs/accuracy.md "Sub-pixel keypoints"): with
+            // r2d2 + disk closer to the truth on the sacre_coeur leave-one-out, the
+            // synthetic street and strecha fountain-P11, Herz-Jesus-P25's median 1.1 mm
+            // further at the same root mean square. XFeat's heatmap gains 0.03 px from
+            // them and its sacre_coeur maps lost a fold, so `fast` keeps integer
+            // keypoints; `int8` too (not measured with them).
+            Profile::Accurate => ExtractionConfig { subpixel: true, ..base },
             Profile::Fast => ExtractionConfig { max_image_size: FAST_MAX_IMAGE_SIZE, segmentation_max_image_size: Some(FAST_SEGMENTATION_MAX_IMAGE_SIZE), ..base },
             Profile::Int8 => ExtractionConfig {
                 precision: Precision::Int8,
@@ -172,5 +178,7 @@ mod tests {
         }
         assert_eq!(Profile::Fast.localizer_config().query_segmentation_max_image_size, Profile::Fast.extraction().segmentation_max_image_size);
         assert_eq!(Profile::Accurate.extraction().max_image_size, ExtractionConfig::default().max_image_size, "accurate is the pipeline as before");
+        let subpixel: Vec<bool> = [Profile::Accurate, Profile::Fast, Profile::Int8].iter().map(|p| p.extraction().subpixel).collect();
+        assert_eq!(subpixel, [true, false, false], "sub-pixel keypoints where they were measured to help");
     }
 }

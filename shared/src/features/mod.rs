@@ -154,8 +154,8 @@ pub struct ExtractionConfig {
     pub descriptor_score_rescaled: bool,
     /// Refine each detection of the dense extractors (R2D2, DISK, XFeat) to sub-pixel
     /// position on the detector's own score map ([`nms::refine_peak`]); descriptors are
-    /// read where they were (XFeat samples its grid at the refined position). Off by
-    /// default until it is measured on every set (issue 25).
+    /// read where they were (XFeat samples its grid at the refined position). Off here;
+    /// the `accurate` profile turns it on ([`crate::profile::Profile::extraction`]).
     pub subpixel: bool,
 }
 
