@@ -7,6 +7,8 @@
 #               --set depth_rules=plain); plain-scc or plain-dcv for one of them
 #   fast        the fast profile (--profile fast: XFeat, segmentation on a smaller copy)
 #   int8        the int8 profile (--profile int8: INT8 variants, a shorter R2D2 pyramid)
+#   featuremetric  the featuremetric refinement of the final pose
+#               (--set featuremetric_refinement=true)
 # e.g. "plain+-dcv". Sets the array config_args.
 config_to_args() {
   config_args=()
@@ -17,6 +19,7 @@ config_to_args() {
       full) ;;
       fast) config_args+=(--profile fast) ;;
       int8) config_args+=(--profile int8) ;;
+      featuremetric) config_args+=(--set featuremetric_refinement=true) ;;
       plain) config_args+=(--set semantic_rules=plain --set depth_rules=plain) ;;
       plain-scc) config_args+=(--set semantic_rules=plain) ;;
       plain-dcv) config_args+=(--set depth_rules=plain) ;;

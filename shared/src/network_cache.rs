@@ -22,6 +22,7 @@ use rusqlite::{params, Connection, OptionalExtension};
 use crate::blob;
 use crate::image::ImageSizes;
 use crate::depth::{DepthMap, DepthPredictor};
+use crate::features::featuremetric::PATCH_LEN;
 use crate::features::{FeatureSet, Keypoint, LocalFeatureExtractor};
 use crate::matching::{Match, MatchOptions};
 use crate::retrieval::GlobalDescriptorModel;
@@ -60,6 +61,12 @@ impl MergeCounts {
     pub fn differing(&self) -> usize {
         self.tables.iter().map(|t| t.3).sum()
     }
+}
+
+/// The key of a feature set's descriptor patches ([`FeatureSet::patches`]) in the
+/// outputs table: they are kept beside the features, only for sets that have them.
+fn patches_key(features_fingerprint: &str) -> String {
+    format!("{features_fingerprint}/patches")
 }
 
 /// The key of one extractor's matches: its fingerprint and how its descriptors are matched.
@@ -204,11 +211,15 @@ impl NetworkOutputCache {
         if !kp.len().is_multiple_of(KEYPOINT_FIELDS) || descriptors.len() != kp.len() / KEYPOINT_FIELDS * dim {
             return Ok(None);
         }
-        let keypoints = kp
+        let keypoints: Vec<Keypoint> = kp
             .chunks_exact(KEYPOINT_FIELDS)
             .map(|c| Keypoint { x: c[0], y: c[1], scale: c[2], score: c[3], reliability: c[4], repeatability: c[5] })
             .collect();
-        Ok(Some(FeatureSet { extractor, dim, keypoints, descriptors }))
+        let patches = self.get_output(image_sha256, &patches_key(fingerprint))?.unwrap_or_default();
+        if !patches.is_empty() && patches.len() != keypoints.len() * PATCH_LEN * dim {
+            return Ok(None);
+        }
+        Ok(Some(FeatureSet { extractor, dim, keypoints, descriptors, patches }))
     }
 
     pub fn put_features(&self, image_sha256: &str, fingerprint: &str, set: &FeatureSet) -> Result<()> {
@@ -219,6 +230,9 @@ impl NetworkOutputCache {
                 params![image_sha256, fingerprint, set.extractor, set.dim as i64, blob::to_bytes(&kp), blob::to_bytes(&set.descriptors)],
             )
             .map_err(self.err())?;
+        if !set.patches.is_empty() {
+            self.put_output(image_sha256, &patches_key(fingerprint), &set.patches)?;
+        }
         Ok(())
     }
 
@@ -383,8 +397,15 @@ mod tests {
         set.descriptors = vec![0.6, 0.8];
         assert!(cache.get_features("abc", "fp").unwrap().is_none());
         cache.put_features("abc", "fp", &set).unwrap();
-        assert_eq!(cache.get_features("abc", "fp").unwrap(), Some(set));
+        assert_eq!(cache.get_features("abc", "fp").unwrap(), Some(set.clone()));
         assert!(cache.get_features("abc", "other").unwrap().is_none());
+        // Descriptor patches are kept beside the features of the sets that have them; a
+        // patch blob that does not fit the keypoints is not trusted.
+        set.patches = (0..PATCH_LEN * 2).map(|v| v as f32).collect();
+        cache.put_features("abc", "fp:patches", &set).unwrap();
+        assert_eq!(cache.get_features("abc", "fp:patches").unwrap(), Some(set.clone()));
+        cache.put_output("abc", &patches_key("fp:patches"), &[1.0; 3]).unwrap();
+        assert!(cache.get_features("abc", "fp:patches").unwrap().is_none());
         cache.put_labels("abc", "fp+seg", &[3, 255]).unwrap();
         assert_eq!(cache.get_labels("abc", "fp+seg").unwrap(), Some(vec![3, 255]));
         assert!(cache.get_output("abc", "depth").unwrap().is_none());

@@ -221,6 +221,40 @@ fn synthetic_queries_are_localized_within_a_quarter_metre_and_two_degrees() {
     assert_eq!(localized.len(), entries.iter().filter(|q| q["localized"] == true).count(), "{rc}");
     assert!(localized.iter().all(|q| q["networks_cached"] == true), "{rc}");
 
+    // The featuremetric refinement: the networks run once more to keep descriptor
+    // patches (and cache them), it moves the inliers' keypoints, and the queries stay
+    // localized as well; a second run finds everything in the cache.
+    let featuremetric = |out: &str| {
+        let (poses, report) = (dir.path().join(format!("{out}.txt")), dir.path().join(format!("{out}.json")));
+        let o = run(
+            "localizer",
+            &[
+                "query", "--map", s(&map), "--images", s(&scene.join("queries")), "--out", s(&poses), "--intrinsics", s(&intr_path), "--models",
+                s(&models()), "--report", s(&report), "--cache", s(&dir.path().join("query_cache.sqlite")), "--quiet", "--set", "featuremetric_refinement=true",
+            ],
+        );
+        assert!(o.status.success(), "{}", stderr(&o));
+        let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+        (std::fs::read_to_string(&poses).unwrap(), r.as_array().unwrap().clone())
+    };
+    let (fm_poses, fm) = featuremetric("poses_featuremetric");
+    assert!(fm.iter().all(|q| q["localized"] == true && q["networks_cached"] == false), "{fm:?}");
+    for q in &fm {
+        let c = &q["counts"];
+        let (moved, inliers) = (c["featuremetric_moved"].as_u64().unwrap(), c["final_inliers"].as_u64().unwrap());
+        assert!(moved > inliers / 2 && moved <= inliers, "{q}");
+        let shift = c["featuremetric_median_shift_px"].as_f64().unwrap();
+        assert!(shift > 0.0 && shift < 1.5, "within the patch (one network pixel, 1 px at 640 px): {q}");
+        assert!(q["timings_ms"]["featuremetric"].is_number(), "{q}");
+    }
+    let fm_eval = dir.path().join("poses_featuremetric.txt");
+    let ev = run("localizer", &["eval", "--poses", s(&fm_eval), "--gt", s(&scene.join("queries_poses.txt")), "--json"]);
+    let v: serde_json::Value = serde_json::from_slice(&ev.stdout).unwrap();
+    assert_eq!(v["recall"][0]["fraction"].as_f64().unwrap(), 1.0, "{v}");
+    let (again, fm_cached) = featuremetric("poses_featuremetric_cached");
+    assert!(fm_cached.iter().all(|q| q["networks_cached"] == true), "{fm_cached:?}");
+    assert_eq!(again, fm_poses, "the patches come back from the cache as they were computed");
+
     // A bundle of another schema version, and a truncated bundle, are refused by name.
     let other = dir.path().join("other.db");
     std::fs::copy(&map, &other).unwrap();

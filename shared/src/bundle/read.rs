@@ -246,7 +246,7 @@ impl Reader<'_> {
             }
             let bytes: Vec<u8> = self.get(desc, 2, &place)?;
             let descriptors = blob::from_f16_bytes(&bytes).filter(|d| d.len() == n * extractor.dim).ok_or_else(|| self.damaged(place(), format!("{} bytes of descriptors for {n} keypoints of dimension {dim}", bytes.len())))?;
-            let features = FeatureSet { extractor: extractor.name.clone(), dim: extractor.dim, keypoints, descriptors };
+            let features = FeatureSet { extractor: extractor.name.clone(), dim: extractor.dim, keypoints, descriptors, patches: Vec::new() };
             out.push(ImageFeatures { features, labels, point_ids });
         }
         Ok(out)

@@ -100,12 +100,7 @@ impl LocalFeatureExtractor for ClassicExtractor {
 
     fn extract_from(&self, image: &ImageSizes) -> Result<FeatureSet> {
         let image = image.original();
-        let mut set = FeatureSet {
-            extractor: CLASSIC.to_string(),
-            dim: DIM,
-            keypoints: Vec::new(),
-            descriptors: Vec::new(),
-        };
+        let mut set = FeatureSet::new(CLASSIC, DIM);
         let (orig_w, orig_h) = image.dimensions();
         if orig_w == 0 || orig_h == 0 || self.config.max_keypoints == 0 {
             return Ok(set);

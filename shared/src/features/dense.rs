@@ -16,6 +16,7 @@
 
 use ndarray::ArrayViewD;
 
+use super::featuremetric::sample_patch;
 use super::nms::{local_maxima, refine_peak};
 use super::xfeat;
 use super::{l2_normalize_rows, top_k_by, ExtractionConfig, FeatureSet, Keypoint, LocalFeatureExtractor, ENHANCED_SUFFIX};
@@ -251,6 +252,13 @@ impl DenseExtractor {
         self.decoder
     }
 
+    /// Whether it keeps descriptor patches when asked: R2D2 and DISK, whose descriptor
+    /// maps are at the resolution they detect at (XFeat's and SuperPoint's grids are 8
+    /// pixels apart, too coarse for a patch one pixel across).
+    fn keeps_patches(&self) -> bool {
+        matches!(self.decoder, DenseDecoder::R2d2 | DenseDecoder::Disk)
+    }
+
     fn size_multiple(&self) -> u32 {
         self.model.spec.size_multiple.unwrap_or(self.decoder.natural_multiple())
     }
@@ -270,7 +278,7 @@ impl DenseExtractor {
     fn extract_r2d2(&self, image: &ImageSizes) -> Result<FeatureSet> {
         let original = image.original();
         let (bw, bh) = fit_longest_side(original.width(), original.height(), self.config.max_image_size);
-        let mut candidates: Vec<(Keypoint, Vec<f32>)> = Vec::new();
+        let mut candidates: Vec<Candidate> = Vec::new();
         for s in self.pyramid_scales() {
             let lw = ((bw as f32 * s).round() as u32).max(16);
             let lh = ((bh as f32 * s).round() as u32).max(16);
@@ -278,6 +286,7 @@ impl DenseExtractor {
             let input = to_network_input(&level.image, self.size_multiple());
             let found = self.model.run(&input, |out| {
                 let desc = out.get("descriptors")?;
+                let patches = self.patch_sampler(&desc);
                 let rel = out.get("reliability")?;
                 let rep = out.get("repeatability")?;
                 let (rel, rep) = (plane(&rel, &self.model)?, plane(&rep, &self.model)?);
@@ -299,7 +308,8 @@ impl DenseExtractor {
                         reliability,
                         repeatability,
                     };
-                    found.push((kp, descriptor_at(&desc, x, y)));
+                    let patch = patches.as_ref().map_or_else(Vec::new, |p| p.around(x as f32 + dx, y as f32 + dy));
+                    found.push((kp, descriptor_at(&desc, x, y), patch));
                 }
                 Ok(found)
             })?;
@@ -315,6 +325,7 @@ impl DenseExtractor {
         let input = to_network_input(&base.image, self.size_multiple());
         let mut candidates = self.model.run(&input, |out| {
             let desc = out.get("descriptors")?;
+            let patches = self.patch_sampler(&desc);
             let heat = out.get("heatmap")?;
             let (heat, width) = plane(&heat, &self.model)?;
             let peaks = local_maxima(heat, width, bw as usize, bh as usize, 2, f32::MIN_POSITIVE);
@@ -324,7 +335,8 @@ impl DenseExtractor {
                 .into_iter()
                 .map(|(x, y, v)| {
                     let (dx, dy) = if self.config.subpixel { refine_peak(heat, width, bw as usize, bh as usize, x, y) } else { (0.0, 0.0) };
-                    (keypoint(&base, x as f32 + dx, y as f32 + dy, v), descriptor_at(&desc, x, y))
+                    let patch = patches.as_ref().map_or_else(Vec::new, |p| p.around(x as f32 + dx, y as f32 + dy));
+                    (keypoint(&base, x as f32 + dx, y as f32 + dy, v), descriptor_at(&desc, x, y), patch)
                 })
                 .collect::<Vec<_>>())
         })?;
@@ -369,7 +381,7 @@ impl DenseExtractor {
                 .into_iter()
                 .map(|(k, d)| {
                     let (x, y) = base.to_original(k.x, k.y);
-                    (Keypoint { x, y, scale: base.scale_x, ..k }, d)
+                    (Keypoint { x, y, scale: base.scale_x, ..k }, d, Vec::new())
                 })
                 .collect::<Vec<_>>())
         })?;
@@ -420,27 +432,63 @@ impl DenseExtractor {
                     // Descriptor cells are centred on 8x8 pixel blocks.
                     let (fx, fy) = ((x as f32 + 0.5) / SUPERPOINT_CELL as f32 - 0.5, (y as f32 + 0.5) / SUPERPOINT_CELL as f32 - 0.5);
                     let d: Vec<f32> = planes.iter().map(|p| sample_bilinear(p, dw, dh, fx, fy)).collect();
-                    (keypoint(&base, x as f32, y as f32, v), d)
+                    (keypoint(&base, x as f32, y as f32, v), d, Vec::new())
                 })
                 .collect::<Vec<_>>())
         })?;
         Ok(self.finish(candidates))
     }
 
+    /// The sampler of descriptor patches on a [1,D,H,W] descriptor map, when
+    /// [`ExtractionConfig::descriptor_patches`] asks for them.
+    fn patch_sampler<'a>(&self, desc: &'a ArrayViewD<'a, f32>) -> Option<PatchSampler<'a>> {
+        self.config.descriptor_patches.then(|| PatchSampler { map: desc.as_standard_layout(), dim: desc.shape()[1], height: desc.shape()[2], width: desc.shape()[3] })
+    }
+
     /// Normalises descriptors and, for the enhanced descriptor, applies d' = d x s (Eq. 2).
-    fn finish(&self, candidates: Vec<(Keypoint, Vec<f32>)>) -> FeatureSet {
+    /// Patches stay as the network gave them: the refinement compares directions.
+    fn finish(&self, candidates: Vec<Candidate>) -> FeatureSet {
         let mut set = FeatureSet::new(&self.name, self.dim);
         set.keypoints.reserve(candidates.len());
         set.descriptors.reserve(candidates.len() * self.dim);
-        for (k, d) in candidates {
+        let with_patches = candidates.iter().all(|c| !c.2.is_empty()) && !candidates.is_empty();
+        for (k, d, patch) in candidates {
             set.keypoints.push(k);
             set.descriptors.extend_from_slice(&d);
+            if with_patches {
+                set.patches.extend_from_slice(&patch);
+            }
         }
         l2_normalize_rows(&mut set.descriptors, self.dim);
         if self.enhanced {
             super::enhance_descriptors(&mut set, &self.config);
         }
         set
+    }
+}
+
+/// A detection before the keypoint budget: the keypoint, its descriptor and its
+/// descriptor patch (empty unless asked for).
+type Candidate = (Keypoint, Vec<f32>, Vec<f32>);
+
+/// Bilinear samples of a [1,D,H,W] descriptor map, for descriptor patches.
+struct PatchSampler<'a> {
+    map: ndarray::CowArray<'a, f32, ndarray::IxDyn>,
+    dim: usize,
+    height: usize,
+    width: usize,
+}
+
+impl PatchSampler<'_> {
+    /// The patch around (x, y), in the map's pixels ([`FeatureSet::patches`]).
+    fn around(&self, x: f32, y: f32) -> Vec<f32> {
+        let data = self.map.as_slice().unwrap_or(&[]);
+        let plane = self.height * self.width;
+        sample_patch(self.dim, x, y, |sx, sy, out| {
+            for (c, v) in out.iter_mut().enumerate() {
+                *v = data.get(c * plane..(c + 1) * plane).map_or(0.0, |p| sample_bilinear(p, self.width, self.height, sx, sy));
+            }
+        })
     }
 }
 
@@ -492,6 +540,9 @@ impl LocalFeatureExtractor for DenseExtractor {
         // Spelled out only when on, so that features cached without it keep their key.
         if c.subpixel && self.decoder != DenseDecoder::SuperPoint {
             f += ":subpixel";
+        }
+        if c.descriptor_patches && self.keeps_patches() {
+            f += ":patches";
         }
         f + &self.enhancement()
     }

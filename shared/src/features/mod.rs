@@ -8,6 +8,7 @@
 
 pub mod classic;
 pub mod dense;
+pub mod featuremetric;
 pub mod nms;
 pub mod xfeat;
 
@@ -49,11 +50,23 @@ pub struct FeatureSet {
     pub keypoints: Vec<Keypoint>,
     /// Row-major, `keypoints.len() x dim`.
     pub descriptors: Vec<f32>,
+    /// With [`ExtractionConfig::descriptor_patches`]: per keypoint, the descriptor map
+    /// around it, [`featuremetric::PATCH_LEN`] samples of `dim` values (row-major offsets
+    /// -1, 0, +1 network pixels at its detection level, the keypoint in the middle),
+    /// for the featuremetric refinement of the final pose. Empty otherwise.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub patches: Vec<f32>,
 }
 
 impl FeatureSet {
     pub fn new(extractor: &str, dim: usize) -> Self {
-        FeatureSet { extractor: extractor.to_string(), dim, keypoints: Vec::new(), descriptors: Vec::new() }
+        FeatureSet { extractor: extractor.to_string(), dim, keypoints: Vec::new(), descriptors: Vec::new(), patches: Vec::new() }
+    }
+
+    /// The descriptor patch of keypoint `i` ([`Self::patches`]), if the set has patches.
+    pub fn patch(&self, i: usize) -> Option<&[f32]> {
+        let len = featuremetric::PATCH_LEN * self.dim;
+        self.patches.get(i * len..(i + 1) * len)
     }
 
     pub fn len(&self) -> usize {
@@ -74,6 +87,9 @@ impl FeatureSet {
         for &i in indices {
             out.keypoints.push(self.keypoints[i]);
             out.descriptors.extend_from_slice(self.descriptor(i));
+            if let Some(p) = self.patch(i) {
+                out.patches.extend_from_slice(p);
+            }
         }
         out
     }
@@ -157,6 +173,11 @@ pub struct ExtractionConfig {
     /// read where they were (XFeat samples its grid at the refined position). Off here;
     /// the `accurate` profile turns it on ([`crate::profile::Profile::extraction`]).
     pub subpixel: bool,
+    /// R2D2 and DISK: keep the descriptor map around each keypoint
+    /// ([`FeatureSet::patches`]) for the featuremetric refinement of queries
+    /// ([`crate::localization::LocalizerConfig::featuremetric_refinement`]); the
+    /// keypoints and descriptors are the same with or without.
+    pub descriptor_patches: bool,
 }
 
 impl ExtractionConfig {
@@ -180,6 +201,7 @@ impl Default for ExtractionConfig {
             descriptor_score: DescriptorScore::Reliability,
             descriptor_score_rescaled: true,
             subpixel: false,
+            descriptor_patches: false,
         }
     }
 }

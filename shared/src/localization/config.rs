@@ -111,6 +111,11 @@ pub struct LocalizerConfig {
     /// The longest side of the copy of the query the segmentation network labels; unset,
     /// the map's.
     pub query_segmentation_max_image_size: Option<u32>,
+    /// After the final pose, move each inlier's query keypoint (R2D2 and DISK) within one
+    /// network pixel to where the query's descriptor map agrees best with the map
+    /// keypoint it was matched to, and refine the pose on the moved keypoints
+    /// ([`super::pose::featuremetric_pose`]).
+    pub featuremetric_refinement: bool,
 }
 
 impl Default for LocalizerConfig {
@@ -145,6 +150,7 @@ impl Default for LocalizerConfig {
             query_min_pyramid_scale: None,
             query_pyramid_step: None,
             query_segmentation_max_image_size: None,
+            featuremetric_refinement: false,
         }
     }
 }

@@ -18,6 +18,9 @@ pub struct Correspondence {
     pub point_id: u32,
     pub extractor: usize,
     pub query_keypoint: usize,
+    /// The database keypoint it was matched to (in the candidate's features of the map's
+    /// extractor that the query's `extractor` was matched against).
+    pub map_keypoint: usize,
     /// Index of the candidate (into the retrieved candidates) it came through.
     pub candidate: usize,
 }
@@ -81,6 +84,7 @@ pub fn correspondences(labels: &LabelSet, map_extractors: &[usize], outputs: &Ne
                             point_id: pid as u32,
                             extractor: x,
                             query_keypoint: qk,
+                            map_keypoint: dk,
                             candidate: c,
                         });
                     }
@@ -104,7 +108,7 @@ mod tests {
 
     #[test]
     fn pooling_keeps_the_first_of_each_query_keypoint_and_point() {
-        let at = |candidate: usize, query_keypoint: usize, point_id: u32| Correspondence { pixel: (0.0, 0.0), point: Vector3::zeros(), point_id, extractor: 0, query_keypoint, candidate };
+        let at = |candidate: usize, query_keypoint: usize, point_id: u32| Correspondence { pixel: (0.0, 0.0), point: Vector3::zeros(), point_id, extractor: 0, query_keypoint, map_keypoint: 0, candidate };
         let per_candidate = vec![vec![at(0, 1, 7), at(0, 2, 8)], vec![], vec![at(2, 1, 7), at(2, 1, 9)]];
         let pooled = pool_correspondences(&per_candidate, &[2, 0]);
         let keys: Vec<(usize, usize, u32)> = pooled.iter().map(|m| (m.candidate, m.query_keypoint, m.point_id)).collect();

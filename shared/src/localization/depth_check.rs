@@ -135,7 +135,7 @@ mod tests {
             let n = camera.unproject(ray_px.0, ray_px.1);
             let point = pose.inverse().transform(&(Vector3::new(n.x, n.y, 1.0) * depth));
             depth_values[y * w + x] = if planted { 2.0f32.sqrt() } else { (depth as f32).sqrt() };
-            matches.push(Correspondence { pixel: (x as f64, y as f64), point, point_id: k as u32, extractor: 0, query_keypoint: k, candidate: 0 });
+            matches.push(Correspondence { pixel: (x as f64, y as f64), point, point_id: k as u32, extractor: 0, query_keypoint: k, map_keypoint: k, candidate: 0 });
             match (planted, k % 20 == 17) {
                 (true, true) => match_wrong.push(k),
                 (true, false) => network_wrong.push(k),

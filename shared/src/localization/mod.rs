@@ -193,7 +193,18 @@ pub fn localize(
     report.timings_ms.insert("ransac".into(), ms(t));
     report.counts.ransac_inliers = estimate.result.inliers.iter().filter(|&&inlier| inlier).count();
 
-    let checked = pose::final_pose(camera, &pool, &estimate.result, &ransac);
+    let mut checked = pose::final_pose(camera, &pool, &estimate.result, &ransac);
+    if config.featuremetric_refinement {
+        let t = Instant::now();
+        let reference = |m: &Correspondence| {
+            let set = &matched[m.candidate].data.features.get(models.map_extractors[m.extractor])?.features;
+            let k = set.keypoints.get(m.map_keypoint)?;
+            Some(pose::FeatureReference { descriptor: set.descriptor(m.map_keypoint), sampled_offset_px: crate::features::featuremetric::descriptor_sampling_offset(k) })
+        };
+        let (refined, moves) = pose::featuremetric_pose(camera, &pool, &checked, &details.features, reference, &ransac);
+        (checked, report.counts.featuremetric_moved, report.counts.featuremetric_median_shift_px) = (refined, moves.moved, moves.median_shift_px);
+        report.timings_ms.insert("featuremetric".into(), ms(t));
+    }
     report.counts.final_inliers = checked.inliers.len();
     report.mean_reprojection_error_px = Some(checked.mean_reprojection_error);
     if checked.inliers.len() < config.min_inliers {

@@ -70,6 +70,7 @@ impl QueryModels {
             pyramid_step: config.query_pyramid_step.unwrap_or(c.pyramid_step),
             precision: config.network_precision,
             segmentation_max_image_size: config.query_segmentation_max_image_size.or(c.segmentation_max_image_size),
+            descriptor_patches: config.featuremetric_refinement,
             ..c.extraction()
         };
         let (map_extractors, extractor_note) = select_map_extractors(&bundle.extractors, &config.extractors);

@@ -7,6 +7,8 @@ use super::correspondences::Correspondence;
 use super::LocalizerConfig;
 use crate::camera::Camera;
 use crate::estimators::{estimate_absolute_pose, focal_search_ranges, mean_reprojection_error, refine_pose_with, search_distortion, search_focal, RansacOptions, RansacReport, RefineOptions, RobustLoss, Scoring};
+use crate::features::featuremetric::featuremetric_offset;
+use crate::features::FeatureSet;
 use crate::geometry::Pose;
 
 /// Smallest reduction ratio mu of weighted RANSAC: no match's threshold shrinks below
@@ -75,17 +77,138 @@ pub fn final_pose(camera: &Camera, pool: &[Correspondence], estimate: &RansacRep
     FinalPose { pose, mean_reprojection_error: mean_reprojection_error(camera, &pixels, &points, &pose), inliers }
 }
 
+/// What the featuremetric refinement did: final inliers whose keypoint moved, and the
+/// median move in original pixels.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct FeaturemetricMoves {
+    pub moved: usize,
+    pub median_shift_px: f64,
+}
+
+/// The map's side of a featuremetric match: the map keypoint's descriptor and where it
+/// was sampled, in the map image's original pixels from the keypoint. Dense extractors
+/// sample the descriptor at the detector's integer peak and refine only the keypoint
+/// ([`crate::features::ExtractionConfig::subpixel`]), so with sub-pixel keypoints the
+/// descriptor describes a point up to half a network pixel from the one the map
+/// triangulated.
+#[derive(Clone, Copy, Debug)]
+pub struct FeatureReference<'a> {
+    pub descriptor: &'a [f32],
+    pub sampled_offset_px: (f64, f64),
+}
+
+/// Featuremetric refinement of the final pose (after Lindenberger et al., ICCV 2021):
+/// each inlier's query keypoint moves to where the query's descriptor patch agrees best
+/// with its reference descriptor ([`featuremetric_offset`]; `query` are the query's
+/// feature sets, `reference` gives the map keypoint's, `None` where there is none), less
+/// the offset at which the map sampled that descriptor (taken to be the same in the query's
+/// pixels, as for two views at a similar scale), and the pose is refined again on the
+/// moved keypoints with the final refinement's loss. A keypoint without a patch or a
+/// reference stays where it was. The inliers stay those of `final_pose`.
+pub fn featuremetric_pose<'a>(
+    camera: &Camera,
+    pool: &[Correspondence],
+    final_pose: &FinalPose,
+    query: &[FeatureSet],
+    reference: impl Fn(&Correspondence) -> Option<FeatureReference<'a>>,
+    ransac: &RansacOptions,
+) -> (FinalPose, FeaturemetricMoves) {
+    let mut shifts = Vec::new();
+    let pixels: Vec<(f64, f64)> = final_pose
+        .inliers
+        .iter()
+        .map(|&i| {
+            let m = &pool[i];
+            let set = &query[m.extractor];
+            let Some((patch, r)) = set.patch(m.query_keypoint).zip(reference(m)) else { return m.pixel };
+            let Some(((dx, dy), _)) = featuremetric_offset(patch, set.dim, r.descriptor) else { return m.pixel };
+            let scale = set.keypoints[m.query_keypoint].scale as f64;
+            let (sx, sy) = (dx as f64 * scale - r.sampled_offset_px.0, dy as f64 * scale - r.sampled_offset_px.1);
+            if sx == 0.0 && sy == 0.0 {
+                return m.pixel;
+            }
+            shifts.push(sx.hypot(sy));
+            (m.pixel.0 + sx, m.pixel.1 + sy)
+        })
+        .collect();
+    let points: Vec<Vector3<f64>> = final_pose.inliers.iter().map(|&i| pool[i].point).collect();
+    let opts = RefineOptions { max_iterations: FINAL_REFINE_ITERATIONS, loss: RobustLoss::Cauchy(FINAL_CAUCHY_SCALE * ransac.max_error_px) };
+    let pose = refine_pose_with(camera, &pixels, &points, &final_pose.pose, &opts);
+    let moves = FeaturemetricMoves { moved: shifts.len(), median_shift_px: if shifts.is_empty() { 0.0 } else { crate::evaluation::median(shifts) } };
+    (FinalPose { pose, mean_reprojection_error: mean_reprojection_error(camera, &pixels, &points, &pose), inliers: final_pose.inliers.clone() }, moves)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     #[test]
     fn reduction_ratios_are_normalised_over_the_pooled_candidates() {
-        let at = |candidate| Correspondence { pixel: (0.0, 0.0), point: Vector3::zeros(), point_id: 0, extractor: 0, query_keypoint: 0, candidate };
+        let at = |candidate| Correspondence { pixel: (0.0, 0.0), point: Vector3::zeros(), point_id: 0, extractor: 0, query_keypoint: 0, map_keypoint: 0, candidate };
         let mu = reduction_ratios(&[at(0), at(1), at(2), at(1)], &[10.0, 5.0, 0.1], &[0, 1, 2]);
         assert_eq!(mu, vec![1.0, 0.5, MIN_MU, 0.5]);
         // Candidate 0, the best by S_R, was left out by clustering: candidate 1 sets the scale.
         let mu = reduction_ratios(&[at(1), at(2), at(1)], &[100.0, 5.0, 2.5], &[1, 2]);
         assert_eq!(mu, vec![1.0, 0.5, 1.0]);
+    }
+
+    /// Keypoints detected up to 1.3 original pixels (0.65 network pixels at scale 2) from
+    /// where the map sees them, away from the image centre (a bias, like a wrong focal,
+    /// that no number of keypoints averages out); each one's descriptor map changes linearly around it and shows the
+    /// map's descriptor up to 0.3 pixels from the exact pixel, where the map sampled it
+    /// (as R2D2 and DISK do with sub-pixel keypoints). The refinement finds the exact
+    /// pixels and the pose moves to the true one; without the sampling offset it does not.
+    #[test]
+    fn the_featuremetric_pose_recovers_the_exact_keypoints() {
+        use crate::estimators::synthetic::{cameras, scene};
+        use crate::features::featuremetric::sample_patch;
+        use crate::features::Keypoint;
+        use rand::{Rng, SeedableRng};
+        let camera = &cameras()[1];
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let s = scene(&mut rng, camera, 200, 0.0, 0.0);
+        let (dim, scale) = (8, 2.0f32);
+        let mut query = FeatureSet::new("r2d2", dim);
+        let (mut pool, mut references) = (Vec::new(), Vec::new());
+        for (k, (&exact, &point)) in s.pixels.iter().zip(&s.points).enumerate() {
+            let (cx, cy) = (camera.width as f64 / 2.0, camera.height as f64 / 2.0);
+            let detected = (exact.0 + 0.0025 * (exact.0 - cx) + rng.random_range(-0.3..0.3), exact.1 + 0.0025 * (exact.1 - cy) + rng.random_range(-0.3..0.3));
+            let base: Vec<f32> = (0..dim).map(|_| rng.random_range(0.2..1.0)).collect();
+            let gradients: Vec<(f32, f32)> = (0..dim).map(|_| (rng.random_range(-0.3..0.3), rng.random_range(-0.3..0.3))).collect();
+            // The descriptor map in original pixels, relative to the exact pixel.
+            let field = |x: f32, y: f32, out: &mut [f32]| {
+                for (c, v) in out.iter_mut().enumerate() {
+                    *v = base[c] + (x - exact.0 as f32) * gradients[c].0 + (y - exact.1 as f32) * gradients[c].1;
+                }
+            };
+            // Patch samples are one network pixel (`scale` original pixels) apart.
+            let (dx, dy) = (detected.0 as f32, detected.1 as f32);
+            query.patches.extend(sample_patch(dim, 0.0, 0.0, |i, j, out| field(dx + i * scale, dy + j * scale, out)));
+            query.keypoints.push(Keypoint { x: dx, y: dy, scale, score: 1.0, reliability: 1.0, repeatability: 1.0 });
+            query.descriptors.extend(&base);
+            // The map's descriptor was sampled a little away from its keypoint, and says where.
+            let sampled = (rng.random_range(-0.3..0.3f32), rng.random_range(-0.3..0.3f32));
+            let mut reference = vec![0f32; dim];
+            field(exact.0 as f32 + sampled.0, exact.1 as f32 + sampled.1, &mut reference);
+            references.push((reference, (sampled.0 as f64, sampled.1 as f64)));
+            pool.push(Correspondence { pixel: detected, point, point_id: k as u32, extractor: 0, query_keypoint: k, map_keypoint: k, candidate: 0 });
+        }
+        let ransac = RansacOptions { max_error_px: 8.0, ..Default::default() };
+        let opts = RefineOptions { max_iterations: FINAL_REFINE_ITERATIONS, loss: RobustLoss::Cauchy(FINAL_CAUCHY_SCALE * ransac.max_error_px) };
+        let pixels: Vec<(f64, f64)> = pool.iter().map(|m| m.pixel).collect();
+        let pose = refine_pose_with(camera, &pixels, &s.points, &s.pose, &opts);
+        let before = FinalPose { pose, inliers: (0..pool.len()).collect(), mean_reprojection_error: mean_reprojection_error(camera, &pixels, &s.points, &pose) };
+        // The last correspondence has no reference: it stays where it was detected.
+        let reference = |m: &Correspondence| {
+            (m.map_keypoint + 1 < references.len()).then(|| FeatureReference { descriptor: references[m.map_keypoint].0.as_slice(), sampled_offset_px: references[m.map_keypoint].1 })
+        };
+        let (after, moves) = featuremetric_pose(camera, &pool, &before, std::slice::from_ref(&query), reference, &ransac);
+        assert_eq!(moves.moved, pool.len() - 1);
+        assert!((0.2..1.3).contains(&moves.median_shift_px), "{moves:?}");
+        let (error_before, error_after) = (before.pose.position_error(&s.pose), after.pose.position_error(&s.pose));
+        assert!(error_before > 1e-3, "the detection bias moves the pose: {error_before}");
+        assert!(error_after < error_before / 20.0, "{error_before} -> {error_after}");
+        assert!(after.mean_reprojection_error < 0.05 && before.mean_reprojection_error > 0.2, "{} -> {}", before.mean_reprojection_error, after.mean_reprojection_error);
+        assert_eq!(after.inliers, before.inliers);
     }
 }

@@ -54,6 +54,10 @@ pub struct MatchCounts {
     pub pooled: usize,
     pub ransac_inliers: usize,
     pub final_inliers: usize,
+    /// The featuremetric refinement (when on): final inliers whose query keypoint it
+    /// moved, and their median move in original pixels.
+    pub featuremetric_moved: usize,
+    pub featuremetric_median_shift_px: f64,
 }
 
 #[derive(Clone, Debug, Default, Serialize)]

@@ -61,7 +61,7 @@ mod tests {
             .iter()
             .zip(&s.points)
             .enumerate()
-            .map(|(k, (&pixel, &point))| Correspondence { pixel, point, point_id: k as u32, extractor: 0, query_keypoint: k, candidate })
+            .map(|(k, (&pixel, &point))| Correspondence { pixel, point, point_id: k as u32, extractor: 0, query_keypoint: k, map_keypoint: k, candidate })
             .collect()
     }
 
