@@ -66,7 +66,8 @@ const SEARCH_STEPS: [f64; 4] = [0.25, 0.05, 0.01, 0.002];
 
 /// The offset (dx, dy), within [`MAX_SHIFT`] network pixels of the keypoint, at which the
 /// patch's interpolated descriptor f has the largest cosine with `reference`, and that
-/// cosine; `None` for an empty or zero patch or reference.
+/// cosine; `None` for an empty or zero patch or reference, and where the best offset is
+/// on the patch's border.
 ///
 /// f is a bilinear combination of four samples c_k with weights w_k, so <f, r> = sum w_k
 /// <c_k, r> and |f|^2 = sum w_k w_l <c_k, c_l>: the dot products are computed once and
@@ -111,6 +112,11 @@ pub fn featuremetric_offset(patch: &[f32], dim: usize, reference: &[f32]) -> Opt
         }
         span = 2.0 * step;
     }
+    // A best offset on the patch's border is no maximum: the cosine may go on rising
+    // beyond it, where the patch does not reach.
+    if best.0.abs() >= limit || best.1.abs() >= limit {
+        return None;
+    }
     Some(((best.0 as f32, best.1 as f32), best_cos))
 }
 
@@ -131,7 +137,7 @@ mod tests {
     fn the_offset_is_where_the_map_shows_the_reference_descriptor() {
         let dim = 8;
         // The reference descriptor is the map's at a known offset from the keypoint.
-        for (dx, dy) in [(0.3, -0.4), (-0.77, 0.12), (0.0, 0.0), (1.0, 0.999)] {
+        for (dx, dy) in [(0.3, -0.4), (-0.77, 0.12), (0.0, 0.0), (0.98, -0.97)] {
             let patch = sample_patch(dim, 0.0, 0.0, linear_field);
             let mut reference = vec![0.0; dim];
             linear_field(dx, dy, &mut reference);
@@ -147,9 +153,12 @@ mod tests {
         let patch = sample_patch(dim, 0.0, 0.0, linear_field);
         let mut far = vec![0.0; dim];
         linear_field(2.5, -3.0, &mut far);
-        let ((fx, fy), _) = featuremetric_offset(&patch, dim, &far).unwrap();
-        assert!(fx.abs() <= MAX_SHIFT && fy.abs() <= MAX_SHIFT, "({fx}, {fy})");
-        assert!(fx > 0.5 && fy < -0.5, "it moves towards the reference: ({fx}, {fy})");
+        // The reference is beyond the patch: its best offset is on the border, which is no maximum.
+        assert!(featuremetric_offset(&patch, dim, &far).is_none(), "a reference beyond the patch");
+        let mut near = vec![0.0; dim];
+        linear_field(0.9, -0.6, &mut near);
+        let ((fx, fy), _) = featuremetric_offset(&patch, dim, &near).unwrap();
+        assert!(fx.abs() < MAX_SHIFT && fy.abs() < MAX_SHIFT && (fx - 0.9).abs() < 0.01 && (fy + 0.6).abs() < 0.01, "({fx}, {fy})");
         assert!(featuremetric_offset(&patch, dim, &vec![0.0; dim]).is_none(), "a zero reference");
         assert!(featuremetric_offset(&patch[..dim], dim, &far).is_none(), "a short patch");
         assert!(featuremetric_offset(&vec![0.0; PATCH_LEN * dim], dim, &far).is_none(), "a zero patch");

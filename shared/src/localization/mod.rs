@@ -197,9 +197,13 @@ pub fn localize(
     if config.featuremetric_refinement {
         let t = Instant::now();
         let reference = |m: &Correspondence| {
-            let set = &matched[m.candidate].data.features.get(models.map_extractors[m.extractor])?.features;
-            let k = set.keypoints.get(m.map_keypoint)?;
-            Some(pose::FeatureReference { descriptor: set.descriptor(m.map_keypoint), sampled_offset_px: crate::features::featuremetric::descriptor_sampling_offset(k) })
+            let candidate = &matched[m.candidate];
+            let set = &candidate.data.features.get(models.map_extractors[m.extractor])?.features;
+            let keypoint = set.keypoints.get(m.map_keypoint)?;
+            let image = &map.catalog.images[candidate.image];
+            let map_camera = map.catalog.cameras.get(&image.camera_id)?;
+            let offset = pose::reference_offset_in_query(map_camera, image.pose.as_ref()?, keypoint, &m.point, camera, &checked.pose)?;
+            Some(pose::FeatureReference { descriptor: set.descriptor(m.map_keypoint), sampled_offset_px: offset })
         };
         let (refined, moves) = pose::featuremetric_pose(camera, &pool, &checked, &details.features, reference, &ransac);
         (checked, report.counts.featuremetric_moved, report.counts.featuremetric_median_shift_px) = (refined, moves.moved, moves.median_shift_px);

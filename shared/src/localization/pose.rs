@@ -7,8 +7,8 @@ use super::correspondences::Correspondence;
 use super::LocalizerConfig;
 use crate::camera::Camera;
 use crate::estimators::{estimate_absolute_pose, focal_search_ranges, mean_reprojection_error, refine_pose_with, search_distortion, search_focal, RansacOptions, RansacReport, RefineOptions, RobustLoss, Scoring};
-use crate::features::featuremetric::featuremetric_offset;
-use crate::features::FeatureSet;
+use crate::features::featuremetric::{descriptor_sampling_offset, featuremetric_offset};
+use crate::features::{FeatureSet, Keypoint};
 use crate::geometry::Pose;
 
 /// Smallest reduction ratio mu of weighted RANSAC: no match's threshold shrinks below
@@ -85,24 +85,49 @@ pub struct FeaturemetricMoves {
     pub median_shift_px: f64,
 }
 
-/// The map's side of a featuremetric match: the map keypoint's descriptor and where it
-/// was sampled, in the map image's original pixels from the keypoint. Dense extractors
-/// sample the descriptor at the detector's integer peak and refine only the keypoint
-/// ([`crate::features::ExtractionConfig::subpixel`]), so with sub-pixel keypoints the
-/// descriptor describes a point up to half a network pixel from the one the map
-/// triangulated.
+/// The map's side of a featuremetric match: the map keypoint's descriptor, and where the
+/// map sampled it relative to its 3D point, carried into the query's original pixels
+/// ([`reference_offset_in_query`]).
 #[derive(Clone, Copy, Debug)]
 pub struct FeatureReference<'a> {
     pub descriptor: &'a [f32],
     pub sampled_offset_px: (f64, f64),
 }
 
+/// Where the map image sampled the descriptor of `keypoint` relative to the projection of
+/// its 3D point `point`, in the query's original pixels at `query_pose`; `None` when the
+/// point is behind either camera.
+///
+/// Two things put the descriptor away from the point's projection. Dense extractors
+/// sample it at the detector's integer peak and refine only the keypoint
+/// ([`descriptor_sampling_offset`]), up to half a network pixel. And the keypoint itself
+/// is off the projection by its reprojection error: its detection noise, which the
+/// triangulation from several views averaged out. Without both, the query keypoint would
+/// move to the map keypoint's detection, noise included, rather than to the point.
+///
+/// The offset is carried into the query through the scene: the sampled pixel is cast
+/// back to the point's depth in the map camera (a surface facing that camera, which the
+/// offsets of at most a few pixels make a small assumption) and projected into the query,
+/// so that the query's distance, rotation about its axis and lens are accounted for.
+pub fn reference_offset_in_query(map_camera: &Camera, map_pose: &Pose, keypoint: &Keypoint, point: &Vector3<f64>, query_camera: &Camera, query_pose: &Pose) -> Option<(f64, f64)> {
+    let in_map = map_pose.transform(point);
+    if in_map.z <= 0.0 {
+        return None;
+    }
+    let in_query = query_camera.project(&query_pose.transform(point))?;
+    let (sx, sy) = descriptor_sampling_offset(keypoint);
+    let ray = map_camera.unproject(keypoint.x as f64 + sx, keypoint.y as f64 + sy);
+    let sampled = map_pose.inverse().transform(&(Vector3::new(ray.x, ray.y, 1.0) * in_map.z));
+    let seen = query_camera.project(&query_pose.transform(&sampled))?;
+    Some((seen.x - in_query.x, seen.y - in_query.y))
+}
+
 /// Featuremetric refinement of the final pose (after Lindenberger et al., ICCV 2021):
 /// each inlier's query keypoint moves to where the query's descriptor patch agrees best
 /// with its reference descriptor ([`featuremetric_offset`]; `query` are the query's
 /// feature sets, `reference` gives the map keypoint's, `None` where there is none), less
-/// the offset at which the map sampled that descriptor (taken to be the same in the query's
-/// pixels, as for two views at a similar scale), and the pose is refined again on the
+/// the offset at which the map sampled that descriptor from its 3D point, and the pose
+/// is refined again on the
 /// moved keypoints with the final refinement's loss. A keypoint without a patch or a
 /// reference stays where it was. The inliers stay those of `final_pose`.
 pub fn featuremetric_pose<'a>(
@@ -210,5 +235,38 @@ mod tests {
         assert!(error_after < error_before / 20.0, "{error_before} -> {error_after}");
         assert!(after.mean_reprojection_error < 0.05 && before.mean_reprojection_error > 0.2, "{} -> {}", before.mean_reprojection_error, after.mean_reprojection_error);
         assert_eq!(after.inliers, before.inliers);
+    }
+
+    /// A map keypoint detected 0.4 px right of its point's projection, its descriptor read
+    /// at its nearest network pixel (0.25 px left of it at scale 2: network pixel u sits
+    /// at (u + 0.5) * 2 - 0.5): the descriptor is 0.15 px right of the point in the map
+    /// image, the same from the same pose, half that in a query twice as far away, turned
+    /// with a query turned about its axis, and nothing behind the query.
+    #[test]
+    fn the_reference_offset_is_measured_from_the_point_and_carried_through_the_scene() {
+        use crate::camera::CameraModel;
+        use nalgebra::UnitQuaternion;
+        let camera = Camera { model: CameraModel::SimplePinhole, width: 640, height: 480, params: vec![500.0, 320.0, 240.0] };
+        let point = Vector3::new(0.3, -0.2, 0.0);
+        let at = |z: f64, roll: f64| {
+            let rotation = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), roll);
+            Pose { rotation, translation: rotation * Vector3::new(0.0, 0.0, z) }
+        };
+        let map_pose = at(4.0, 0.0);
+        let projected = camera.project(&map_pose.transform(&point)).unwrap();
+        let peak = ((projected.x + 0.4 + 0.5) / 2.0 - 0.5).round();
+        // Choose the keypoint so that its nearest network pixel is 0.25 px left of it.
+        let x = (peak + 0.5) * 2.0 - 0.5 + 0.25;
+        let y = (((projected.y + 0.5) / 2.0 - 0.5).round() + 0.5) * 2.0 - 0.5;
+        let keypoint = Keypoint { x: x as f32, y: y as f32, scale: 2.0, score: 1.0, reliability: 1.0, repeatability: 1.0 };
+        let (dx_map, dy_map) = (x - 0.25 - projected.x, y - projected.y);
+        let offset = |query_pose: &Pose| reference_offset_in_query(&camera, &map_pose, &keypoint, &point, &camera, query_pose);
+        let close = |(ox, oy): (f64, f64), (ex, ey): (f64, f64)| (ox - ex).abs() < 1e-4 && (oy - ey).abs() < 1e-4;
+        assert!(close(offset(&map_pose).unwrap(), (dx_map, dy_map)), "{:?} against ({dx_map}, {dy_map})", offset(&map_pose));
+        assert!(close(offset(&at(8.0, 0.0)).unwrap(), (dx_map / 2.0, dy_map / 2.0)), "{:?}", offset(&at(8.0, 0.0)));
+        // World-to-camera turned by +90 deg about z: the map's +x is the query's +y.
+        let turned = offset(&at(4.0, std::f64::consts::FRAC_PI_2)).unwrap();
+        assert!(close(turned, (-dy_map, dx_map)), "{turned:?} against ({dx_map}, {dy_map})");
+        assert!(offset(&at(-1.0, 0.0)).is_none());
     }
 }
