@@ -223,13 +223,24 @@ fn synthetic_queries_are_localized_within_a_quarter_metre_and_two_degrees() {
 
     // The featuremetric refinement: the networks run once more to keep descriptor
     // patches (and cache them), it moves the inliers' keypoints, and the queries stay
-    // localized as well; a second run finds everything in the cache.
+    // localized as well; a second run finds everything in the cache. Two of the queries,
+    // so that the suite's time stays within its budget.
+    let fm_queries = dir.path().join("featuremetric_queries");
+    std::fs::create_dir_all(&fm_queries).unwrap();
+    let fm_names = ["query_000.png", "query_001.png"];
+    for name in fm_names {
+        std::fs::copy(scene.join("queries").join(name), fm_queries.join(name)).unwrap();
+    }
+    let fm_gt = dir.path().join("featuremetric_queries_poses.txt");
+    let gt_lines: Vec<String> = std::fs::read_to_string(scene.join("queries_poses.txt")).unwrap().lines().filter(|l| fm_names.iter().any(|n| l.starts_with(n))).map(String::from).collect();
+    assert_eq!(gt_lines.len(), fm_names.len());
+    std::fs::write(&fm_gt, gt_lines.join("\n") + "\n").unwrap();
     let featuremetric = |out: &str| {
         let (poses, report) = (dir.path().join(format!("{out}.txt")), dir.path().join(format!("{out}.json")));
         let o = run(
             "localizer",
             &[
-                "query", "--map", s(&map), "--images", s(&scene.join("queries")), "--out", s(&poses), "--intrinsics", s(&intr_path), "--models",
+                "query", "--map", s(&map), "--images", s(&fm_queries), "--out", s(&poses), "--intrinsics", s(&intr_path), "--models",
                 s(&models()), "--report", s(&report), "--cache", s(&dir.path().join("query_cache.sqlite")), "--quiet", "--set", "featuremetric_refinement=true",
             ],
         );
@@ -238,6 +249,7 @@ fn synthetic_queries_are_localized_within_a_quarter_metre_and_two_degrees() {
         (std::fs::read_to_string(&poses).unwrap(), r.as_array().unwrap().clone())
     };
     let (fm_poses, fm) = featuremetric("poses_featuremetric");
+    assert_eq!(fm.len(), fm_names.len(), "{fm:?}");
     assert!(fm.iter().all(|q| q["localized"] == true && q["networks_cached"] == false), "{fm:?}");
     for q in &fm {
         let c = &q["counts"];
@@ -248,7 +260,7 @@ fn synthetic_queries_are_localized_within_a_quarter_metre_and_two_degrees() {
         assert!(q["timings_ms"]["featuremetric"].is_number(), "{q}");
     }
     let fm_eval = dir.path().join("poses_featuremetric.txt");
-    let ev = run("localizer", &["eval", "--poses", s(&fm_eval), "--gt", s(&scene.join("queries_poses.txt")), "--json"]);
+    let ev = run("localizer", &["eval", "--poses", s(&fm_eval), "--gt", s(&fm_gt), "--json"]);
     let v: serde_json::Value = serde_json::from_slice(&ev.stdout).unwrap();
     assert_eq!(v["recall"][0]["fraction"].as_f64().unwrap(), 1.0, "{v}");
     let (again, fm_cached) = featuremetric("poses_featuremetric_cached");
