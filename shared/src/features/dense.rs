@@ -252,11 +252,12 @@ impl DenseExtractor {
         self.decoder
     }
 
-    /// Whether it keeps descriptor patches when asked: R2D2 and DISK, whose descriptor
-    /// maps are at the resolution they detect at (XFeat's and SuperPoint's grids are 8
-    /// pixels apart, too coarse for a patch one pixel across).
+    /// Whether it keeps descriptor patches: when [`ExtractionConfig::descriptor_patches`]
+    /// asks, for R2D2 and DISK, whose descriptor maps are at the resolution they detect at
+    /// (XFeat's and SuperPoint's grids are 8 pixels apart, too coarse for a patch one
+    /// pixel across). The fingerprint and the sampling both ask here, so they agree.
     fn keeps_patches(&self) -> bool {
-        matches!(self.decoder, DenseDecoder::R2d2 | DenseDecoder::Disk)
+        self.config.descriptor_patches && matches!(self.decoder, DenseDecoder::R2d2 | DenseDecoder::Disk)
     }
 
     fn size_multiple(&self) -> u32 {
@@ -439,10 +440,10 @@ impl DenseExtractor {
         Ok(self.finish(candidates))
     }
 
-    /// The sampler of descriptor patches on a [1,D,H,W] descriptor map, when
-    /// [`ExtractionConfig::descriptor_patches`] asks for them.
+    /// The sampler of descriptor patches on a [1,D,H,W] descriptor map, when it keeps
+    /// them ([`Self::keeps_patches`]).
     fn patch_sampler<'a>(&self, desc: &'a ArrayViewD<'a, f32>) -> Option<PatchSampler<'a>> {
-        self.config.descriptor_patches.then(|| PatchSampler { map: desc.as_standard_layout(), dim: desc.shape()[1], height: desc.shape()[2], width: desc.shape()[3] })
+        self.keeps_patches().then(|| PatchSampler { map: desc.as_standard_layout(), dim: desc.shape()[1], height: desc.shape()[2], width: desc.shape()[3] })
     }
 
     /// Normalises descriptors and, for the enhanced descriptor, applies d' = d x s (Eq. 2).
@@ -541,7 +542,7 @@ impl LocalFeatureExtractor for DenseExtractor {
         if c.subpixel && self.decoder != DenseDecoder::SuperPoint {
             f += ":subpixel";
         }
-        if c.descriptor_patches && self.keeps_patches() {
+        if self.keeps_patches() {
             f += ":patches";
         }
         f + &self.enhancement()

@@ -71,10 +71,17 @@ const FINAL_REFINE_ITERATIONS: usize = 100;
 /// reprojection error.
 pub fn final_pose(camera: &Camera, pool: &[Correspondence], estimate: &RansacReport<Pose>, ransac: &RansacOptions) -> FinalPose {
     let inliers: Vec<usize> = (0..pool.len()).filter(|&i| estimate.inliers[i]).collect();
-    let (pixels, points): (Vec<(f64, f64)>, Vec<Vector3<f64>>) = inliers.iter().map(|&i| (pool[i].pixel, pool[i].point)).unzip();
+    let pixels: Vec<(f64, f64)> = inliers.iter().map(|&i| pool[i].pixel).collect();
+    refine_final(camera, pool, &pixels, inliers, &estimate.model, ransac)
+}
+
+/// The final refinement from `start` of the `inliers` (indices into `pool`) at `pixels`
+/// (one per inlier), with its Cauchy loss, and their mean reprojection error.
+fn refine_final(camera: &Camera, pool: &[Correspondence], pixels: &[(f64, f64)], inliers: Vec<usize>, start: &Pose, ransac: &RansacOptions) -> FinalPose {
+    let points: Vec<Vector3<f64>> = inliers.iter().map(|&i| pool[i].point).collect();
     let opts = RefineOptions { max_iterations: FINAL_REFINE_ITERATIONS, loss: RobustLoss::Cauchy(FINAL_CAUCHY_SCALE * ransac.max_error_px) };
-    let pose = refine_pose_with(camera, &pixels, &points, &estimate.model, &opts);
-    FinalPose { pose, mean_reprojection_error: mean_reprojection_error(camera, &pixels, &points, &pose), inliers }
+    let pose = refine_pose_with(camera, pixels, &points, start, &opts);
+    FinalPose { pose, mean_reprojection_error: mean_reprojection_error(camera, pixels, &points, &pose), inliers }
 }
 
 /// What the featuremetric refinement did: final inliers whose keypoint moved, and the
@@ -156,11 +163,8 @@ pub fn featuremetric_pose<'a>(
             (m.pixel.0 + sx, m.pixel.1 + sy)
         })
         .collect();
-    let points: Vec<Vector3<f64>> = final_pose.inliers.iter().map(|&i| pool[i].point).collect();
-    let opts = RefineOptions { max_iterations: FINAL_REFINE_ITERATIONS, loss: RobustLoss::Cauchy(FINAL_CAUCHY_SCALE * ransac.max_error_px) };
-    let pose = refine_pose_with(camera, &pixels, &points, &final_pose.pose, &opts);
     let moves = FeaturemetricMoves { moved: shifts.len(), median_shift_px: if shifts.is_empty() { 0.0 } else { crate::evaluation::median(shifts) } };
-    (FinalPose { pose, mean_reprojection_error: mean_reprojection_error(camera, &pixels, &points, &pose), inliers: final_pose.inliers.clone() }, moves)
+    (refine_final(camera, pool, &pixels, final_pose.inliers.clone(), &final_pose.pose, ransac), moves)
 }
 
 #[cfg(test)]
@@ -219,10 +223,8 @@ mod tests {
             pool.push(Correspondence { pixel: detected, point, point_id: k as u32, extractor: 0, query_keypoint: k, map_keypoint: k, candidate: 0 });
         }
         let ransac = RansacOptions { max_error_px: 8.0, ..Default::default() };
-        let opts = RefineOptions { max_iterations: FINAL_REFINE_ITERATIONS, loss: RobustLoss::Cauchy(FINAL_CAUCHY_SCALE * ransac.max_error_px) };
         let pixels: Vec<(f64, f64)> = pool.iter().map(|m| m.pixel).collect();
-        let pose = refine_pose_with(camera, &pixels, &s.points, &s.pose, &opts);
-        let before = FinalPose { pose, inliers: (0..pool.len()).collect(), mean_reprojection_error: mean_reprojection_error(camera, &pixels, &s.points, &pose) };
+        let before = refine_final(camera, &pool, &pixels, (0..pool.len()).collect(), &s.pose, &ransac);
         // The last correspondence has no reference: it stays where it was detected.
         let reference = |m: &Correspondence| {
             (m.map_keypoint + 1 < references.len()).then(|| FeatureReference { descriptor: references[m.map_keypoint].0.as_slice(), sampled_offset_px: references[m.map_keypoint].1 })
