@@ -9,6 +9,8 @@
 #   int8        the int8 profile (--profile int8: INT8 variants, a shorter R2D2 pyramid)
 #   featuremetric  the featuremetric refinement of the final pose
 #               (--set featuremetric_refinement=true)
+#   rays / -rays  the keypoint-ray refinement of the final pose on / off
+#               (--set keypoint_ray_refinement=true / false)
 # e.g. "plain+-dcv". Sets the array config_args.
 config_to_args() {
   config_args=()
@@ -20,6 +22,8 @@ config_to_args() {
       fast) config_args+=(--profile fast) ;;
       int8) config_args+=(--profile int8) ;;
       featuremetric) config_args+=(--set featuremetric_refinement=true) ;;
+      rays) config_args+=(--set keypoint_ray_refinement=true) ;;
+      -rays) config_args+=(--set keypoint_ray_refinement=false) ;;
       plain) config_args+=(--set semantic_rules=plain --set depth_rules=plain) ;;
       plain-scc) config_args+=(--set semantic_rules=plain) ;;
       plain-dcv) config_args+=(--set depth_rules=plain) ;;

@@ -69,6 +69,11 @@ pub struct NetworkArgs {
     /// (docs/speed.md, "Profiles and speed"). A map serves the queries of every profile whose extractors it holds.
     #[arg(long, value_enum, default_value = "accurate")]
     profile: Profile,
+    /// Refine the keypoints of the map's tracks on R2D2's and DISK's descriptor maps
+    /// (featuremetric) and triangulate the points again from them. Needs known poses
+    /// (--poses or --from-colmap); docs/accuracy.md, "Featuremetric refinement of the map".
+    #[arg(long)]
+    pub featuremetric: bool,
 }
 
 impl NetworkArgs {
@@ -77,7 +82,8 @@ impl NetworkArgs {
     pub fn load(&self) -> Result<(ExtractionConfig, MappingModels)> {
         let catalog = ModelCatalog::resolve_dir(self.models.as_deref()).map(|d| ModelCatalog::load(&d)).transpose()?;
         let names = self.profile.extractor_names(&self.features, catalog.as_ref())?;
-        let extraction = self.extraction.apply(self.profile.extraction());
+        // The track keypoints are refined on the descriptor maps around them.
+        let extraction = ExtractionConfig { descriptor_patches: self.featuremetric, ..self.extraction.apply(self.profile.extraction()) };
         let models = MappingModels::load(catalog.as_ref(), &names, &extraction)?;
         let precision = extraction.precision;
         let missing = shared::bundle::ModelRecord::without_variant(&models.records, precision);
@@ -167,8 +173,11 @@ pub fn run(args: BuildArgs) -> Result<()> {
     if folder.images.len() < 2 {
         bail!("{} holds {} images; a map needs at least 2", args.images.display(), folder.images.len());
     }
+    if args.networks.featuremetric && args.poses.is_none() && args.from_colmap.is_none() {
+        bail!("--featuremetric refines the keypoints of a map at known poses: give them with --poses or --from-colmap, or build without --featuremetric");
+    }
     let (extraction, models) = args.networks.load()?;
-    let settings = MapSettings { images_folder: args.images.clone(), extraction, pairs: args.pairs.pairs, vlad_words: args.pairs.vlad_words };
+    let settings = MapSettings { images_folder: args.images.clone(), extraction, pairs: args.pairs.pairs, vlad_words: args.pairs.vlad_words, featuremetric_keypoints: args.networks.featuremetric };
     let (intrinsics, known_poses) = match reference_model {
         Some((intrinsics, poses)) => (intrinsics, Some(poses)),
         None => (
@@ -205,8 +214,14 @@ pub fn run(args: BuildArgs) -> Result<()> {
     let (work_dir, _temporary_work) = args.work.work_dir(&args.out)?;
     let start = known_poses.as_ref().map_or(SfmStart::Scratch(args.sfm), SfmStart::KnownPoses);
     let reconstruction = reconstruct_with_progress(&images, &pairs, &matches, start, args.refine_intrinsics, &work_dir, args.work.quiet);
-    let reconstruction = reconstruction.context("structure from motion failed; no bundle was written")?;
+    let mut reconstruction = reconstruction.context("structure from motion failed; no bundle was written")?;
     clock.done("COLMAP");
+    if args.networks.featuremetric {
+        reconstruction = featuremetric_reconstruction(&mut images, &pairs, &matches, start, reconstruction, args.refine_intrinsics, &work_dir, args.work.quiet)?;
+        clock.done("featuremetric keypoints");
+    }
+    // The descriptor patches served the refinement; the bundle keeps none.
+    images.iter_mut().flat_map(|im| im.features.iter_mut()).for_each(|set| set.patches = Vec::new());
 
     let points = mapping::attach_points(&reconstruction.model, &images);
     clock.done("labels");
@@ -219,6 +234,41 @@ pub fn run(args: BuildArgs) -> Result<()> {
     say(report.to_string());
     say(format!("stage times: {}", clock.summary()));
     Ok(())
+}
+
+/// The points of `first` triangulated again from the track keypoints refined on their
+/// descriptor maps ([`mapping::refine_track_keypoints`]), the moves and both mean
+/// reprojection errors said. The bundle keeps the keypoints where they were detected:
+/// the map's descriptors were sampled there, and the queries measure from that.
+#[allow(clippy::too_many_arguments)]
+fn featuremetric_reconstruction(
+    images: &mut [mapping::DescribedImage],
+    pairs: &[(usize, usize)],
+    matches: &[Vec<Vec<shared::matching::Match>>],
+    start: SfmStart<'_>,
+    first: mapping::Reconstruction,
+    refine_intrinsics: bool,
+    work_dir: &Path,
+    quiet: bool,
+) -> Result<mapping::Reconstruction> {
+    let moves = mapping::refine_track_keypoints(images, &first.model);
+    moves.apply(images);
+    let again = reconstruct_with_progress(images, pairs, matches, start, refine_intrinsics, &work_dir.join("featuremetric"), quiet);
+    moves.undo(images);
+    let again = again.context("triangulating the points again from the featuremetric keypoints failed; no bundle was written")?;
+    if !quiet {
+        eprintln!(
+            "featuremetric keypoints: {} of {} track keypoints moved (median {:.2} px); points {} -> {}, mean reprojection error {:.3} -> {:.3} px",
+            moves.moves.len(),
+            moves.track_keypoints,
+            moves.median_shift_px(),
+            first.model.points.len(),
+            again.model.points.len(),
+            first.summary.mean_reprojection_error,
+            again.summary.mean_reprojection_error
+        );
+    }
+    Ok(again)
 }
 
 /// The cameras (by image name) and poses of an existing COLMAP model, used as given;

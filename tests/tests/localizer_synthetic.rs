@@ -189,6 +189,15 @@ fn synthetic_queries_are_localized_within_a_quarter_metre_and_two_degrees() {
     let first = &entries[0];
     assert_eq!(first["localized"], true);
     assert!(first["counts"]["scc_dynamic"].as_u64().unwrap() > 0 || first["counts"]["scc_label_mismatch"].as_u64().unwrap() > 0, "{first}");
+    // The map's keypoints are sub-pixel and its extractors R2D2 and DISK: by default the
+    // final pose is refined against the map keypoints' rays, every inlier's query
+    // keypoint moved by its map keypoint's residual (well under a pixel at 640 px).
+    for q in entries.iter().filter(|q| q["localized"] == true) {
+        let c = &q["counts"];
+        assert_eq!(c["keypoint_ray_moved"], c["final_inliers"], "{q}");
+        let shift = c["keypoint_ray_median_shift_px"].as_f64().unwrap();
+        assert!(shift > 0.0 && shift < 1.0, "{q}");
+    }
     // The rules SCC and DCV decided with, and the map's statistics behind them.
     assert_eq!(first["rules"]["scc"]["rules"], "calibrated", "{first}");
     assert!(first["rules"]["scc"]["min_likelihood_ratio"].is_number(), "{first}");
@@ -258,6 +267,7 @@ fn synthetic_queries_are_localized_within_a_quarter_metre_and_two_degrees() {
         let shift = c["featuremetric_median_shift_px"].as_f64().unwrap();
         assert!(shift > 0.0 && shift < 1.5, "within the patch (one network pixel, 1 px at 640 px): {q}");
         assert!(q["timings_ms"]["featuremetric"].is_number(), "{q}");
+        assert_eq!(c["keypoint_ray_moved"].as_u64().unwrap(), 0, "the featuremetric moves include the rays': {q}");
     }
     let fm_eval = dir.path().join("poses_featuremetric.txt");
     let ev = run("localizer", &["eval", "--poses", s(&fm_eval), "--gt", s(&fm_gt), "--json"]);

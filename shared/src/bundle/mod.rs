@@ -77,6 +77,11 @@ pub struct BuildConfig {
     /// too). Absent when off, so that maps without it read and hash as before.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub subpixel: bool,
+    /// Whether the track keypoints were refined featuremetrically and the points
+    /// triangulated again from them (`mapper build --featuremetric`; the points an update
+    /// adds are not). Absent when off.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub featuremetric_keypoints: bool,
     /// The pair selection (`auto`, `exhaustive`, `retrieval:K`) and the pairs it gave.
     pub pairs: String,
     pub num_pairs: usize,

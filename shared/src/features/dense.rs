@@ -257,7 +257,7 @@ impl DenseExtractor {
     /// (XFeat's and SuperPoint's grids are 8 pixels apart, too coarse for a patch one
     /// pixel across). The fingerprint and the sampling both ask here, so they agree.
     fn keeps_patches(&self) -> bool {
-        self.config.descriptor_patches && matches!(self.decoder, DenseDecoder::R2d2 | DenseDecoder::Disk)
+        self.config.descriptor_patches && self.detects_at_full_resolution()
     }
 
     fn size_multiple(&self) -> u32 {
@@ -554,6 +554,10 @@ impl LocalFeatureExtractor for DenseExtractor {
 
     fn network(&self) -> Option<&OnnxModel> {
         Some(&self.model)
+    }
+
+    fn detects_at_full_resolution(&self) -> bool {
+        matches!(self.decoder, DenseDecoder::R2d2 | DenseDecoder::Disk)
     }
 
     fn match_options(&self) -> MatchOptions {

@@ -9,6 +9,12 @@
 //! ([`super::FeatureSet::patches`]); the descriptor between the samples is their bilinear
 //! interpolation, and the offset maximises its cosine with the reference.
 
+use nalgebra::Vector3;
+
+use super::Keypoint;
+use crate::camera::Camera;
+use crate::geometry::Pose;
+
 /// Samples per side of a descriptor patch, one network pixel apart, the keypoint in the middle.
 pub const PATCH_SIDE: usize = 3;
 /// Samples per patch.
@@ -34,7 +40,7 @@ pub fn sample_patch(dim: usize, x: f32, y: f32, sample: impl Fn(f32, f32, &mut [
 /// at the detector's integer peak and move only the keypoint to its sub-pixel position
 /// (within half a network pixel), so the peak is the keypoint's nearest network pixel.
 /// Zero for integer keypoints.
-pub fn descriptor_sampling_offset(k: &super::Keypoint) -> (f64, f64) {
+pub fn descriptor_sampling_offset(k: &Keypoint) -> (f64, f64) {
     let scale = k.scale as f64;
     if scale <= 0.0 {
         return (0.0, 0.0);
@@ -45,6 +51,45 @@ pub fn descriptor_sampling_offset(k: &super::Keypoint) -> (f64, f64) {
         (u.round() - u) * scale
     };
     (offset(k.x), offset(k.y))
+}
+
+/// Where the image that holds `keypoint` (the reference view, with `reference_camera` at
+/// `reference_pose`) sampled its descriptor, relative to the projection of its 3D point
+/// `point`, carried into the original pixels of another view (`camera` at `pose`: the
+/// query, or another image of the point's track); `None` when the point is behind either
+/// camera.
+///
+/// Two things put the descriptor away from the point's projection. Dense extractors
+/// sample it at the detector's integer peak and refine only the keypoint
+/// ([`descriptor_sampling_offset`]), up to half a network pixel. And the keypoint itself
+/// is off the projection by its reprojection error: its detection noise, which the
+/// triangulation from several views averaged out. Without both, a keypoint refined
+/// against this descriptor would move to the reference keypoint's detection, noise
+/// included, rather than to the point.
+///
+/// The offset is carried through the scene ([`pixel_offset_in_view`]), so that the other
+/// view's distance, rotation about its axis and lens are accounted for.
+pub fn reference_offset_in_view(reference_camera: &Camera, reference_pose: &Pose, keypoint: &Keypoint, point: &Vector3<f64>, camera: &Camera, pose: &Pose) -> Option<(f64, f64)> {
+    let (sx, sy) = descriptor_sampling_offset(keypoint);
+    pixel_offset_in_view(reference_camera, reference_pose, (keypoint.x as f64 + sx, keypoint.y as f64 + sy), point, camera, pose)
+}
+
+/// The offset of `pixel` of a reference view (`reference_camera` at `reference_pose`)
+/// from the projection of `point` there, carried into another view (`camera` at `pose`):
+/// `pixel` cast back to the point's depth in the reference camera (a surface facing that
+/// camera, which offsets of a few pixels make a small assumption) and projected into the
+/// other view, less the point's projection there. `None` when the point is behind either
+/// camera.
+pub fn pixel_offset_in_view(reference_camera: &Camera, reference_pose: &Pose, pixel: (f64, f64), point: &Vector3<f64>, camera: &Camera, pose: &Pose) -> Option<(f64, f64)> {
+    let in_reference = reference_pose.transform(point);
+    if in_reference.z <= 0.0 {
+        return None;
+    }
+    let projected = camera.project(&pose.transform(point))?;
+    let ray = reference_camera.unproject(pixel.0, pixel.1);
+    let cast = reference_pose.inverse().transform(&(Vector3::new(ray.x, ray.y, 1.0) * in_reference.z));
+    let seen = camera.project(&pose.transform(&cast))?;
+    Some((seen.x - projected.x, seen.y - projected.y))
 }
 
 /// The four patch samples around offset (dx, dy) and their bilinear weights.
@@ -180,5 +225,40 @@ mod tests {
         assert!((dx + 0.5).abs() < 1e-9 && (dy - 0.5).abs() < 1e-9, "{dx} {dy}");
         let (dx, dy) = descriptor_sampling_offset(&at(20.5, 4.5));
         assert!(dx.abs() < 1e-9 && dy.abs() < 1e-9, "integer keypoints: {dx} {dy}");
+    }
+
+    /// A map keypoint detected 0.4 px right of its point's projection, its descriptor read
+    /// at its nearest network pixel (0.25 px left of it at scale 2: network pixel u sits
+    /// at (u + 0.5) * 2 - 0.5): the descriptor is 0.15 px right of the point in the map
+    /// image, the same from the same pose, half that in a query twice as far away, turned
+    /// with a query turned about its axis, and nothing behind the query.
+    #[test]
+    fn the_reference_offset_is_measured_from_the_point_and_carried_through_the_scene() {
+        use crate::camera::{Camera, CameraModel};
+        use crate::geometry::Pose;
+        use nalgebra::Vector3;
+        use nalgebra::UnitQuaternion;
+        let camera = Camera { model: CameraModel::SimplePinhole, width: 640, height: 480, params: vec![500.0, 320.0, 240.0] };
+        let point = Vector3::new(0.3, -0.2, 0.0);
+        let at = |z: f64, roll: f64| {
+            let rotation = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), roll);
+            Pose { rotation, translation: rotation * Vector3::new(0.0, 0.0, z) }
+        };
+        let map_pose = at(4.0, 0.0);
+        let projected = camera.project(&map_pose.transform(&point)).unwrap();
+        let peak = ((projected.x + 0.4 + 0.5) / 2.0 - 0.5).round();
+        // Choose the keypoint so that its nearest network pixel is 0.25 px left of it.
+        let x = (peak + 0.5) * 2.0 - 0.5 + 0.25;
+        let y = (((projected.y + 0.5) / 2.0 - 0.5).round() + 0.5) * 2.0 - 0.5;
+        let keypoint = Keypoint { x: x as f32, y: y as f32, scale: 2.0, score: 1.0, reliability: 1.0, repeatability: 1.0 };
+        let (dx_map, dy_map) = (x - 0.25 - projected.x, y - projected.y);
+        let offset = |query_pose: &Pose| reference_offset_in_view(&camera, &map_pose, &keypoint, &point, &camera, query_pose);
+        let close = |(ox, oy): (f64, f64), (ex, ey): (f64, f64)| (ox - ex).abs() < 1e-4 && (oy - ey).abs() < 1e-4;
+        assert!(close(offset(&map_pose).unwrap(), (dx_map, dy_map)), "{:?} against ({dx_map}, {dy_map})", offset(&map_pose));
+        assert!(close(offset(&at(8.0, 0.0)).unwrap(), (dx_map / 2.0, dy_map / 2.0)), "{:?}", offset(&at(8.0, 0.0)));
+        // World-to-camera turned by +90 deg about z: the map's +x is the query's +y.
+        let turned = offset(&at(4.0, std::f64::consts::FRAC_PI_2)).unwrap();
+        assert!(close(turned, (-dy_map, dx_map)), "{turned:?} against ({dx_map}, {dy_map})");
+        assert!(offset(&at(-1.0, 0.0)).is_none());
     }
 }

@@ -229,6 +229,12 @@ pub trait LocalFeatureExtractor: Send + Sync {
     fn match_options(&self) -> MatchOptions {
         MatchOptions::default()
     }
+    /// Whether its score and descriptor maps are at the resolution it detects at (R2D2,
+    /// DISK), so that a keypoint can be placed between pixels, rather than on a coarser
+    /// grid (XFeat's 8-pixel cells, whose keypoints stay where the cells put them).
+    fn detects_at_full_resolution(&self) -> bool {
+        false
+    }
     /// Keypoints and descriptors of one image (original resolution; the extractor takes
     /// the sizes it needs from `image`, which keeps them for the other networks).
     fn extract_from(&self, image: &ImageSizes) -> Result<FeatureSet>;

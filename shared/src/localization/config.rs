@@ -116,6 +116,17 @@ pub struct LocalizerConfig {
     /// keypoint it was matched to, and refine the pose on the moved keypoints
     /// ([`super::pose::featuremetric_pose`]).
     pub featuremetric_refinement: bool,
+    /// After the final pose (when `featuremetric_refinement`, whose moves include it, is
+    /// off), refine the pose against each inlier's map keypoint ray at its point's depth
+    /// instead of the triangulated point: the query keypoint moves by minus the map
+    /// keypoint's reprojection residual carried into the query
+    /// ([`super::pose::keypoint_ray_pose`]). Unset: for the matches of R2D2 and DISK
+    /// when the map's keypoints are sub-pixel (the `accurate` profile). A residual of
+    /// integer keypoints is mostly their pixel grid, which does not repeat between
+    /// views, and XFeat's keypoints stay on its 8-pixel cells even refined: with them it
+    /// made Herz-Jesus-P25 and the synthetic street worse (docs/accuracy.md, "Keypoint
+    /// rays"). `true` moves every extractor's keypoints, `false` none.
+    pub keypoint_ray_refinement: Option<bool>,
 }
 
 impl Default for LocalizerConfig {
@@ -151,6 +162,7 @@ impl Default for LocalizerConfig {
             query_pyramid_step: None,
             query_segmentation_max_image_size: None,
             featuremetric_refinement: false,
+            keypoint_ray_refinement: None,
         }
     }
 }

@@ -60,6 +60,7 @@ mod tests {
                 pyramid_step: crate::features::R2D2_PYRAMID_STEP,
                 precision: Default::default(),
                 subpixel: false,
+                featuremetric_keypoints: false,
                 pairs: "auto".into(),
                 num_pairs: 0,
                 sfm_mode: crate::sfm::SfmMode::Incremental,

@@ -40,6 +40,7 @@ use std::time::Instant;
 
 use crate::bundle::{FeatureStore, MapCatalog, OpenedMap};
 use crate::camera::Camera;
+use crate::features::featuremetric;
 use crate::geometry::Pose;
 use crate::retrieval::VladCodebook;
 use crate::Result;
@@ -194,20 +195,38 @@ pub fn localize(
     report.counts.ransac_inliers = estimate.result.inliers.iter().filter(|&&inlier| inlier).count();
 
     let mut checked = pose::final_pose(camera, &pool, &estimate.result, &ransac);
+    // The map keypoint each inlier was matched to, and its image's camera and pose.
+    let map_keypoint = |m: &Correspondence| {
+        let candidate = &matched[m.candidate];
+        let set = &candidate.data.features.get(models.map_extractors[m.extractor])?.features;
+        let image = &map.catalog.images[candidate.image];
+        Some((set, set.keypoints.get(m.map_keypoint)?, map.catalog.cameras.get(&image.camera_id)?, image.pose.as_ref()?))
+    };
+    let t = Instant::now();
     if config.featuremetric_refinement {
-        let t = Instant::now();
         let reference = |m: &Correspondence| {
-            let candidate = &matched[m.candidate];
-            let set = &candidate.data.features.get(models.map_extractors[m.extractor])?.features;
-            let keypoint = set.keypoints.get(m.map_keypoint)?;
-            let image = &map.catalog.images[candidate.image];
-            let map_camera = map.catalog.cameras.get(&image.camera_id)?;
-            let offset = pose::reference_offset_in_query(map_camera, image.pose.as_ref()?, keypoint, &m.point, camera, &checked.pose)?;
+            let (set, keypoint, map_camera, map_pose) = map_keypoint(m)?;
+            let offset = featuremetric::reference_offset_in_view(map_camera, map_pose, keypoint, &m.point, camera, &checked.pose)?;
             Some(pose::FeatureReference { descriptor: set.descriptor(m.map_keypoint), sampled_offset_px: offset })
         };
         let (refined, moves) = pose::featuremetric_pose(camera, &pool, &checked, &details.features, reference, &ransac);
         (checked, report.counts.featuremetric_moved, report.counts.featuremetric_median_shift_px) = (refined, moves.moved, moves.median_shift_px);
         report.timings_ms.insert("featuremetric".into(), ms(t));
+    } else if config.keypoint_ray_refinement != Some(false) {
+        // Unset: the matches of extractors that place keypoints between pixels, on a map
+        // whose keypoints were (an integer keypoint's residual is where its pixel grid
+        // fell, which does not repeat in another view).
+        let moves_extractor: Vec<bool> = models.extractors.iter().map(|e| config.keypoint_ray_refinement == Some(true) || (map.catalog.config.subpixel && e.detects_at_full_resolution())).collect();
+        let map_residual = |m: &Correspondence| {
+            if !moves_extractor[m.extractor] {
+                return None;
+            }
+            let (_, keypoint, map_camera, map_pose) = map_keypoint(m)?;
+            featuremetric::pixel_offset_in_view(map_camera, map_pose, (keypoint.x as f64, keypoint.y as f64), &m.point, camera, &checked.pose)
+        };
+        let (refined, moves) = pose::keypoint_ray_pose(camera, &pool, &checked, map_residual, &ransac);
+        (checked, report.counts.keypoint_ray_moved, report.counts.keypoint_ray_median_shift_px) = (refined, moves.moved, moves.median_shift_px);
+        report.timings_ms.insert("keypoint_rays".into(), ms(t));
     }
     report.counts.final_inliers = checked.inliers.len();
     report.mean_reprojection_error_px = Some(checked.mean_reprojection_error);

@@ -7,8 +7,8 @@ use super::correspondences::Correspondence;
 use super::LocalizerConfig;
 use crate::camera::Camera;
 use crate::estimators::{estimate_absolute_pose, focal_search_ranges, mean_reprojection_error, refine_pose_with, search_distortion, search_focal, RansacOptions, RansacReport, RefineOptions, RobustLoss, Scoring};
-use crate::features::featuremetric::{descriptor_sampling_offset, featuremetric_offset};
-use crate::features::{FeatureSet, Keypoint};
+use crate::features::featuremetric::featuremetric_offset;
+use crate::features::FeatureSet;
 use crate::geometry::Pose;
 
 /// Smallest reduction ratio mu of weighted RANSAC: no match's threshold shrinks below
@@ -84,49 +84,44 @@ fn refine_final(camera: &Camera, pool: &[Correspondence], pixels: &[(f64, f64)],
     FinalPose { pose, mean_reprojection_error: mean_reprojection_error(camera, pixels, &points, &pose), inliers }
 }
 
-/// What the featuremetric refinement did: final inliers whose keypoint moved, and the
-/// median move in original pixels.
+/// What a refinement on moved keypoints did: final inliers whose query keypoint moved,
+/// and the median move in original pixels.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub struct FeaturemetricMoves {
+pub struct KeypointMoves {
     pub moved: usize,
     pub median_shift_px: f64,
 }
 
+/// The final pose refined again from `final_pose`, on its inliers, with each inlier's
+/// query keypoint moved by `shift` (original pixels; `None` or zero: it stays), with the
+/// final refinement's loss. The inliers stay those of `final_pose`.
+pub fn refine_moved_keypoints(camera: &Camera, pool: &[Correspondence], final_pose: &FinalPose, shift: impl Fn(&Correspondence) -> Option<(f64, f64)>, ransac: &RansacOptions) -> (FinalPose, KeypointMoves) {
+    let mut shifts = Vec::new();
+    let pixels: Vec<(f64, f64)> = final_pose
+        .inliers
+        .iter()
+        .map(|&i| {
+            let m = &pool[i];
+            match shift(m) {
+                Some((sx, sy)) if sx != 0.0 || sy != 0.0 => {
+                    shifts.push(sx.hypot(sy));
+                    (m.pixel.0 + sx, m.pixel.1 + sy)
+                }
+                _ => m.pixel,
+            }
+        })
+        .collect();
+    let moves = KeypointMoves { moved: shifts.len(), median_shift_px: if shifts.is_empty() { 0.0 } else { crate::evaluation::median(shifts) } };
+    (refine_final(camera, pool, &pixels, final_pose.inliers.clone(), &final_pose.pose, ransac), moves)
+}
+
 /// The map's side of a featuremetric match: the map keypoint's descriptor, and where the
 /// map sampled it relative to its 3D point, carried into the query's original pixels
-/// ([`reference_offset_in_query`]).
+/// ([`reference_offset_in_view`]).
 #[derive(Clone, Copy, Debug)]
 pub struct FeatureReference<'a> {
     pub descriptor: &'a [f32],
     pub sampled_offset_px: (f64, f64),
-}
-
-/// Where the map image sampled the descriptor of `keypoint` relative to the projection of
-/// its 3D point `point`, in the query's original pixels at `query_pose`; `None` when the
-/// point is behind either camera.
-///
-/// Two things put the descriptor away from the point's projection. Dense extractors
-/// sample it at the detector's integer peak and refine only the keypoint
-/// ([`descriptor_sampling_offset`]), up to half a network pixel. And the keypoint itself
-/// is off the projection by its reprojection error: its detection noise, which the
-/// triangulation from several views averaged out. Without both, the query keypoint would
-/// move to the map keypoint's detection, noise included, rather than to the point.
-///
-/// The offset is carried into the query through the scene: the sampled pixel is cast
-/// back to the point's depth in the map camera (a surface facing that camera, which the
-/// offsets of at most a few pixels make a small assumption) and projected into the query,
-/// so that the query's distance, rotation about its axis and lens are accounted for.
-pub fn reference_offset_in_query(map_camera: &Camera, map_pose: &Pose, keypoint: &Keypoint, point: &Vector3<f64>, query_camera: &Camera, query_pose: &Pose) -> Option<(f64, f64)> {
-    let in_map = map_pose.transform(point);
-    if in_map.z <= 0.0 {
-        return None;
-    }
-    let in_query = query_camera.project(&query_pose.transform(point))?;
-    let (sx, sy) = descriptor_sampling_offset(keypoint);
-    let ray = map_camera.unproject(keypoint.x as f64 + sx, keypoint.y as f64 + sy);
-    let sampled = map_pose.inverse().transform(&(Vector3::new(ray.x, ray.y, 1.0) * in_map.z));
-    let seen = query_camera.project(&query_pose.transform(&sampled))?;
-    Some((seen.x - in_query.x, seen.y - in_query.y))
 }
 
 /// Featuremetric refinement of the final pose (after Lindenberger et al., ICCV 2021):
@@ -134,9 +129,8 @@ pub fn reference_offset_in_query(map_camera: &Camera, map_pose: &Pose, keypoint:
 /// with its reference descriptor ([`featuremetric_offset`]; `query` are the query's
 /// feature sets, `reference` gives the map keypoint's, `None` where there is none), less
 /// the offset at which the map sampled that descriptor from its 3D point, and the pose
-/// is refined again on the
-/// moved keypoints with the final refinement's loss. A keypoint without a patch or a
-/// reference stays where it was. The inliers stay those of `final_pose`.
+/// is refined again on the moved keypoints ([`refine_moved_keypoints`]). A keypoint
+/// without a patch or a reference stays where it was.
 pub fn featuremetric_pose<'a>(
     camera: &Camera,
     pool: &[Correspondence],
@@ -144,27 +138,32 @@ pub fn featuremetric_pose<'a>(
     query: &[FeatureSet],
     reference: impl Fn(&Correspondence) -> Option<FeatureReference<'a>>,
     ransac: &RansacOptions,
-) -> (FinalPose, FeaturemetricMoves) {
-    let mut shifts = Vec::new();
-    let pixels: Vec<(f64, f64)> = final_pose
-        .inliers
-        .iter()
-        .map(|&i| {
-            let m = &pool[i];
-            let set = &query[m.extractor];
-            let Some((patch, r)) = set.patch(m.query_keypoint).zip(reference(m)) else { return m.pixel };
-            let Some(((dx, dy), _)) = featuremetric_offset(patch, set.dim, r.descriptor) else { return m.pixel };
-            let scale = set.keypoints[m.query_keypoint].scale as f64;
-            let (sx, sy) = (dx as f64 * scale - r.sampled_offset_px.0, dy as f64 * scale - r.sampled_offset_px.1);
-            if sx == 0.0 && sy == 0.0 {
-                return m.pixel;
-            }
-            shifts.push(sx.hypot(sy));
-            (m.pixel.0 + sx, m.pixel.1 + sy)
-        })
-        .collect();
-    let moves = FeaturemetricMoves { moved: shifts.len(), median_shift_px: if shifts.is_empty() { 0.0 } else { crate::evaluation::median(shifts) } };
-    (refine_final(camera, pool, &pixels, final_pose.inliers.clone(), &final_pose.pose, ransac), moves)
+) -> (FinalPose, KeypointMoves) {
+    let shift = |m: &Correspondence| {
+        let set = &query[m.extractor];
+        let (patch, r) = set.patch(m.query_keypoint).zip(reference(m))?;
+        let ((dx, dy), _) = featuremetric_offset(patch, set.dim, r.descriptor)?;
+        let scale = set.keypoints[m.query_keypoint].scale as f64;
+        Some((dx as f64 * scale - r.sampled_offset_px.0, dy as f64 * scale - r.sampled_offset_px.1))
+    };
+    refine_moved_keypoints(camera, pool, final_pose, shift, ransac)
+}
+
+/// The final pose refined against each match's map keypoint ray (`map_residual` gives
+/// the map keypoint's offset from its point's projection, carried into the query's
+/// pixels: [`crate::features::featuremetric::pixel_offset_in_view`]; `None` where there
+/// is none): each inlier's query keypoint moves by minus that offset, which is the
+/// refinement against the point where the map keypoint's ray meets the point's depth
+/// instead of the triangulated point.
+///
+/// Why: a detector fires at the same offset from a structure in views that see it
+/// alike, so a keypoint's error repeats between a query and the map image it was matched
+/// to. Triangulation averages a point's views, and what it leaves of a map keypoint (its
+/// reprojection residual) is that view's part, which its matched query shares: on
+/// strecha and the synthetic street the query keypoints' errors against the true
+/// projections regress on the residual with a slope of 0.73-1.03 (docs/accuracy.md).
+pub fn keypoint_ray_pose(camera: &Camera, pool: &[Correspondence], final_pose: &FinalPose, map_residual: impl Fn(&Correspondence) -> Option<(f64, f64)>, ransac: &RansacOptions) -> (FinalPose, KeypointMoves) {
+    refine_moved_keypoints(camera, pool, final_pose, |m| map_residual(m).map(|(x, y)| (-x, -y)), ransac)
 }
 
 #[cfg(test)]
@@ -239,36 +238,41 @@ mod tests {
         assert_eq!(after.inliers, before.inliers);
     }
 
-    /// A map keypoint detected 0.4 px right of its point's projection, its descriptor read
-    /// at its nearest network pixel (0.25 px left of it at scale 2: network pixel u sits
-    /// at (u + 0.5) * 2 - 0.5): the descriptor is 0.15 px right of the point in the map
-    /// image, the same from the same pose, half that in a query twice as far away, turned
-    /// with a query turned about its axis, and nothing behind the query.
+    /// Keypoints detected with an error that repeats between views (a bias away from
+    /// the image centre, like a lens the calibration missed, and a random part of each
+    /// point's own, up to 0.3 px): the query's and its map image's, 5 cm apart. The map
+    /// keypoints' residuals carried into the query take the error out, and the pose moves
+    /// to the true one; with the residuals of another point's map keypoint it does not.
     #[test]
-    fn the_reference_offset_is_measured_from_the_point_and_carried_through_the_scene() {
-        use crate::camera::CameraModel;
-        use nalgebra::UnitQuaternion;
-        let camera = Camera { model: CameraModel::SimplePinhole, width: 640, height: 480, params: vec![500.0, 320.0, 240.0] };
-        let point = Vector3::new(0.3, -0.2, 0.0);
-        let at = |z: f64, roll: f64| {
-            let rotation = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), roll);
-            Pose { rotation, translation: rotation * Vector3::new(0.0, 0.0, z) }
-        };
-        let map_pose = at(4.0, 0.0);
-        let projected = camera.project(&map_pose.transform(&point)).unwrap();
-        let peak = ((projected.x + 0.4 + 0.5) / 2.0 - 0.5).round();
-        // Choose the keypoint so that its nearest network pixel is 0.25 px left of it.
-        let x = (peak + 0.5) * 2.0 - 0.5 + 0.25;
-        let y = (((projected.y + 0.5) / 2.0 - 0.5).round() + 0.5) * 2.0 - 0.5;
-        let keypoint = Keypoint { x: x as f32, y: y as f32, scale: 2.0, score: 1.0, reliability: 1.0, repeatability: 1.0 };
-        let (dx_map, dy_map) = (x - 0.25 - projected.x, y - projected.y);
-        let offset = |query_pose: &Pose| reference_offset_in_query(&camera, &map_pose, &keypoint, &point, &camera, query_pose);
-        let close = |(ox, oy): (f64, f64), (ex, ey): (f64, f64)| (ox - ex).abs() < 1e-4 && (oy - ey).abs() < 1e-4;
-        assert!(close(offset(&map_pose).unwrap(), (dx_map, dy_map)), "{:?} against ({dx_map}, {dy_map})", offset(&map_pose));
-        assert!(close(offset(&at(8.0, 0.0)).unwrap(), (dx_map / 2.0, dy_map / 2.0)), "{:?}", offset(&at(8.0, 0.0)));
-        // World-to-camera turned by +90 deg about z: the map's +x is the query's +y.
-        let turned = offset(&at(4.0, std::f64::consts::FRAC_PI_2)).unwrap();
-        assert!(close(turned, (-dy_map, dx_map)), "{turned:?} against ({dx_map}, {dy_map})");
-        assert!(offset(&at(-1.0, 0.0)).is_none());
+    fn the_keypoint_ray_pose_removes_an_error_the_map_keypoints_share() {
+        use crate::estimators::synthetic::{cameras, scene};
+        use crate::features::featuremetric::pixel_offset_in_view;
+        use rand::{Rng, SeedableRng};
+        let camera = &cameras()[1];
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let s = scene(&mut rng, camera, 200, 0.0, 0.0);
+        let map_pose = Pose { rotation: s.pose.rotation, translation: s.pose.translation + Vector3::new(0.05, -0.03, 0.0) };
+        let (cx, cy) = (camera.width as f64 / 2.0, camera.height as f64 / 2.0);
+        let detect = |exact: (f64, f64), own: (f64, f64)| (exact.0 + 0.0025 * (exact.0 - cx) + own.0, exact.1 + 0.0025 * (exact.1 - cy) + own.1);
+        let (mut pool, mut map_keypoints) = (Vec::new(), Vec::new());
+        for (k, (&exact, &point)) in s.pixels.iter().zip(&s.points).enumerate() {
+            let own = (rng.random_range(-0.3..0.3), rng.random_range(-0.3..0.3));
+            let in_map = camera.project(&map_pose.transform(&point)).unwrap();
+            map_keypoints.push(detect((in_map.x, in_map.y), own));
+            pool.push(Correspondence { pixel: detect(exact, own), point, point_id: k as u32, extractor: 0, query_keypoint: k, map_keypoint: k, candidate: 0 });
+        }
+        let ransac = RansacOptions { max_error_px: 8.0, ..Default::default() };
+        let pixels: Vec<(f64, f64)> = pool.iter().map(|m| m.pixel).collect();
+        let before = refine_final(camera, &pool, &pixels, (0..pool.len()).collect(), &s.pose, &ransac);
+        let residual_of = |k: usize, m: &Correspondence| pixel_offset_in_view(camera, &map_pose, map_keypoints[k], &m.point, camera, &before.pose);
+        let (after, moves) = keypoint_ray_pose(camera, &pool, &before, |m| residual_of(m.map_keypoint, m), &ransac);
+        assert_eq!(moves.moved, pool.len());
+        let (error_before, error_after) = (before.pose.position_error(&s.pose), after.pose.position_error(&s.pose));
+        assert!(error_before > 1e-3, "the repeated error moves the pose: {error_before}");
+        assert!(error_after < error_before / 20.0, "{error_before} -> {error_after}");
+        assert!(after.mean_reprojection_error < 0.05 && before.mean_reprojection_error > 0.1, "{} -> {}", before.mean_reprojection_error, after.mean_reprojection_error);
+        // Another point's residual is no help: the random part does not repeat there.
+        let (shuffled, _) = keypoint_ray_pose(camera, &pool, &before, |m| residual_of((m.map_keypoint + 1) % pool.len(), m), &ransac);
+        assert!(shuffled.mean_reprojection_error > before.mean_reprojection_error, "{} against {}", shuffled.mean_reprojection_error, before.mean_reprojection_error);
     }
 }

@@ -58,6 +58,10 @@ pub struct MatchCounts {
     /// moved, and their median move in original pixels.
     pub featuremetric_moved: usize,
     pub featuremetric_median_shift_px: f64,
+    /// The keypoint-ray refinement (when on): final inliers whose query keypoint it moved,
+    /// and their median move in original pixels.
+    pub keypoint_ray_moved: usize,
+    pub keypoint_ray_median_shift_px: f64,
 }
 
 #[derive(Clone, Debug, Default, Serialize)]

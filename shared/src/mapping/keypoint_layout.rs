@@ -42,6 +42,19 @@ impl KeypointLayout {
         (keypoint < self.counts[image][extractor]).then_some((extractor, keypoint))
     }
 
+    /// The (image, extractor, keypoint) of each element of a COLMAP track ((image id,
+    /// 2D point index), image ids being indices + 1) that is a keypoint of the layout.
+    pub fn locate_track(&self, track: &[(u32, u32)]) -> Vec<(usize, usize, usize)> {
+        track
+            .iter()
+            .filter_map(|&(image_id, index)| {
+                let image = (image_id as usize).checked_sub(1)?;
+                let (x, k) = self.locate(image, index as usize)?;
+                Some((image, x, k))
+            })
+            .collect()
+    }
+
     /// Every keypoint of `image`.
     pub fn total(&self, image: usize) -> usize {
         self.counts[image].iter().sum()

@@ -26,6 +26,7 @@
 mod align;
 mod calibrate;
 mod changes;
+mod featuremetric;
 mod images;
 mod keypoint_layout;
 mod pairs;
@@ -39,6 +40,7 @@ pub use align::{
 };
 pub use calibrate::calibrate_networks;
 pub use changes::{scene_changes, ChangeReport, ChangeSettings, ChangedArea, PointFate, ViewChange};
+pub use featuremetric::{refine_track_keypoints, KeypointMove, TrackKeypointMoves};
 pub use images::{describe_image, describe_images, read_image, DescribedImage, DescribedImages, ReadImage};
 pub use keypoint_layout::KeypointLayout;
 pub use pairs::{global_descriptors, match_images, select_pairs, GlobalDescriptors, PairMatches, PairSelection, Share, DEFAULT_RETRIEVAL_PAIRS, EXHAUSTIVE_PAIRS_MAX_IMAGES};
@@ -210,6 +212,9 @@ pub struct MapSettings {
     pub pairs: PairSelection,
     /// Words of the VLAD codebook (when no global descriptor model is configured).
     pub vlad_words: usize,
+    /// Whether the track keypoints were refined featuremetrically before the points were
+    /// triangulated again ([`refine_track_keypoints`]).
+    pub featuremetric_keypoints: bool,
 }
 
 /// The bundle of a reconstructed map, built with `settings` from `pairs` image pairs.
@@ -233,6 +238,7 @@ pub fn assemble_bundle(
         pyramid_step: settings.extraction.pyramid_step,
         precision: settings.extraction.precision,
         subpixel: settings.extraction.subpixel,
+        featuremetric_keypoints: settings.featuremetric_keypoints,
         pairs: settings.pairs.to_string(),
         num_pairs: pairs,
         sfm_mode: reconstruction.mode,

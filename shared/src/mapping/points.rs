@@ -23,15 +23,7 @@ pub fn attach_points(model: &ColmapModel, images: &[DescribedImage]) -> MapPoint
     let mut points = Vec::with_capacity(model.points.len());
     let mut observations = Vec::new();
     for p in model.points.values() {
-        let track: Vec<(usize, usize, usize)> = p
-            .track
-            .iter()
-            .filter_map(|&(image_id, index)| {
-                let image = (image_id as usize).checked_sub(1)?;
-                let (x, k) = layout.locate(image, index as usize)?;
-                Some((image, x, k))
-            })
-            .collect();
+        let track = layout.locate_track(&p.track);
         if track.is_empty() {
             continue;
         }

@@ -298,6 +298,7 @@ pub fn update_settings(bundle: &MapBundle) -> Result<MapSettings> {
         extraction: bundle.config.extraction(),
         pairs: bundle.config.pairs.parse::<PairSelection>().map_err(|e| Error::Invalid(format!("the map's pair selection '{}': {e}", bundle.config.pairs)))?,
         vlad_words: bundle.config.vlad_words,
+        featuremetric_keypoints: bundle.config.featuremetric_keypoints,
     })
 }
 
