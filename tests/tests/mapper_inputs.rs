@@ -136,3 +136,18 @@ fn an_onnx_runtime_library_that_does_not_load_is_named_as_found() {
     let e = stderr(&o);
     assert!(e.contains("was found but cannot be loaded") && e.contains("libonnxruntime.so.1.32.0") && !e.contains("not found"), "{e}");
 }
+
+#[test]
+fn featuremetric_keypoints_without_known_poses_are_refused_before_any_network_runs() {
+    let dir = temp_dir("featuremetric");
+    let imgs = dir.path().join("images");
+    std::fs::create_dir_all(&imgs).unwrap();
+    noise_png(&imgs.join("a.png"), 1);
+    noise_png(&imgs.join("b.png"), 2);
+    let out = dir.path().join("m.db");
+    let o = run("mapper", &["build", "--images", s(&imgs), "--out", s(&out), "--features", "classic", "--featuremetric"]);
+    assert!(!o.status.success());
+    let e = stderr(&o);
+    assert!(e.contains("--featuremetric") && e.contains("--poses") && !e.contains("features:"), "{e}");
+    assert!(!out.exists());
+}
