@@ -11,7 +11,9 @@
 //!    ([`depth_check`]);
 //! 6. pooling of what those candidates kept ([`correspondences::pool_correspondences`]);
 //! 7. weighted RANSAC PnP (Eq. 6, mu from SCW normalised over the pooled candidates) and
-//!    the focal search ([`pose::estimate_pose`]), then the final pose ([`pose::final_pose`]).
+//!    the focal search ([`pose::estimate_pose`]), then the final pose ([`pose::final_pose`]),
+//!    refined once more against the map keypoints' rays ([`pose::keypoint_ray_pose`]) or,
+//!    when asked, on the descriptor maps ([`pose::featuremetric_pose`]).
 //!
 //! This is the paper's order (Sec. 2.5): "after incorrect matches are removed by SCC and
 //! DCV in per query-retrieval pair, an overall set of matches are taken ... allowing the
