@@ -71,7 +71,7 @@ pub struct NetworkArgs {
     profile: Profile,
     /// Refine the keypoints of the map's tracks on R2D2's and DISK's descriptor maps
     /// (featuremetric) and triangulate the points again from them. Needs known poses
-    /// (--poses or --from-colmap); docs/accuracy.md, "Featuremetric refinement of the map".
+    /// (--poses or --from-colmap); docs/accuracy.md, "Featuremetric refinement of the map's keypoints".
     #[arg(long)]
     pub featuremetric: bool,
 }
