@@ -23,15 +23,7 @@ import sqlite3
 import sys
 
 import numpy as np
-
-
-def rotation_from_quaternion(q):
-    w, x, y, z = q
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+import pycolmap
 
 
 def rotation_from_vector(w):
@@ -110,19 +102,18 @@ def bundle_refits(path):
                 pixels.append(xy[k] + 0.5)
                 xyz.append(points[int(ids[k])])
         if len(pixels) >= 20:
-            out[name] = refit(np.array(pixels, float), np.array(xyz), fx, fy, cx, cy, rotation_from_quaternion([qw, qx, qy, qz]), np.array([tx, ty, tz]))
+            # The bundle's quaternion is (w, x, y, z); pycolmap's Rotation3d takes (x, y, z, w).
+            out[name] = refit(np.array(pixels, float), np.array(xyz), fx, fy, cx, cy, pycolmap.Rotation3d(np.array([qx, qy, qz, qw])).matrix(), np.array([tx, ty, tz]))
     return out
 
 
 def colmap_refits(path):
-    import pycolmap
-
     rec = pycolmap.Reconstruction(path)
     out = {}
     for image in rec.images.values():
         camera = rec.cameras[image.camera_id]
         fx, fy, cx, cy = pinhole(camera.model.name, np.array(camera.params), image.name)
-        pose = image.cam_from_world() if callable(image.cam_from_world) else image.cam_from_world
+        pose = image.cam_from_world()
         pixels, xyz = [], []
         for p in image.points2D:
             if p.has_point3D():

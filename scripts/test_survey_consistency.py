@@ -9,6 +9,7 @@ import sys
 import tempfile
 
 import numpy as np
+import pycolmap
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import survey_consistency as sc  # noqa: E402
@@ -77,8 +78,8 @@ def main():
         db.execute("CREATE TABLE keypoints (image_id INTEGER, extractor_id INTEGER, xy BLOB, point_ids BLOB)")
         db.executemany("INSERT INTO points3d VALUES (?, ?, ?, ?)", [(i, *p) for i, p in enumerate(world)])
         db.execute("INSERT INTO cameras VALUES (1, 'PINHOLE', ?)", (np.array([FX, FY, CX, CY], "<f8").tobytes(),))
-        q = quaternion(R)
-        db.execute("INSERT INTO images VALUES (1, 'a.jpg', 1, 1, ?, ?, ?, ?, ?, ?, ?)", (*q, *t))
+        x, y, z, w = pycolmap.Rotation3d(R).quat
+        db.execute("INSERT INTO images VALUES (1, 'a.jpg', 1, 1, ?, ?, ?, ?, ?, ?, ?)", (w, x, y, z, *t))
         # Two extractors' rows, the second with unmatched keypoints (-1).
         half = len(pixels) // 2
         ids = np.arange(len(pixels), dtype="<i8")
@@ -94,12 +95,6 @@ def main():
         check(n == len(pixels), f"bundle: every keypoint with a point read ({n})")
         check(before < 1e-3 and np.linalg.norm(moved) < 1e-5, f"bundle at the true pose: residual {before:.2e} px, moved {1000 * np.linalg.norm(moved):.4f} mm")
     print("all checks passed")
-
-
-def quaternion(R):
-    """(w, x, y, z) of a rotation matrix (w > 0 branch; the test's rotation is small)."""
-    w = np.sqrt(1 + np.trace(R)) / 2
-    return (w, (R[2, 1] - R[1, 2]) / (4 * w), (R[0, 2] - R[2, 0]) / (4 * w), (R[1, 0] - R[0, 1]) / (4 * w))
 
 
 if __name__ == "__main__":
