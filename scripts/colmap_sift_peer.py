@@ -2,7 +2,7 @@
 """Peer localization baseline: plain COLMAP SIFT through pycolmap (written for 4.2.1).
 
     .venv/bin/python scripts/colmap_sift_peer.py --scene SCENE_DIR --work WORK_DIR \
-        [--seed S] [--out POSES_FILE] [--duplicates all|first] [--verbose]
+        [--seed S] [--split M:R] [--out POSES_FILE] [--duplicates all|first] [--verbose]
 
 SCENE_DIR holds images/, intrinsics.txt (`name MODEL width height params...`, e.g.
 `name PINHOLE w h fx fy cx cy`, COLMAP pixel convention) and poses.txt
@@ -12,7 +12,8 @@ Strecha scenes under shared/data/strecha.
 Protocol (the same split as scripts/strecha.sh):
 
 0. Split: the image file names sorted; index (from 0) % 3 != 1 -> map image,
-   index % 3 == 1 -> query image. Every image needs an intrinsics line, every map
+   index % 3 == 1 -> query image (--split M:R: index % M == R -> query, as
+   strecha.sh --split; default 3:1). Every image needs an intrinsics line, every map
    image a pose line; queries with a pose line are written to WORK_DIR/gt_queries.txt
    (the ground truth for `localizer eval`).
 1. Extraction: a fresh COLMAP database WORK_DIR/database.db. Each image gets its own
@@ -139,8 +140,9 @@ def read_poses(path):
     return poses
 
 
-def load_scene(scene_dir):
-    """Image names, split, cameras and poses of a scene folder."""
+def load_scene(scene_dir, modulus=3, remainder=1):
+    """Image names, split (index % modulus == remainder -> query), cameras and poses of a
+    scene folder."""
     if not os.path.isdir(scene_dir):
         raise PeerError("missing scene folder: %s" % scene_dir)
     image_dir = os.path.join(scene_dir, "images")
@@ -155,8 +157,8 @@ def load_scene(scene_dir):
     cameras = read_intrinsics(intr_path)
     poses = read_poses(pose_path)
 
-    map_names = [n for i, n in enumerate(names) if i % 3 != 1]
-    query_names = [n for i, n in enumerate(names) if i % 3 == 1]
+    map_names = [n for i, n in enumerate(names) if i % modulus != remainder]
+    query_names = [n for i, n in enumerate(names) if i % modulus == remainder]
     no_intr = [n for n in names if n not in cameras]
     if no_intr:
         raise PeerError("%s: no intrinsics line for %d image(s) of %s, e.g. %s"
@@ -455,7 +457,7 @@ def run(args):
     if pycolmap.__version__ != PYCOLMAP_VERSION:
         log("warning: written for pycolmap %s, running with %s" % (PYCOLMAP_VERSION, pycolmap.__version__))
 
-    scene = load_scene(os.path.abspath(args.scene))
+    scene = load_scene(os.path.abspath(args.scene), *args.split)
     work = os.path.abspath(args.work)
     os.makedirs(work, exist_ok=True)
     out = os.path.abspath(args.out) if args.out else os.path.join(work, "poses.txt")
@@ -490,11 +492,24 @@ def run(args):
     log("seconds: " + ", ".join("%s %.2f" % kv for kv in secs.items()))
 
 
+def parse_split(text):
+    """`M:R` -> (M, R), with M >= 2 and 0 <= R < M."""
+    try:
+        modulus, remainder = (int(v) for v in text.split(":"))
+    except ValueError:
+        raise argparse.ArgumentTypeError("expected M:R (e.g. 3:1), got %r" % text)
+    if modulus < 2 or not 0 <= remainder < modulus:
+        raise argparse.ArgumentTypeError("need M >= 2 and 0 <= R < M, got %r" % text)
+    return modulus, remainder
+
+
 def main(argv):
     p = argparse.ArgumentParser(description="COLMAP SIFT peer localization baseline (see the docstring).")
     p.add_argument("--scene", required=True, help="scene folder with images/, intrinsics.txt, poses.txt")
     p.add_argument("--work", required=True, help="work folder (database.db, map/, poses.txt, gt_queries.txt)")
     p.add_argument("--seed", type=int, default=0, help="RANSAC / PRNG seed (default 0)")
+    p.add_argument("--split", type=parse_split, default=(3, 1), metavar="M:R",
+                   help="the images whose index %% M == R are the queries (default 3:1)")
     p.add_argument("--out", help="output poses file (default WORK/poses.txt)")
     p.add_argument("--duplicates", choices=("all", "first"), default="all",
                    help="a query keypoint reaching several 3D points keeps all (default) or the first")

@@ -11,6 +11,7 @@
 #               (--set featuremetric_refinement=true)
 #   rays / -rays  the keypoint-ray refinement of the final pose on / off
 #               (--set keypoint_ray_refinement=true / false)
+#   NAME=VALUE  any setting of LocalizerConfig (--set NAME=VALUE), e.g. scw_keep=10
 # e.g. "plain+-dcv". Sets the array config_args.
 config_to_args() {
   config_args=()
@@ -27,6 +28,7 @@ config_to_args() {
       plain) config_args+=(--set semantic_rules=plain --set depth_rules=plain) ;;
       plain-scc) config_args+=(--set semantic_rules=plain) ;;
       plain-dcv) config_args+=(--set depth_rules=plain) ;;
+      *=*) config_args+=(--set "$part") ;;
       -*) config_args+=(--disable "${part#-}") ;;
       scw|scc|multi|cluster|wransac|dcv) config_args+=(--disable "$part") ;;
       *) echo "unknown configuration part '$part' in '$1'" >&2; return 2 ;;

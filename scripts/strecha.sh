@@ -19,10 +19,15 @@
 #
 # --split M:R makes the images whose index % M == R the queries (default 3:1, the
 # protocol; another remainder gives a second set of queries for choosing settings).
+# Several splits, e.g. --split "3:0 3:1 3:2" (every image a query once), run one after
+# the other, each with its own map, and add a row per scene and configuration that
+# pools the queries of all of them: a median over 11 and 25 queries instead of 4 and 8.
+# The protocol split keeps WORK_DIR/SCENE; any other split works in
+# WORK_DIR/SCENE/split_M_R. The network cache is shared.
 #
 #   scripts/strecha.sh [WORK_DIR] [--max-image-size N] [--scene NAME]... [--seeds N]
 #       [--configs "full -scc ..."] [--features r2d2,disk] [--mapper-args "..."] [--peer]
-#       [--split M:R] [--timing] [-- localizer query args...]
+#       [--split "M:R ..."] [--timing] [-- localizer query args...]
 #   (defaults: ./strecha, the profile's size (--mapper-args "--profile P"; accurate: 1024),
 #   both scenes, 1 seed, full, r2d2,disk, 3:1)
 set -euo pipefail
@@ -59,7 +64,15 @@ while [ $# -gt 0 ]; do
   esac
 done
 [ ${#scenes[@]} -gt 0 ] || scenes=(fountain-P11 Herz-Jesus-P25)
-if [ "$peer" = 1 ] && [ "$split" != "3:1" ]; then echo "strecha.sh: the COLMAP SIFT peer runs on the protocol's split (3:1) only" >&2; exit 2; fi
+read -r -a splits <<< "$split"
+for sp in "${splits[@]}"; do
+  if ! [[ "$sp" =~ ^[0-9]+:[0-9]+$ ]] || [ "${sp%:*}" -lt 2 ] || [ "${sp#*:}" -ge "${sp%:*}" ]; then
+    echo "strecha.sh: --split wants M:R with M >= 2 and R < M, got '$sp'" >&2; exit 2
+  fi
+done
+if [ "$(printf '%s\n' "${splits[@]}" | sort -u | wc -l)" != ${#splits[@]} ]; then
+  echo "strecha.sh: --split names a split twice: '$split'" >&2; exit 2
+fi
 data="$root/../shared/data/strecha"
 models="${SEMLOC_MODELS:-$root/../shared/models}"
 bin="$root/target/release"
@@ -69,40 +82,82 @@ tag="$(echo "$features $mapper_args" | tr -c 'A-Za-z0-9,\n' '_')"
 
 echo "| scene, configuration | (0.05 m, 0.5 deg) % | (0.25 m, 2 deg) % | (0.5 m, 5 deg) % | median position error m | median rotation error deg | missing |"
 echo "|---|---|---|---|---|---|---|"
+# split_dir SCENE M:R: the folder of one scene and split.
+split_dir() {
+  if [ "$2" = "3:1" ]; then echo "$work/$1"; else echo "$work/$1/split_${2%:*}_${2#*:}"; fi
+}
+# eval_row ROW GT RUNS...: one row of `localizer eval`, every query against GT.
+eval_row() {
+  local row="$1" gt="$2"
+  shift 2
+  "$bin/localizer" eval --poses "$@" --gt "$gt" --thresholds "0.05,0.5;0.25,2;0.5,5" --row "$row"
+}
 for scene in "${scenes[@]}"; do
   src="$data/$scene"
   [ -d "$src/images" ] || { echo "strecha.sh: no scene $src" >&2; exit 2; }
-  dir="$work/$scene"
-  split_images "$src/images" "$dir/db" "$dir/query" "${split%:*}" "${split#*:}" "$src/poses.txt" "$dir/query_poses.txt"
-  # shellcheck disable=SC2086
-  "$bin/mapper" build --images "$dir/db" --out "$dir/map_$tag.db" --models "$models" --features "$features" \
-    ${size:+--max-image-size "$size"} --intrinsics "$src/intrinsics.txt" --poses "$src/poses.txt" \
-    --cache "$work/network_outputs.sqlite" --quiet $mapper_args
-  for cfg in $configs; do
-    config_to_args "$cfg"
-    runs=()
-    for seed in $(seq 0 $((seeds - 1))); do
-      out="$dir/poses_${tag}_${cfg}_s$seed.txt"
-      "$bin/localizer" query --map "$dir/map_$tag.db" --images "$dir/query" --out "$out" \
-        --intrinsics "$src/intrinsics.txt" --models "$models" --report "${out%.txt}.json" \
-        --cache "$work/network_outputs.sqlite" --set "seed=$seed" --quiet ${config_args[@]+"${config_args[@]}"} ${extra[@]+"${extra[@]}"}
-      runs+=("$out")
+  for sp in "${splits[@]}"; do
+    dir="$(split_dir "$scene" "$sp")"
+    label="$scene"
+    [ ${#splits[@]} = 1 ] || label="$scene, split $sp"
+    split_images "$src/images" "$dir/db" "$dir/query" "${sp%:*}" "${sp#*:}" "$src/poses.txt" "$dir/query_poses.txt"
+    # shellcheck disable=SC2086
+    "$bin/mapper" build --images "$dir/db" --out "$dir/map_$tag.db" --models "$models" --features "$features" \
+      ${size:+--max-image-size "$size"} --intrinsics "$src/intrinsics.txt" --poses "$src/poses.txt" \
+      --cache "$work/network_outputs.sqlite" --quiet $mapper_args
+    for cfg in $configs; do
+      config_to_args "$cfg"
+      runs=()
+      for seed in $(seq 0 $((seeds - 1))); do
+        out="$dir/poses_${tag}_${cfg}_s$seed.txt"
+        "$bin/localizer" query --map "$dir/map_$tag.db" --images "$dir/query" --out "$out" \
+          --intrinsics "$src/intrinsics.txt" --models "$models" --report "${out%.txt}.json" \
+          --cache "$work/network_outputs.sqlite" --set "seed=$seed" --quiet ${config_args[@]+"${config_args[@]}"} ${extra[@]+"${extra[@]}"}
+        runs+=("$out")
+      done
+      eval_row "$label, $cfg" "$dir/query_poses.txt" "${runs[@]}"
+      if [ "$timing" = 1 ]; then
+        out="$dir/timing_${tag}_${cfg}.txt"
+        "$bin/localizer" query --map "$dir/map_$tag.db" --images "$dir/query" --out "$out" \
+          --intrinsics "$src/intrinsics.txt" --models "$models" --report "${out%.txt}.json" \
+          --quiet ${config_args[@]+"${config_args[@]}"} ${extra[@]+"${extra[@]}"}
+      fi
     done
-    "$bin/localizer" eval --poses "${runs[@]}" --gt "$dir/query_poses.txt" --thresholds "0.05,0.5;0.25,2;0.5,5" --row "$scene, $cfg"
-    if [ "$timing" = 1 ]; then
-      out="$dir/timing_${tag}_${cfg}.txt"
-      "$bin/localizer" query --map "$dir/map_$tag.db" --images "$dir/query" --out "$out" \
-        --intrinsics "$src/intrinsics.txt" --models "$models" --report "${out%.txt}.json" \
-        --quiet ${config_args[@]+"${config_args[@]}"} ${extra[@]+"${extra[@]}"}
+    if [ "$peer" = 1 ]; then
+      runs=()
+      for seed in $(seq 0 $((seeds - 1))); do
+        "$root/.venv/bin/python" "$root/scripts/colmap_sift_peer.py" --scene "$src" --work "$dir/peer_s$seed" \
+          --seed "$seed" --split "$sp" 2> "$dir/peer_s$seed.log"
+        runs+=("$dir/peer_s$seed/poses.txt")
+      done
+      eval_row "$label, COLMAP SIFT peer" "$dir/query_poses.txt" "${runs[@]}"
     fi
   done
-  if [ "$peer" = 1 ]; then
-    runs=()
-    for seed in $(seq 0 $((seeds - 1))); do
-      "$root/.venv/bin/python" "$root/scripts/colmap_sift_peer.py" --scene "$src" --work "$dir/peer_s$seed" --seed "$seed" 2> "$dir/peer_s$seed.log"
-      runs+=("$dir/peer_s$seed/poses.txt")
+  if [ ${#splits[@]} -gt 1 ]; then
+    # Pooled rows: per seed, the poses of every split in one file, against every split's
+    # ground truth in one file.
+    pooled="$work/$scene/pooled"
+    mkdir -p "$pooled"
+    gts=()
+    for sp in "${splits[@]}"; do gts+=("$(split_dir "$scene" "$sp")/query_poses.txt"); done
+    cat "${gts[@]}" > "$pooled/query_poses.txt"
+    methods=()
+    for cfg in $configs; do methods+=("${tag}_${cfg}"); done
+    [ "$peer" = 1 ] && methods+=(peer)
+    for method in "${methods[@]}"; do
+      runs=()
+      for seed in $(seq 0 $((seeds - 1))); do
+        parts=()
+        for sp in "${splits[@]}"; do
+          d="$(split_dir "$scene" "$sp")"
+          if [ "$method" = peer ]; then parts+=("$d/peer_s$seed/poses.txt"); else parts+=("$d/poses_${method}_s$seed.txt"); fi
+        done
+        cat "${parts[@]}" > "$pooled/poses_${method}_s$seed.txt"
+        runs+=("$pooled/poses_${method}_s$seed.txt")
+      done
+      name="${method#"${tag}"_}"
+      [ "$method" = peer ] && name="COLMAP SIFT peer"
+      eval_row "$scene, $name, pooled over $split" "$pooled/query_poses.txt" "${runs[@]}"
     done
-    "$bin/localizer" eval --poses "${runs[@]}" --gt "$dir/query_poses.txt" --thresholds "0.05,0.5;0.25,2;0.5,5" --row "$scene, COLMAP SIFT peer"
   fi
 done
 if [ "$timing" = 1 ]; then
@@ -111,7 +166,9 @@ if [ "$timing" = 1 ]; then
   echo "|---|---|---|---|"
   for cfg in $configs; do
     reports=()
-    for scene in "${scenes[@]}"; do reports+=("$work/$scene/timing_${tag}_${cfg}.json"); done
+    for scene in "${scenes[@]}"; do
+      for sp in "${splits[@]}"; do reports+=("$(split_dir "$scene" "$sp")/timing_${tag}_${cfg}.json"); done
+    done
     "$bin/localizer" timings --reports "${reports[@]}" --row "$cfg ($features, ${size:-profile} px)"
   done
 fi
