@@ -45,7 +45,8 @@ configs="full"
 features="r2d2,disk"
 mapper_args=""
 peer=0
-split="3:1"
+protocol_split="3:1"
+split="$protocol_split"
 timing=0
 extra=()
 while [ $# -gt 0 ]; do
@@ -84,13 +85,26 @@ echo "| scene, configuration | (0.05 m, 0.5 deg) % | (0.25 m, 2 deg) % | (0.5 m,
 echo "|---|---|---|---|---|---|---|"
 # split_dir SCENE M:R: the folder of one scene and split.
 split_dir() {
-  if [ "$2" = "3:1" ]; then echo "$work/$1"; else echo "$work/$1/split_${2%:*}_${2#*:}"; fi
+  if [ "$2" = "$protocol_split" ]; then echo "$work/$1"; else echo "$work/$1/split_${2%:*}_${2#*:}"; fi
 }
 # eval_row ROW GT RUNS...: one row of `localizer eval`, every query against GT.
 eval_row() {
   local row="$1" gt="$2"
   shift 2
   "$bin/localizer" eval --poses "$@" --gt "$gt" --thresholds "0.05,0.5;0.25,2;0.5,5" --row "$row"
+}
+# pooled_row NAME KEY FILE: the row of NAME pooled over the splits of $scene; FILE is
+# the poses file relative to each split's folder, SEED standing for the seed; the pooled
+# files are $pooled/poses_KEY_sSEED.txt.
+pooled_row() {
+  local name="$1" key="$2" file="$3" seed sp parts runs=()
+  for seed in $(seq 0 $((seeds - 1))); do
+    parts=()
+    for sp in "${splits[@]}"; do parts+=("$(split_dir "$scene" "$sp")/${file//SEED/$seed}"); done
+    cat "${parts[@]}" > "$pooled/poses_${key}_s$seed.txt"
+    runs+=("$pooled/poses_${key}_s$seed.txt")
+  done
+  eval_row "$scene, $name, pooled over $split" "$pooled/query_poses.txt" "${runs[@]}"
 }
 for scene in "${scenes[@]}"; do
   src="$data/$scene"
@@ -140,24 +154,8 @@ for scene in "${scenes[@]}"; do
     gts=()
     for sp in "${splits[@]}"; do gts+=("$(split_dir "$scene" "$sp")/query_poses.txt"); done
     cat "${gts[@]}" > "$pooled/query_poses.txt"
-    methods=()
-    for cfg in $configs; do methods+=("${tag}_${cfg}"); done
-    [ "$peer" = 1 ] && methods+=(peer)
-    for method in "${methods[@]}"; do
-      runs=()
-      for seed in $(seq 0 $((seeds - 1))); do
-        parts=()
-        for sp in "${splits[@]}"; do
-          d="$(split_dir "$scene" "$sp")"
-          if [ "$method" = peer ]; then parts+=("$d/peer_s$seed/poses.txt"); else parts+=("$d/poses_${method}_s$seed.txt"); fi
-        done
-        cat "${parts[@]}" > "$pooled/poses_${method}_s$seed.txt"
-        runs+=("$pooled/poses_${method}_s$seed.txt")
-      done
-      name="${method#"${tag}"_}"
-      [ "$method" = peer ] && name="COLMAP SIFT peer"
-      eval_row "$scene, $name, pooled over $split" "$pooled/query_poses.txt" "${runs[@]}"
-    done
+    for cfg in $configs; do pooled_row "$cfg" "${tag}_${cfg}" "poses_${tag}_${cfg}_sSEED.txt"; done
+    if [ "$peer" = 1 ]; then pooled_row "COLMAP SIFT peer" peer "peer_sSEED/poses.txt"; fi
   fi
 done
 if [ "$timing" = 1 ]; then
