@@ -127,10 +127,6 @@ pub struct LocalizerConfig {
     /// made Herz-Jesus-P25 and the synthetic street worse (docs/accuracy.md, "Keypoint
     /// rays"). `true` moves every extractor's keypoints, `false` none.
     pub keypoint_ray_refinement: Option<bool>,
-    /// EXPERIMENT: gains of the featuremetric move's three parts.
-    pub featuremetric_found_gain: f64,
-    pub featuremetric_residual_gain: f64,
-    pub featuremetric_sampling_gain: f64,
 }
 
 impl Default for LocalizerConfig {
@@ -167,9 +163,6 @@ impl Default for LocalizerConfig {
             query_segmentation_max_image_size: None,
             featuremetric_refinement: false,
             keypoint_ray_refinement: None,
-            featuremetric_found_gain: 1.0,
-            featuremetric_residual_gain: 1.0,
-            featuremetric_sampling_gain: 1.0,
         }
     }
 }

@@ -208,13 +208,10 @@ pub fn localize(
     if config.featuremetric_refinement {
         let reference = |m: &Correspondence| {
             let (set, keypoint, map_camera, map_pose) = map_keypoint(m)?;
-            let total = featuremetric::reference_offset_in_view(map_camera, map_pose, keypoint, &m.point, camera, &checked.pose)?;
-            let res = featuremetric::pixel_offset_in_view(map_camera, map_pose, (keypoint.x as f64, keypoint.y as f64), &m.point, camera, &checked.pose)?;
-            let (b, c) = (config.featuremetric_residual_gain, config.featuremetric_sampling_gain);
-            let offset = (b * res.0 + c * (total.0 - res.0), b * res.1 + c * (total.1 - res.1));
+            let offset = featuremetric::reference_offset_in_view(map_camera, map_pose, keypoint, &m.point, camera, &checked.pose)?;
             Some(pose::FeatureReference { descriptor: set.descriptor(m.map_keypoint), sampled_offset_px: offset })
         };
-        let (refined, moves) = pose::featuremetric_pose(camera, &pool, &checked, &details.features, reference, config.featuremetric_found_gain, &ransac);
+        let (refined, moves) = pose::featuremetric_pose(camera, &pool, &checked, &details.features, reference, &ransac);
         (checked, report.counts.featuremetric_moved, report.counts.featuremetric_median_shift_px) = (refined, moves.moved, moves.median_shift_px);
         report.timings_ms.insert("featuremetric".into(), ms(t));
     } else if config.keypoint_ray_refinement != Some(false) {

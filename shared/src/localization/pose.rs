@@ -137,7 +137,6 @@ pub fn featuremetric_pose<'a>(
     final_pose: &FinalPose,
     query: &[FeatureSet],
     reference: impl Fn(&Correspondence) -> Option<FeatureReference<'a>>,
-    found_gain: f64,
     ransac: &RansacOptions,
 ) -> (FinalPose, KeypointMoves) {
     let shift = |m: &Correspondence| {
@@ -145,7 +144,7 @@ pub fn featuremetric_pose<'a>(
         let (patch, r) = set.patch(m.query_keypoint).zip(reference(m))?;
         let ((dx, dy), _) = featuremetric_offset(patch, set.dim, r.descriptor)?;
         let scale = set.keypoints[m.query_keypoint].scale as f64;
-        Some((found_gain * dx as f64 * scale - r.sampled_offset_px.0, found_gain * dy as f64 * scale - r.sampled_offset_px.1))
+        Some((dx as f64 * scale - r.sampled_offset_px.0, dy as f64 * scale - r.sampled_offset_px.1))
     };
     refine_moved_keypoints(camera, pool, final_pose, shift, ransac)
 }
@@ -229,7 +228,7 @@ mod tests {
         let reference = |m: &Correspondence| {
             (m.map_keypoint + 1 < references.len()).then(|| FeatureReference { descriptor: references[m.map_keypoint].0.as_slice(), sampled_offset_px: references[m.map_keypoint].1 })
         };
-        let (after, moves) = featuremetric_pose(camera, &pool, &before, std::slice::from_ref(&query), reference, 1.0, &ransac);
+        let (after, moves) = featuremetric_pose(camera, &pool, &before, std::slice::from_ref(&query), reference, &ransac);
         assert_eq!(moves.moved, pool.len() - 1);
         assert!((0.2..1.3).contains(&moves.median_shift_px), "{moves:?}");
         let (error_before, error_after) = (before.pose.position_error(&s.pose), after.pose.position_error(&s.pose));
