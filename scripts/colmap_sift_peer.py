@@ -2,7 +2,8 @@
 """Peer localization baseline: plain COLMAP SIFT through pycolmap (written for 4.2.1).
 
     .venv/bin/python scripts/colmap_sift_peer.py --scene SCENE_DIR --work WORK_DIR \
-        [--seed S] [--split M:R] [--out POSES_FILE] [--duplicates all|first] [--verbose]
+        [--seed S] [--split M:R] [--out POSES_FILE] [--duplicates all|first]
+        [--reuse-database DB] [--verbose]
 
 SCENE_DIR holds images/, intrinsics.txt (`name MODEL width height params...`, e.g.
 `name PINHOLE w h fx fy cx cy`, COLMAP pixel convention) and poses.txt
@@ -22,10 +23,14 @@ Protocol (the same split as scripts/strecha.sh):
    index + 1), written before extraction; pycolmap.extract_features then reads these
    cameras from the database. SIFT with COLMAP's defaults at full resolution
    (max_image_size = the largest image side, so nothing is downscaled). The cameras
-   are checked unchanged afterwards.
+   are checked unchanged afterwards. With --reuse-database DB (the database.db of an
+   earlier run on the same scene, with any seed and split), a copy of DB instead, its
+   images and cameras checked the same way and its two-view geometries cleared: SIFT
+   and its matching take no seed, so only the verification of stage 2 runs again.
 2. Matching: pycolmap.match_exhaustive over all images, COLMAP's default matching and
    geometric verification (with known intrinsics COLMAP verifies with an essential
-   matrix); only the verification RANSAC gets the seed.
+   matrix); only the verification RANSAC gets the seed. (On a reused database COLMAP
+   finds every pair's raw matches there and only verifies them.)
 3. Map: a pycolmap.Reconstruction of the map images only, registered at their known
    poses with their known cameras, and pycolmap.triangulate_points (COLMAP's
    point_triangulator: fixed frames, refine_intrinsics=False, image_names = the map
@@ -241,29 +246,58 @@ def extract(scene, db_path):
     pycolmap.extract_features(db_path, scene["image_dir"], image_names=scene["names"],
                               camera_mode=pycolmap.CameraMode.PER_IMAGE,
                               extraction_options=options)
+    check_database(scene, db_path, "extraction, max_image_size %d" % options.max_image_size)
 
+
+def reuse_database(scene, source, db_path):
+    """A copy of the database of an earlier run on the same scene, with any seed or split
+    (SIFT extraction and descriptor matching take no seed; only the verification does):
+    its keypoints, descriptors and raw matches are kept and its two-view geometries
+    cleared, so that `match` verifies every pair again with this run's seed and matches
+    nothing anew. The result is the same as a fresh run's."""
+    if not os.path.isfile(source):
+        raise PeerError("--reuse-database: no database at %s" % source)
+    if os.path.realpath(source) == os.path.realpath(db_path):
+        raise PeerError("--reuse-database: %s is this run's own database; give another run's" % source)
+    remove_database(db_path)
+    shutil.copyfile(source, db_path)
+    try:
+        check_database(scene, db_path, "reused from %s" % source, named=source)
+    except PeerError:
+        remove_database(db_path)
+        raise
+    with pycolmap.Database.open(db_path) as db:
+        db.clear_two_view_geometries()
+
+
+def check_database(scene, db_path, what, named=None):
+    """Every image of the scene in the database with its known camera and SIFT keypoints;
+    a message names the database as `named` (default db_path)."""
+    ids = image_ids(scene)
+    named = named or db_path
     with pycolmap.Database.open(db_path) as db:
         if db.num_images() != len(scene["names"]) or db.num_cameras() != len(scene["names"]):
-            raise PeerError("%s: %d images / %d cameras after extraction, expected %d"
-                            % (db_path, db.num_images(), db.num_cameras(), len(scene["names"])))
+            raise PeerError("%s: %d images / %d cameras, expected the scene's %d (a database of another scene?)"
+                            % (named, db.num_images(), db.num_cameras(), len(scene["names"])))
         counts = {}
         for name in scene["names"]:
             iid = ids[name]
+            if not db.exists_image(iid):
+                raise PeerError("%s: no image %d (%s)" % (named, iid, name))
             image = db.read_image(iid)
             cam = db.read_camera(image.camera_id)
             want = scene["cameras"][name]
             if (image.name != name or image.camera_id != iid or cam.model != want.model
                     or (cam.width, cam.height) != (want.width, want.height)
                     or not np.array_equal(cam.params, want.params) or not cam.has_prior_focal_length):
-                raise PeerError("%s: image %s lost its known camera during extraction (%s)"
-                                % (db_path, name, cam.summary()))
+                raise PeerError("%s: image %d is %s with camera %s, not %s with its known camera"
+                                % (named, iid, image.name, cam.summary(), name))
             counts[name] = db.num_keypoints_for_image(iid)
             if counts[name] == 0:
-                raise PeerError("no SIFT features for %s (unreadable image, or its size differs from "
-                                "intrinsics.txt?)" % os.path.join(scene["image_dir"], name))
-    log("extraction: %d images, max_image_size %d, keypoints per image min %d / median %d / max %d"
-        % (len(counts), options.max_image_size, min(counts.values()), int(np.median(list(counts.values()))),
-           max(counts.values())))
+                raise PeerError("%s: no SIFT features for %s (unreadable image, or its size differs from "
+                                "intrinsics.txt?)" % (named, os.path.join(scene["image_dir"], name)))
+    log("%s: %d images, keypoints per image min %d / median %d / max %d"
+        % (what, len(counts), min(counts.values()), int(np.median(list(counts.values()))), max(counts.values())))
 
 
 # ----------------------------------------------------------------------------
@@ -469,7 +503,10 @@ def run(args):
     db_path = os.path.join(work, "database.db")
     secs = {}
     t = time.perf_counter()
-    extract(scene, db_path)
+    if args.reuse_database:
+        reuse_database(scene, os.path.abspath(args.reuse_database), db_path)
+    else:
+        extract(scene, db_path)
     secs["extraction"] = time.perf_counter() - t
     t = time.perf_counter()
     match(db_path, args.seed)
@@ -513,6 +550,9 @@ def main(argv):
     p.add_argument("--out", help="output poses file (default WORK/poses.txt)")
     p.add_argument("--duplicates", choices=("all", "first"), default="all",
                    help="a query keypoint reaching several 3D points keeps all (default) or the first")
+    p.add_argument("--reuse-database", metavar="DB",
+                   help="the database.db of an earlier run on the same scene (any seed or split): "
+                        "its SIFT features and raw matches instead of extracting and matching again")
     p.add_argument("--verbose", action="store_true", help="COLMAP's own log on stderr")
     args = p.parse_args(argv)
     if args.seed < 0:

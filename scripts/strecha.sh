@@ -11,7 +11,8 @@
 # Network outputs are cached in WORK_DIR, so only the first run of a scene runs networks.
 # With --peer, a row per scene for the peer on the same split: plain COLMAP SIFT through
 # pycolmap at full resolution, exhaustive matching, estimate_and_refine_absolute_pose
-# (scripts/colmap_sift_peer.py), with the same seeds.
+# (scripts/colmap_sift_peer.py), with the same seeds; SIFT is extracted and matched once
+# per scene, the other seeds and splits reuse that database (the same poses).
 #
 # With --timing, each configuration also runs once more without the cache, so that the
 # networks run, and a second table gives the median seconds per stage over every scene's
@@ -109,6 +110,7 @@ pooled_row() {
 for scene in "${scenes[@]}"; do
   src="$data/$scene"
   [ -d "$src/images" ] || { echo "strecha.sh: no scene $src" >&2; exit 2; }
+  peer_db=""
   for sp in "${splits[@]}"; do
     dir="$(split_dir "$scene" "$sp")"
     label="$scene"
@@ -139,8 +141,13 @@ for scene in "${scenes[@]}"; do
     if [ "$peer" = 1 ]; then
       runs=()
       for seed in $(seq 0 $((seeds - 1))); do
+        # SIFT and its matching take no seed or split: the scene's first peer run
+        # extracts, the others reuse its database and only verify again.
+        reuse=()
+        [ -z "$peer_db" ] || reuse=(--reuse-database "$peer_db")
         "$root/.venv/bin/python" "$root/scripts/colmap_sift_peer.py" --scene "$src" --work "$dir/peer_s$seed" \
-          --seed "$seed" --split "$sp" 2> "$dir/peer_s$seed.log"
+          --seed "$seed" --split "$sp" ${reuse[@]+"${reuse[@]}"} 2> "$dir/peer_s$seed.log"
+        [ -n "$peer_db" ] || peer_db="$dir/peer_s$seed/database.db"
         runs+=("$dir/peer_s$seed/poses.txt")
       done
       eval_row "$label, COLMAP SIFT peer" "$dir/query_poses.txt" "${runs[@]}"

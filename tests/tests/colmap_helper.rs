@@ -1,7 +1,9 @@
 //! The Python helper scripts' own checks: the pycolmap helper on its synthetic scene
 //! (every SfM mode, id and track round trips, failure messages),
 //! `scripts/test_colmap_sfm.py`; the survey check's pose refit on synthetic cameras and
-//! a bundle's pixel convention, `scripts/test_survey_consistency.py`.
+//! a bundle's pixel convention, `scripts/test_survey_consistency.py`; the COLMAP SIFT
+//! peer on six strecha photos, a reused database giving a fresh run's poses,
+//! `scripts/test_colmap_sift_peer.py`.
 
 use std::path::Path;
 use std::process::Command;
@@ -22,4 +24,9 @@ fn colmap_helper_script_passes_its_synthetic_checks() {
 #[test]
 fn survey_consistency_script_passes_its_synthetic_checks() {
     run_check_script("test_survey_consistency.py");
+}
+
+#[test]
+fn colmap_sift_peer_script_passes_its_checks() {
+    run_check_script("test_colmap_sift_peer.py");
 }
