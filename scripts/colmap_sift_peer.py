@@ -3,7 +3,7 @@
 
     .venv/bin/python scripts/colmap_sift_peer.py --scene SCENE_DIR --work WORK_DIR \
         [--seed S] [--split M:R] [--out POSES_FILE] [--duplicates all|first]
-        [--reuse-database DB] [--verbose]
+        [--max-image-size N] [--reuse-database DB] [--verbose]
 
 SCENE_DIR holds images/, intrinsics.txt (`name MODEL width height params...`, e.g.
 `name PINHOLE w h fx fy cx cy`, COLMAP pixel convention) and poses.txt
@@ -22,8 +22,9 @@ Protocol (the same split as scripts/strecha.sh):
    set), a trivial rig and a trivial frame (camera_id = rig_id = image_id = frame_id =
    index + 1), written before extraction; pycolmap.extract_features then reads these
    cameras from the database. SIFT with COLMAP's defaults at full resolution
-   (max_image_size = the largest image side, so nothing is downscaled). The cameras
-   are checked unchanged afterwards. With --reuse-database DB (the database.db of an
+   (max_image_size = the largest image side, so nothing is downscaled; --max-image-size
+   N detects on a copy whose longest side is at most N, COLMAP scaling the keypoints
+   back to the image's pixels). The cameras are checked unchanged afterwards. With --reuse-database DB (the database.db of an
    earlier run on the same scene, with any seed and split), a copy of DB instead, its
    images and cameras checked the same way and its two-view geometries cleared: SIFT
    and its matching take no seed, so only the verification of stage 2 runs again.
@@ -221,8 +222,9 @@ def remove_database(path):
             os.remove(path + suffix)
 
 
-def extract(scene, db_path):
-    """Fresh database with the known cameras, then COLMAP SIFT at full resolution."""
+def extract(scene, db_path, max_image_size=None):
+    """Fresh database with the known cameras, then COLMAP SIFT at full resolution or on
+    copies of at most `max_image_size` pixels a side."""
     ids = image_ids(scene)
     remove_database(db_path)
     with pycolmap.Database.open(db_path) as db:
@@ -241,7 +243,7 @@ def extract(scene, db_path):
                 db.write_frame(frame, use_frame_id=True)
 
     options = pycolmap.FeatureExtractionOptions()  # SIFT, COLMAP's defaults
-    options.max_image_size = max(max(c.width, c.height) for c in scene["cameras"].values())
+    options.max_image_size = max_image_size or max(max(c.width, c.height) for c in scene["cameras"].values())
     # The images are already in the database with their cameras; the reader takes those.
     pycolmap.extract_features(db_path, scene["image_dir"], image_names=scene["names"],
                               camera_mode=pycolmap.CameraMode.PER_IMAGE,
@@ -506,7 +508,7 @@ def run(args):
     if args.reuse_database:
         reuse_database(scene, os.path.abspath(args.reuse_database), db_path)
     else:
-        extract(scene, db_path)
+        extract(scene, db_path, args.max_image_size)
     secs["extraction"] = time.perf_counter() - t
     t = time.perf_counter()
     match(db_path, args.seed)
@@ -550,13 +552,19 @@ def main(argv):
     p.add_argument("--out", help="output poses file (default WORK/poses.txt)")
     p.add_argument("--duplicates", choices=("all", "first"), default="all",
                    help="a query keypoint reaching several 3D points keeps all (default) or the first")
+    p.add_argument("--max-image-size", type=int, metavar="N",
+                   help="detect SIFT on copies of at most N pixels a side (default: full resolution)")
     p.add_argument("--reuse-database", metavar="DB",
                    help="the database.db of an earlier run on the same scene (any seed or split): "
-                        "its SIFT features and raw matches instead of extracting and matching again")
+                        "its SIFT features (at the size they were extracted at) and raw matches instead of extracting and matching again")
     p.add_argument("--verbose", action="store_true", help="COLMAP's own log on stderr")
     args = p.parse_args(argv)
     if args.seed < 0:
         p.error("--seed must be >= 0")
+    if args.max_image_size is not None and args.max_image_size < 16:
+        p.error("--max-image-size must be at least 16")
+    if args.max_image_size is not None and args.reuse_database:
+        p.error("--max-image-size applies to extraction, which --reuse-database skips; give one of them")
     try:
         run(args)
     except PeerError as e:

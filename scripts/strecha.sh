@@ -13,6 +13,8 @@
 # pycolmap at full resolution, exhaustive matching, estimate_and_refine_absolute_pose
 # (scripts/colmap_sift_peer.py), with the same seeds; SIFT is extracted and matched once
 # per scene, the other seeds and splits reuse that database (the same poses).
+# --peer-max-image-size N makes the peer detect on copies of at most N pixels a side
+# (default: the photos' own size); its files are then WORK_DIR/SCENE/peer_N_sSEED.
 #
 # With --timing, each configuration also runs once more without the cache, so that the
 # networks run, and a second table gives the median seconds per stage over every scene's
@@ -28,6 +30,7 @@
 #
 #   scripts/strecha.sh [WORK_DIR] [--max-image-size N] [--scene NAME]... [--seeds N]
 #       [--configs "full -scc ..."] [--features r2d2,disk] [--mapper-args "..."] [--peer]
+#       [--peer-max-image-size N]
 #       [--split "M:R ..."] [--timing] [-- localizer query args...]
 #   (defaults: ./strecha, the profile's size (--mapper-args "--profile P"; accurate: 1024),
 #   both scenes, 1 seed, full, r2d2,disk, 3:1)
@@ -46,6 +49,7 @@ configs="full"
 features="r2d2,disk"
 mapper_args=""
 peer=0
+peer_size=""
 protocol_split="3:1"
 split="$protocol_split"
 timing=0
@@ -59,6 +63,7 @@ while [ $# -gt 0 ]; do
     --features) features="$2"; shift 2 ;;
     --mapper-args) mapper_args="$2"; shift 2 ;;
     --peer) peer=1; shift ;;
+    --peer-max-image-size) peer_size="$2"; shift 2 ;;
     --split) split="$2"; shift 2 ;;
     --timing) timing=1; shift ;;
     --) shift; extra=("$@"); break ;;
@@ -66,6 +71,9 @@ while [ $# -gt 0 ]; do
   esac
 done
 [ ${#scenes[@]} -gt 0 ] || scenes=(fountain-P11 Herz-Jesus-P25)
+if [ -n "$peer_size" ] && ! [[ "$peer_size" =~ ^[0-9]+$ && "$peer_size" -ge 16 ]]; then
+  echo "strecha.sh: --peer-max-image-size wants a number of pixels of at least 16, got '$peer_size'" >&2; exit 2
+fi
 read -r -a splits <<< "$split"
 for sp in "${splits[@]}"; do
   if ! [[ "$sp" =~ ^[0-9]+:[0-9]+$ ]] || [ "${sp%:*}" -lt 2 ] || [ "${sp#*:}" -ge "${sp%:*}" ]; then
@@ -80,6 +88,7 @@ models="${SEMLOC_MODELS:-$root/../shared/models}"
 bin="$root/target/release"
 [ -x "$bin/localizer" ] || (cd "$root" && cargo build --release --workspace --quiet)
 mkdir -p "$work"
+peer_name="peer${peer_size:+_$peer_size}"
 tag="$(echo "$features $mapper_args" | tr -c 'A-Za-z0-9,\n' '_')"
 
 echo "| scene, configuration | (0.05 m, 0.5 deg) % | (0.25 m, 2 deg) % | (0.5 m, 5 deg) % | median position error m | median rotation error deg | missing |"
@@ -143,14 +152,14 @@ for scene in "${scenes[@]}"; do
       for seed in $(seq 0 $((seeds - 1))); do
         # SIFT and its matching take no seed or split: the scene's first peer run
         # extracts, the others reuse its database and only verify again.
-        reuse=()
-        [ -z "$peer_db" ] || reuse=(--reuse-database "$peer_db")
-        "$root/.venv/bin/python" "$root/scripts/colmap_sift_peer.py" --scene "$src" --work "$dir/peer_s$seed" \
-          --seed "$seed" --split "$sp" ${reuse[@]+"${reuse[@]}"} 2> "$dir/peer_s$seed.log"
-        [ -n "$peer_db" ] || peer_db="$dir/peer_s$seed/database.db"
-        runs+=("$dir/peer_s$seed/poses.txt")
+        source_args=(${peer_size:+--max-image-size "$peer_size"})
+        [ -z "$peer_db" ] || source_args=(--reuse-database "$peer_db")
+        "$root/.venv/bin/python" "$root/scripts/colmap_sift_peer.py" --scene "$src" --work "$dir/${peer_name}_s$seed" \
+          --seed "$seed" --split "$sp" ${source_args[@]+"${source_args[@]}"} 2> "$dir/${peer_name}_s$seed.log"
+        [ -n "$peer_db" ] || peer_db="$dir/${peer_name}_s$seed/database.db"
+        runs+=("$dir/${peer_name}_s$seed/poses.txt")
       done
-      eval_row "$label, COLMAP SIFT peer" "$dir/query_poses.txt" "${runs[@]}"
+      eval_row "$label, COLMAP SIFT peer${peer_size:+ at $peer_size px}" "$dir/query_poses.txt" "${runs[@]}"
     fi
   done
   if [ ${#splits[@]} -gt 1 ]; then
@@ -162,7 +171,7 @@ for scene in "${scenes[@]}"; do
     for sp in "${splits[@]}"; do gts+=("$(split_dir "$scene" "$sp")/query_poses.txt"); done
     cat "${gts[@]}" > "$pooled/query_poses.txt"
     for cfg in $configs; do pooled_row "$cfg" "${tag}_${cfg}" "poses_${tag}_${cfg}_sSEED.txt"; done
-    if [ "$peer" = 1 ]; then pooled_row "COLMAP SIFT peer" peer "peer_sSEED/poses.txt"; fi
+    if [ "$peer" = 1 ]; then pooled_row "COLMAP SIFT peer${peer_size:+ at $peer_size px}" "$peer_name" "${peer_name}_sSEED/poses.txt"; fi
   fi
 done
 if [ "$timing" = 1 ]; then
