@@ -339,17 +339,8 @@ impl<'a> ImageOutputs<'a> {
     pub fn features(&mut self, extractor: &dyn LocalFeatureExtractor) -> Result<FeatureSet> {
         let fp = extractor.fingerprint();
         let computed_before = self.computed;
-        let mut set = self.cached(&format!("{} features", extractor.name()), |c, sha| c.get_features(sha, &fp), |s| extractor.extract_from(&s.image), |c, sha, set| c.put_features(sha, &fp, set))?;
+        let set = self.cached(&format!("{} features", extractor.name()), |c, sha| c.get_features(sha, &fp), |s| extractor.extract_from(&s.image), |c, sha, set| c.put_features(sha, &fp, set))?;
         self.feature_sets_from_cache += (self.computed == computed_before) as usize;
-        if let Ok(mode) = std::env::var("SEMLOC_KP_REFINE") {
-            if extractor.detects_at_full_resolution() {
-                let window: f32 = std::env::var("SEMLOC_KP_WINDOW").ok().and_then(|v| v.parse().ok()).unwrap_or(1.0);
-                let (moved, median) = crate::features::image_refine::refine_keypoints(self.image.original(), &mut set.keypoints, &mode, window);
-                if std::env::var_os("SEMLOC_KP_VERBOSE").is_some() {
-                    eprintln!("kp-refine {} {mode} w{window}: {moved}/{} moved, median {median:.3} px", extractor.name(), set.keypoints.len());
-                }
-            }
-        }
         Ok(set)
     }
 

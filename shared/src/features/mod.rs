@@ -9,7 +9,6 @@
 pub mod classic;
 pub mod dense;
 pub mod featuremetric;
-pub mod image_refine;
 pub mod nms;
 pub mod xfeat;
 
