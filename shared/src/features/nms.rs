@@ -61,20 +61,6 @@ pub fn refine_peak(map: &[f32], width: usize, valid_width: usize, valid_height: 
         }
     };
     let peak = at(x, y);
-    if std::env::var_os("SEMLOC_PEAK2D").is_some() && x > 0 && y > 0 && x + 1 < valid_width && y + 1 < valid_height {
-        let (l, r, u, d) = (at(x - 1, y), at(x + 1, y), at(x, y - 1), at(x, y + 1));
-        let (gx, gy) = (0.5 * (r - l), 0.5 * (d - u));
-        let (hxx, hyy) = (r - 2.0 * peak + l, d - 2.0 * peak + u);
-        let hxy = 0.25 * (at(x + 1, y + 1) - at(x + 1, y - 1) - at(x - 1, y + 1) + at(x - 1, y - 1));
-        let det = hxx * hyy - hxy * hxy;
-        if hxx < 0.0 && det > f32::EPSILON {
-            let ox = -(hyy * gx - hxy * gy) / det;
-            let oy = -(hxx * gy - hxy * gx) / det;
-            if ox.is_finite() && oy.is_finite() && ox.abs() <= 0.5 && oy.abs() <= 0.5 {
-                return (ox, oy);
-            }
-        }
-    }
     let dx = if x > 0 && x + 1 < valid_width { vertex(at(x - 1, y), peak, at(x + 1, y)) } else { 0.0 };
     let dy = if y > 0 && y + 1 < valid_height { vertex(at(x, y - 1), peak, at(x, y + 1)) } else { 0.0 };
     (dx, dy)
