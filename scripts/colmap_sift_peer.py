@@ -24,10 +24,12 @@ Protocol (the same split as scripts/strecha.sh):
    cameras from the database. SIFT with COLMAP's defaults at full resolution
    (max_image_size = the largest image side, so nothing is downscaled; --max-image-size
    N detects on a copy whose longest side is at most N, COLMAP scaling the keypoints
-   back to the image's pixels). The cameras are checked unchanged afterwards. With --reuse-database DB (the database.db of an
-   earlier run on the same scene, with any seed and split), a copy of DB instead, its
-   images and cameras checked the same way and its two-view geometries cleared: SIFT
-   and its matching take no seed, so only the verification of stage 2 runs again.
+   back to the image's pixels). The cameras are checked unchanged afterwards.
+   With --reuse-database DB (the database.db of an earlier run on the same scene, with
+   any seed and split), a copy of DB instead, its images and cameras checked the same
+   way and its two-view geometries cleared: SIFT and its matching take no seed, so only
+   the verification of stage 2 runs again (on DB's SIFT, at the size DB was extracted
+   at).
 2. Matching: pycolmap.match_exhaustive over all images, COLMAP's default matching and
    geometric verification (with known intrinsics COLMAP verifies with an essential
    matrix); only the verification RANSAC gets the seed. (On a reused database COLMAP
@@ -555,8 +557,9 @@ def main(argv):
     p.add_argument("--max-image-size", type=int, metavar="N",
                    help="detect SIFT on copies of at most N pixels a side (default: full resolution)")
     p.add_argument("--reuse-database", metavar="DB",
-                   help="the database.db of an earlier run on the same scene (any seed or split): "
-                        "its SIFT features (at the size they were extracted at) and raw matches instead of extracting and matching again")
+                   help="the database.db of an earlier run on the same scene (any seed or split): its SIFT "
+                        "features (at the size they were extracted at) and raw matches instead of extracting "
+                        "and matching again")
     p.add_argument("--verbose", action="store_true", help="COLMAP's own log on stderr")
     args = p.parse_args(argv)
     if args.seed < 0:
