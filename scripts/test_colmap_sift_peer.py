@@ -4,7 +4,7 @@
     .venv/bin/python scripts/test_colmap_sift_peer.py [--keep] [--workdir DIR]
 
 Makes a scene of the first six photos of ../shared/data/strecha/fountain-P11 at a third
-of their size (the intrinsics scaled with them, the surveyed poses as they are), and
+of their size (the cameras rescaled with them, the surveyed poses as they are), and
 checks:
 
 - a fresh run (split 3:1, seed 1) localizes both queries within 0.05 m of the survey;
@@ -26,6 +26,8 @@ import tempfile
 import numpy as np
 import pycolmap
 
+from colmap_sift_peer import read_intrinsics, read_poses, rigid_from_pose
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 SCRIPT = os.path.join(HERE, "colmap_sift_peer.py")
 SOURCE = os.path.join(HERE, "..", "..", "shared", "data", "strecha", "fountain-P11")
@@ -40,31 +42,23 @@ def fail(msg):
 
 def make_scene(folder, count):
     """The first `count` photos of the source at 1/SHRINK of their size, with their
-    intrinsics scaled (COLMAP's convention: the image's corner at 0, so a scale is exact)
-    and their poses as surveyed."""
+    cameras rescaled (pycolmap.Camera.rescale) and their poses as surveyed."""
     os.makedirs(os.path.join(folder, "images"))
     names = sorted(os.listdir(os.path.join(SOURCE, "images")))[:count]
-    intrinsics = {}
-    for line in open(os.path.join(SOURCE, "intrinsics.txt")):
-        f = line.split()
-        if f and f[0] in names:
-            intrinsics[f[0]] = f
+    cameras = read_intrinsics(os.path.join(SOURCE, "intrinsics.txt"))
     with open(os.path.join(folder, "intrinsics.txt"), "w") as out:
         for name in names:
             bitmap = pycolmap.Bitmap.read(os.path.join(SOURCE, "images", name), True)
             w, h = bitmap.width // SHRINK, bitmap.height // SHRINK
-            sx, sy = w / bitmap.width, h / bitmap.height
             bitmap.rescale(w, h)  # in place
             bitmap.write(os.path.join(folder, "images", name))
-            f = intrinsics[name]
-            if f[1] != "PINHOLE":
-                fail("expected PINHOLE intrinsics for %s, got %s" % (name, f[1]))
-            fx, fy, cx, cy = (float(v) for v in f[4:8])
-            out.write("%s PINHOLE %d %d %.6f %.6f %.6f %.6f\n" % (name, w, h, fx * sx, fy * sy, cx * sx, cy * sy))
+            camera = cameras[name]
+            camera.rescale(w, h)
+            out.write("%s %s %d %d %s\n" % (name, camera.model_name, w, h, " ".join("%.6f" % v for v in camera.params)))
+    poses = read_poses(os.path.join(SOURCE, "poses.txt"))
     with open(os.path.join(folder, "poses.txt"), "w") as out:
-        for line in open(os.path.join(SOURCE, "poses.txt")):
-            if line.split() and line.split()[0] in names:
-                out.write(line)
+        for name in names:
+            out.write(poses[name][2] + "\n")
     return names
 
 
@@ -75,16 +69,7 @@ def peer(scene, work, seed, split, *extra):
 
 def centres(path):
     """{name: camera centre} of a poses file (world-to-camera `name qw qx qy qz tx ty tz`)."""
-    out = {}
-    for line in open(path):
-        f = line.split()
-        if not f:
-            continue
-        qw, qx, qy, qz = (float(v) for v in f[1:5])
-        t = np.array([float(v) for v in f[5:8]])
-        rotation = pycolmap.Rotation3d(np.array([qx, qy, qz, qw])).matrix()
-        out[f[0]] = -rotation.T @ t
-    return out
+    return {name: rigid_from_pose(pose).inverse().translation for name, pose in read_poses(path).items()}
 
 
 def main():
