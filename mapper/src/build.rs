@@ -217,11 +217,11 @@ pub fn run(args: BuildArgs) -> Result<()> {
     let mut reconstruction = reconstruction.context("structure from motion failed; no bundle was written")?;
     clock.done("COLMAP");
     if args.networks.featuremetric {
-        reconstruction = featuremetric_reconstruction(&mut images, &pairs, &matches, start, reconstruction, args.refine_intrinsics, &work_dir, args.work.quiet)?;
+        let patches_of = |image: usize, extractor: usize| cache.get_patches(&images[image].sha256, &models.extractors[extractor].fingerprint());
+        let moves = mapping::refine_track_keypoints(&images, &reconstruction.model, patches_of).context("cannot read the descriptor patches from the network-output cache")?;
+        reconstruction = featuremetric_reconstruction(&mut images, &moves, &pairs, &matches, start, reconstruction, args.refine_intrinsics, &work_dir, args.work.quiet)?;
         clock.done("featuremetric keypoints");
     }
-    // The descriptor patches served the refinement; the bundle keeps none.
-    images.iter_mut().flat_map(|im| im.features.iter_mut()).for_each(|set| set.patches = Vec::new());
 
     let points = mapping::attach_points(&reconstruction.model, &images);
     clock.done("labels");
@@ -236,13 +236,14 @@ pub fn run(args: BuildArgs) -> Result<()> {
     Ok(())
 }
 
-/// The points of `first` triangulated again from the track keypoints refined on their
-/// descriptor maps ([`mapping::refine_track_keypoints`]), the moves and both mean
-/// reprojection errors said. The bundle keeps the keypoints where they were detected:
+/// The points of `first` triangulated again from the track keypoints moved by `moves`
+/// ([`mapping::refine_track_keypoints`]), the moves and both mean reprojection errors
+/// said. The bundle keeps the keypoints where they were detected:
 /// the map's descriptors were sampled there, and the queries measure from that.
 #[allow(clippy::too_many_arguments)]
 fn featuremetric_reconstruction(
     images: &mut [mapping::DescribedImage],
+    moves: &mapping::TrackKeypointMoves,
     pairs: &[(usize, usize)],
     matches: &[Vec<Vec<shared::matching::Match>>],
     start: SfmStart<'_>,
@@ -251,7 +252,6 @@ fn featuremetric_reconstruction(
     work_dir: &Path,
     quiet: bool,
 ) -> Result<mapping::Reconstruction> {
-    let moves = mapping::refine_track_keypoints(images, &first.model);
     moves.apply(images);
     let again = reconstruct_with_progress(images, pairs, matches, start, refine_intrinsics, &work_dir.join("featuremetric"), quiet);
     moves.undo(images);

@@ -215,7 +215,7 @@ impl NetworkOutputCache {
             .chunks_exact(KEYPOINT_FIELDS)
             .map(|c| Keypoint { x: c[0], y: c[1], scale: c[2], score: c[3], reliability: c[4], repeatability: c[5] })
             .collect();
-        let patches = self.get_output(image_sha256, &patches_key(fingerprint))?.unwrap_or_default();
+        let patches = self.get_patches(image_sha256, fingerprint)?;
         if !patches.is_empty() && patches.len() != keypoints.len() * PATCH_LEN * dim {
             return Ok(None);
         }
@@ -234,6 +234,12 @@ impl NetworkOutputCache {
             self.put_output(image_sha256, &patches_key(fingerprint), &set.patches)?;
         }
         Ok(())
+    }
+
+    /// The descriptor patches stored with the features of this fingerprint
+    /// ([`FeatureSet::patches`]; empty for none).
+    pub fn get_patches(&self, image_sha256: &str, fingerprint: &str) -> Result<Vec<f32>> {
+        Ok(self.get_output(image_sha256, &patches_key(fingerprint))?.unwrap_or_default())
     }
 
     pub fn get_labels(&self, image_sha256: &str, fingerprint: &str) -> Result<Option<Vec<u8>>> {
@@ -404,6 +410,8 @@ mod tests {
         set.patches = (0..PATCH_LEN * 2).map(|v| v as f32).collect();
         cache.put_features("abc", "fp:patches", &set).unwrap();
         assert_eq!(cache.get_features("abc", "fp:patches").unwrap(), Some(set.clone()));
+        assert_eq!(cache.get_patches("abc", "fp:patches").unwrap(), set.patches, "the patches alone, as the map's refinement reads them");
+        assert!(cache.get_patches("abc", "fp").unwrap().is_empty());
         cache.put_output("abc", &patches_key("fp:patches"), &[1.0; 3]).unwrap();
         assert!(cache.get_features("abc", "fp:patches").unwrap().is_none());
         cache.put_labels("abc", "fp+seg", &[3, 255]).unwrap();

@@ -35,6 +35,17 @@ pub fn sample_patch(dim: usize, x: f32, y: f32, sample: impl Fn(f32, f32, &mut [
     patch
 }
 
+/// Keypoint `i`'s patch in `patches`, the patches of a set of `len` keypoints of `dim`
+/// values ([`super::FeatureSet::patches`]); `None` when `patches` is not that (empty: the
+/// set has none).
+pub fn patch_of(patches: &[f32], dim: usize, len: usize, i: usize) -> Option<&[f32]> {
+    let patch_len = PATCH_LEN * dim;
+    if i >= len || patches.len() != len * patch_len {
+        return None;
+    }
+    patches.get(i * patch_len..(i + 1) * patch_len)
+}
+
 /// Where the descriptor of keypoint `k` of an extractor that keeps patches (R2D2, DISK)
 /// was sampled, in original pixels from the keypoint: those sample their descriptor maps
 /// at the detector's integer peak and move only the keypoint to its sub-pixel position
@@ -214,6 +225,11 @@ mod tests {
         let patch = sample_patch(2, 5.0, 7.0, |x, y, out| out.copy_from_slice(&[x, y]));
         let expected: Vec<f32> = [(4., 6.), (5., 6.), (6., 6.), (4., 7.), (5., 7.), (6., 7.), (4., 8.), (5., 8.), (6., 8.)].iter().flat_map(|&(x, y)| [x, y]).collect();
         assert_eq!(patch, expected);
+        let two: Vec<f32> = patch.iter().chain(&patch).map(|v| v + 1.0).collect();
+        assert_eq!(patch_of(&two, 2, 2, 1), Some(&two[18..]));
+        assert_eq!(patch_of(&two, 2, 2, 2), None, "past the last keypoint");
+        assert_eq!(patch_of(&two, 2, 3, 0), None, "patches that are not the set's");
+        assert_eq!(patch_of(&[], 2, 2, 0), None, "a set without patches");
     }
 
     #[test]

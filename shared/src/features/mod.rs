@@ -65,8 +65,7 @@ impl FeatureSet {
 
     /// The descriptor patch of keypoint `i` ([`Self::patches`]), if the set has patches.
     pub fn patch(&self, i: usize) -> Option<&[f32]> {
-        let len = featuremetric::PATCH_LEN * self.dim;
-        self.patches.get(i * len..(i + 1) * len)
+        featuremetric::patch_of(&self.patches, self.dim, self.len(), i)
     }
 
     pub fn len(&self) -> usize {

@@ -16,8 +16,9 @@ use rayon::prelude::*;
 use super::{DescribedImage, KeypointLayout};
 use crate::camera::Camera;
 use crate::colmap::ColmapModel;
-use crate::features::featuremetric::{featuremetric_offset, reference_offset_in_view};
+use crate::features::featuremetric::{featuremetric_offset, patch_of, reference_offset_in_view};
 use crate::geometry::Pose;
+use crate::Result;
 
 /// One keypoint's move: image (index into the images), extractor, keypoint, and its
 /// position before and after, in original pixels.
@@ -66,53 +67,70 @@ impl TrackKeypointMoves {
 }
 
 /// The featuremetric moves of the keypoints of `model`'s tracks (image ids are indices + 1
-/// into `images`, whose feature sets keep their descriptor patches: a keypoint without a
-/// patch stays). A keypoint moves by the mean, over the track's keypoints of the same
-/// extractor in other images, of the offset at which its patch shows that keypoint's
-/// descriptor ([`featuremetric_offset`], within one network pixel, none from an optimum
-/// on the patch's border) less where that image sampled the descriptor from the point
-/// ([`reference_offset_in_view`]).
-pub fn refine_track_keypoints(images: &[DescribedImage], model: &ColmapModel) -> TrackKeypointMoves {
+/// into `images`). A keypoint moves by the mean, over the track's keypoints of the same
+/// extractor in other images, of the offset at which its descriptor patch shows that
+/// keypoint's descriptor ([`featuremetric_offset`], within one network pixel, none from
+/// an optimum on the patch's border) less where that image sampled the descriptor from
+/// the point ([`reference_offset_in_view`]).
+///
+/// Only the keypoint that moves needs its patch; the others give their descriptors. So
+/// the images are refined one at a time, and `patches_of(image, extractor)` gives that
+/// image's patches of that extractor ([`crate::features::FeatureSet::patches`]'s layout;
+/// empty, or any other length than the set's, for none: its keypoints stay) only while
+/// its keypoints are refined: a map's patches, 9 descriptors per keypoint, never sit in
+/// memory all at once.
+pub fn refine_track_keypoints(images: &[DescribedImage], model: &ColmapModel, mut patches_of: impl FnMut(usize, usize) -> Result<Vec<f32>>) -> Result<TrackKeypointMoves> {
     let layout = KeypointLayout::new(images.iter().map(|im| im.features.iter().map(|f| f.len()).collect()).collect());
     let view = |image: usize| -> Option<(&Camera, &Pose)> {
         let im = model.images.get(&(image as u32 + 1))?;
         Some((model.cameras.get(&im.camera_id)?, &im.pose))
     };
-    let per_point: Vec<(usize, Vec<KeypointMove>)> = model
-        .points
-        .values()
-        .collect::<Vec<_>>()
-        .par_iter()
-        .map(|p| {
-            let track = layout.locate_track(&p.track);
-            let mut moves = Vec::new();
-            for &(image, x, k) in &track {
-                let set = &images[image].features[x];
-                let (Some(patch), Some((camera, pose))) = (set.patch(k), view(image)) else { continue };
+    let tracks: Vec<_> = model.points.values().map(|p| (p, layout.locate_track(&p.track))).collect();
+    // Per image, its track keypoints as (track, position in the track).
+    let mut in_image: Vec<Vec<(usize, usize)>> = vec![Vec::new(); images.len()];
+    for (t, (_, track)) in tracks.iter().enumerate() {
+        for (position, &(image, _, _)) in track.iter().enumerate() {
+            if let Some(list) = in_image.get_mut(image) {
+                list.push((t, position));
+            }
+        }
+    }
+    let mut moves = Vec::new();
+    for (image, keypoints) in in_image.iter().enumerate() {
+        let Some((camera, pose)) = view(image).filter(|_| !keypoints.is_empty()) else { continue };
+        let sets = &images[image].features;
+        let patches = (0..sets.len()).map(|x| patches_of(image, x)).collect::<Result<Vec<_>>>()?;
+        let moved: Vec<KeypointMove> = keypoints
+            .par_iter()
+            .filter_map(|&(t, position)| {
+                let (point, track) = &tracks[t];
+                let (_, x, k) = track[position];
+                let set = &sets[x];
+                let patch = patch_of(&patches[x], set.dim, set.len(), k)?;
                 let keypoint = set.keypoints[k];
                 let scale = keypoint.scale as f64;
                 let (mut sum, mut n) = ((0.0, 0.0), 0usize);
-                for &(other, xo, ko) in &track {
+                for &(other, xo, ko) in track {
                     if other == image || xo != x {
                         continue;
                     }
                     let reference = &images[other].features[xo];
                     let Some((other_camera, other_pose)) = view(other) else { continue };
                     let Some(((dx, dy), _)) = featuremetric_offset(patch, set.dim, reference.descriptor(ko)) else { continue };
-                    let Some((ox, oy)) = reference_offset_in_view(other_camera, other_pose, &reference.keypoints[ko], &p.xyz, camera, pose) else { continue };
+                    let Some((ox, oy)) = reference_offset_in_view(other_camera, other_pose, &reference.keypoints[ko], &point.xyz, camera, pose) else { continue };
                     sum = (sum.0 + dx as f64 * scale - ox, sum.1 + dy as f64 * scale - oy);
                     n += 1;
                 }
-                if n > 0 {
+                (n > 0).then(|| {
                     let to = ((keypoint.x as f64 + sum.0 / n as f64) as f32, (keypoint.y as f64 + sum.1 / n as f64) as f32);
-                    moves.push(KeypointMove { image, extractor: x, keypoint: k, from: (keypoint.x, keypoint.y), to });
-                }
-            }
-            (track.len(), moves)
-        })
-        .collect();
-    let track_keypoints = per_point.iter().map(|(n, _)| n).sum();
-    TrackKeypointMoves { moves: per_point.into_iter().flat_map(|(_, m)| m).collect(), track_keypoints }
+                    KeypointMove { image, extractor: x, keypoint: k, from: (keypoint.x, keypoint.y), to }
+                })
+            })
+            .collect();
+        moves.extend(moved);
+    }
+    let track_keypoints = tracks.iter().map(|(_, track)| track.len()).sum();
+    Ok(TrackKeypointMoves { moves, track_keypoints })
 }
 
 #[cfg(test)]
@@ -132,6 +150,7 @@ mod tests {
     /// The views differ by a translation across their axes, so that offsets carry between
     /// them unchanged. The keypoints of the first two views (with patches) move to the
     /// exact projections; the third view's (no patches) serve as references and stay.
+    /// The patches are given image by image, not held by the images.
     #[test]
     fn track_keypoints_move_to_where_the_views_see_the_same_thing() {
         let camera = Camera { model: CameraModel::SimplePinhole, width: 640, height: 480, params: vec![500.0, 320.0, 240.0] };
@@ -174,6 +193,8 @@ mod tests {
             }
             model.points.insert(id, ColmapPoint { xyz: point, rgb: [0; 3], error: 0.0, track });
         }
+        // The patches stay outside the images, as the mapper keeps them in its cache.
+        let patches: Vec<Vec<f32>> = sets.iter_mut().map(|set| std::mem::take(&mut set.patches)).collect();
         let mut images: Vec<DescribedImage> = sets
             .into_iter()
             .enumerate()
@@ -192,7 +213,13 @@ mod tests {
             })
             .collect();
         let detected: Vec<Vec<(f32, f32)>> = images.iter().map(|im| im.features[0].keypoints.iter().map(|k| (k.x, k.y)).collect()).collect();
-        let moves = refine_track_keypoints(&images, &model);
+        let mut asked = Vec::new();
+        let moves = refine_track_keypoints(&images, &model, |image, extractor| {
+            asked.push((image, extractor));
+            Ok(patches[image].clone())
+        })
+        .unwrap();
+        assert_eq!(asked, [(0, 0), (1, 0), (2, 0)], "each image's patches are asked for once");
         assert_eq!((moves.moves.len(), moves.track_keypoints), (120, 180), "the two views with patches move, every keypoint is in a track");
         assert!((0.1..0.5).contains(&moves.median_shift_px()), "{}", moves.median_shift_px());
         moves.apply(&mut images);

@@ -41,7 +41,9 @@ pub struct DescribedImage {
     /// The camera as its EXIF names it, if it does.
     pub exif_camera: Option<String>,
     /// Per extractor (in the order of [`MappingModels::extractors`]): keypoints and
-    /// descriptors, the label of each keypoint, and the colour under it.
+    /// descriptors, the label of each keypoint, and the colour under it. No descriptor
+    /// patches: those stay in the cache ([`NetworkOutputCache::get_patches`]), read one
+    /// image at a time by the featuremetric refinement.
     pub features: Vec<FeatureSet>,
     pub labels: Vec<Vec<u8>>,
     pub colours: Vec<Vec<[u8; 3]>>,
@@ -64,7 +66,9 @@ pub fn describe_image(models: &MappingModels, cache: &NetworkOutputCache, read: 
     let (mut features, mut labels, mut colours) = (Vec::new(), Vec::new(), Vec::new());
     let depth = models.depth.as_ref().map(|d| outputs.depth(d)).transpose()?;
     for extractor in &models.extractors {
-        let set = outputs.features(extractor.as_ref())?;
+        let mut set = outputs.features(extractor.as_ref())?;
+        // A map's patches would not fit in memory (9 descriptors per keypoint); the cache has them.
+        set.patches = Vec::new();
         labels.push(match &models.segmenter {
             Some(segmenter) => outputs.keypoint_labels(segmenter, &extractor.fingerprint(), &set)?,
             None => vec![UNLABELED; set.len()],
