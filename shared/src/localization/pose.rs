@@ -80,25 +80,7 @@ pub fn final_pose(camera: &Camera, pool: &[Correspondence], estimate: &RansacRep
 fn refine_final(camera: &Camera, pool: &[Correspondence], pixels: &[(f64, f64)], inliers: Vec<usize>, start: &Pose, ransac: &RansacOptions) -> FinalPose {
     let points: Vec<Vector3<f64>> = inliers.iter().map(|&i| pool[i].point).collect();
     let opts = RefineOptions { max_iterations: FINAL_REFINE_ITERATIONS, loss: RobustLoss::Cauchy(FINAL_CAUCHY_SCALE * ransac.max_error_px) };
-    // EXPERIMENT: SEMLOC_EXTRACTOR_REPEAT="X:K" repeats extractor X's inliers K times (weight K).
-    let repeat: Option<(usize, usize)> = std::env::var("SEMLOC_EXTRACTOR_REPEAT").ok().and_then(|v| {
-        let (x, k) = v.split_once(':')?;
-        Some((x.parse().ok()?, k.parse().ok()?))
-    });
-    let pose = match repeat {
-        Some((x, k)) => {
-            let (mut px, mut pt) = (Vec::new(), Vec::new());
-            for (j, &i) in inliers.iter().enumerate() {
-                let times = if pool[i].extractor == x { k } else { 1 };
-                for _ in 0..times {
-                    px.push(pixels[j]);
-                    pt.push(points[j]);
-                }
-            }
-            refine_pose_with(camera, &px, &pt, start, &opts)
-        }
-        None => refine_pose_with(camera, pixels, &points, start, &opts),
-    };
+    let pose = refine_pose_with(camera, pixels, &points, start, &opts);
     FinalPose { pose, mean_reprojection_error: mean_reprojection_error(camera, pixels, &points, &pose), inliers }
 }
 
