@@ -49,6 +49,7 @@ import numpy as np
 try:
     import onnx
     import onnxruntime as ort
+    import tomli_w
     from onnxruntime.quantization import CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType, quantize_static
     from onnxruntime.quantization.shape_inference import quant_pre_process
     from PIL import Image
@@ -279,28 +280,10 @@ def quantize_model(spec, source, target, calibration, parity_inputs, method):
     return None, outcome
 
 
-def toml_value(v):
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, float)):
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)
-    if isinstance(v, list):
-        return "[" + ", ".join(toml_value(x) for x in v) + "]"
-    if isinstance(v, dict):
-        return "{ " + ", ".join(f"{k} = {toml_value(x)}" for k, x in v.items()) + " }"
-    raise TypeError(type(v))
-
-
 def write_manifest(path, entries, header):
-    lines = [f"# {line}" for line in header] + [""]
-    for e in entries:
-        lines.append("[[model]]")
-        lines += [f"{k} = {toml_value(v)}" for k, v in e.items()]
-        lines.append("")
+    text = "".join(f"# {line}\n" for line in header) + "\n" + tomli_w.dumps({"model": entries})
     tmp = path.with_suffix(".toml.tmp")
-    tmp.write_text("\n".join(lines))
+    tmp.write_text(text)
     os.replace(tmp, path)
 
 

@@ -30,6 +30,24 @@ if [ -z "$lib" ]; then
 fi
 .venv/bin/python -c "import pycolmap, onnxruntime, onnx, PIL, ray; print('setup: pycolmap', pycolmap.__version__, '/ onnxruntime', onnxruntime.__version__, '/ onnx', onnx.__version__, '/ ray', ray.__version__)"
 
+# The project's models directory, target/models: the catalog of ../shared/models-aliked with
+# its ALIKED graphs rewritten to read the four scales at the keypoints (the same outputs in
+# about half the time; scripts/aliked_sparse_head.py checks their parity as it writes them).
+aliked_source="$root/../shared/models-aliked"
+models_out="target/models"
+if [ -f "$aliked_source/models.toml" ]; then
+  want_models="$(cat scripts/aliked_sparse_head.py "$aliked_source/models.toml" | sha256sum | cut -d' ' -f1)"
+  if [ "$(cat "$models_out/.stamp" 2>/dev/null)" != "$want_models" ] || [ ! -f "$models_out/models.toml" ]; then
+    echo "setup: writing $models_out from $aliked_source"
+    .venv/bin/python scripts/aliked_sparse_head.py --models "$aliked_source" --out "$models_out"
+    echo "$want_models" > "$models_out/.stamp"
+  else
+    echo "setup: $models_out is up to date"
+  fi
+else
+  echo "setup: no $aliked_source/models.toml: $models_out not written (the tools then need --models DIR)" >&2
+fi
+
 echo "setup: building the Rust workspace (release)"
 cargo build --release --workspace --quiet
 echo "setup: done. Binaries: target/release/mapper, target/release/localizer"

@@ -299,3 +299,75 @@ fn xfeat_finds_the_reference_keypoints_and_descriptors() {
     let (share, cosines, _) = xfeat_against_reference(&shared::image::load_rgb(&photo).unwrap());
     assert!(share >= 0.9 && cosines[cosines.len() / 100] >= 0.999, "{share} {}", cosines[cosines.len() / 100]);
 }
+
+/// ALIKED's keypoints on `image` against the reference code's on `reference/input.png`
+/// (`../shared/models-aliked/reference`, top 4,096, no threshold, ranked by the score of
+/// their peaks): of the reference's first N keypoints, N being how many this toolkit keeps
+/// above the detection threshold, the share it finds within 0.01 px; of its own
+/// keypoints, the share the reference has; the descriptor cosines of the pairs (sorted).
+fn aliked_against_reference(catalog: &std::path::Path, model: &str, image: &image::RgbImage, max_image_size: u32) -> (f64, f64, Vec<f32>) {
+    use ndarray::Array2;
+    let cat = ModelCatalog::load(catalog).expect("the catalog loads (scripts/setup.sh writes target/models)");
+    let reference = aliked_models_dir().join("reference");
+    let reference_keypoints: Array2<f32> = ndarray_npy::read_npy(reference.join(format!("{model}_keypoints.npy"))).unwrap();
+    let reference_descriptors: Array2<f32> = ndarray_npy::read_npy(reference.join(format!("{model}_descriptors.npy"))).unwrap();
+    let config = ExtractionConfig { max_image_size, max_keypoints: 4096, ..Default::default() };
+    let ex = build_extractors(&[model.into()], Some(&cat), &config).unwrap();
+    assert_eq!(ex[0].descriptor_dim(), reference_descriptors.ncols());
+    let graph = &ex[0].network().expect("a network").spec.name;
+    let set = ex[0].extract(image).unwrap();
+    assert_unit_norm(&set);
+    assert!(set.len() >= 1000, "{model}: only {} keypoints above the detection threshold", set.len());
+    let nearest = |x: f32, y: f32, among: &mut dyn Iterator<Item = (usize, f32, f32)>| {
+        among.map(|(i, kx, ky)| (i, (kx - x).hypot(ky - y))).min_by(|a, b| a.1.total_cmp(&b.1))
+    };
+    let asked = set.len().min(reference_keypoints.nrows());
+    let (mut found, mut cosines) = (0usize, Vec::new());
+    for (r, row) in reference_keypoints.rows().into_iter().enumerate().take(asked) {
+        let Some((i, d)) = nearest(row[0], row[1], &mut set.keypoints.iter().enumerate().map(|(i, k)| (i, k.x, k.y))) else { continue };
+        if d <= 0.01 {
+            found += 1;
+            cosines.push(set.descriptor(i).iter().zip(reference_descriptors.row(r)).map(|(a, b)| a * b).sum::<f32>());
+        }
+    }
+    let ours_in_reference = set
+        .keypoints
+        .iter()
+        .filter(|k| nearest(k.x, k.y, &mut reference_keypoints.rows().into_iter().enumerate().map(|(i, r)| (i, r[0], r[1]))).is_some_and(|(_, d)| d <= 0.01))
+        .count();
+    cosines.sort_by(f32::total_cmp);
+    let (share, own_share) = (found as f64 / asked.max(1) as f64, ours_in_reference as f64 / set.len().max(1) as f64);
+    println!(
+        "{graph}: {found} of the reference's first {asked} keypoints found within 0.01 px ({:.2} %); {ours_in_reference} of its own {} in the reference ({:.2} %); descriptor cosine min {:.5}, 1st percentile {:.5}, median {:.6}",
+        100.0 * share,
+        set.len(),
+        100.0 * own_share,
+        cosines.first().copied().unwrap_or(f32::NAN),
+        cosines.get(cosines.len() / 100).copied().unwrap_or(f32::NAN),
+        cosines.get(cosines.len() / 2).copied().unwrap_or(f32::NAN),
+    );
+    (share, own_share, cosines)
+}
+
+/// Both ALIKED graphs against the reference code's output (`../shared/models-aliked/
+/// reference`: a fountain-P11 photo at 1024x672, a multiple of 32, so no padding), as
+/// exported and as rewritten into the project's models directory (which the toolkit
+/// runs in their stead).
+#[test]
+fn aliked_finds_the_reference_keypoints_and_descriptors() {
+    let png = aliked_models_dir().join("reference/input.png");
+    let image = shared::image::load_rgb(&png).unwrap();
+    for (catalog, model) in [aliked_models_dir(), project_models_dir()].iter().flat_map(|c| ["aliked-n16", "aliked-t16"].map(|m| (c, m))) {
+        let (share, own_share, cosines) = aliked_against_reference(catalog, model, &image, 1024);
+        // Thresholds checked by breaking the input in turn (n16 / t16, reference found):
+        // BGR instead of RGB 3.5 / 10.5 %; resized to 992 px and the keypoints scaled
+        // back 0.1 / 0.3 %; shifted one pixel right, as padding on the left would, 0 %.
+        // Right, both find 100 % at cosine 1.00000.
+        assert!(share >= 0.99 && own_share >= 0.99, "{model}: {:.2} % of the reference found, {:.2} % of its own in it", 100.0 * share, 100.0 * own_share);
+        assert!(cosines[cosines.len() / 100] >= 0.9999, "{model}: 1st percentile cosine {}", cosines[cosines.len() / 100]);
+    }
+    let project = ModelCatalog::load(&project_models_dir()).unwrap();
+    let ex = build_extractors(&["aliked-n16".into()], Some(&project), &ExtractionConfig::default()).unwrap();
+    assert_eq!(ex[0].network().unwrap().spec.name, "aliked-n16-sparse", "the project's catalog runs the rewrite");
+    assert_eq!(ex[0].name(), "aliked-n16", "under its model's name");
+}

@@ -1,6 +1,7 @@
-//! Learned extractors that are dense ONNX networks: a score map and a descriptor map per image.
+//! Learned extractors that are ONNX networks: most give a score map and a descriptor map
+//! per image (dense), ALIKED the keypoints themselves.
 //!
-//! Four decoders cover the common exports:
+//! Five decoders cover the common exports:
 //! - R2D2: `descriptors [1,D,H,W]`, `reliability [1,1,H,W]`, `repeatability [1,1,H,W]` at full
 //!   resolution, run on an image pyramid (factor 2^(1/4)), 3x3 NMS on repeatability.
 //! - DISK: `descriptors [1,D,H,W]`, `heatmap [1,1,H,W]`, 5x5 NMS, logits > 0.
@@ -8,6 +9,8 @@
 //!   ([`super::xfeat`]).
 //! - SuperPoint: `logits [1,65,H/8,W/8]` (64 cell positions + dustbin) and a coarse
 //!   `descriptors [1,D,H/8,W/8]` map, 9x9 NMS on the softmaxed heatmap.
+//! - ALIKED: `keypoints [K,2]`, `scores [K]`, `descriptors [K,D]`, ranked, sub-pixel
+//!   ([`super::aliked`]).
 //!
 //! Graph shapes are mostly symbolic, so a model is also run once on a small probe image
 //! when it loads ([`DenseExtractor::load`]): an output that does not fit the decoder (a
@@ -18,7 +21,7 @@ use ndarray::ArrayViewD;
 
 use super::featuremetric::sample_patch;
 use super::nms::{local_maxima, refine_peak};
-use super::xfeat;
+use super::{aliked, xfeat};
 use super::{l2_normalize_rows, top_k_by, ExtractionConfig, FeatureSet, Keypoint, LocalFeatureExtractor, ENHANCED_SUFFIX};
 use crate::image::{fit_longest_side, sample_bilinear, to_network_input, ImageSizes, Resized};
 use crate::matching::MatchOptions;
@@ -31,6 +34,7 @@ pub enum DenseDecoder {
     Disk,
     XFeat,
     SuperPoint,
+    Aliked,
 }
 
 impl DenseDecoder {
@@ -40,6 +44,7 @@ impl DenseDecoder {
             DenseDecoder::Disk => "disk",
             DenseDecoder::XFeat => "xfeat",
             DenseDecoder::SuperPoint => "superpoint",
+            DenseDecoder::Aliked => "aliked",
         }
     }
 
@@ -48,6 +53,7 @@ impl DenseDecoder {
         match self {
             DenseDecoder::SuperPoint => SUPERPOINT_CELL as u32,
             DenseDecoder::XFeat => xfeat::SIZE_MULTIPLE,
+            DenseDecoder::Aliked => aliked::SIZE_MULTIPLE,
             _ => 1,
         }
     }
@@ -57,6 +63,14 @@ impl DenseDecoder {
 /// square, so that exchanged height and width show.
 const PROBE_WIDTH: u32 = 96;
 const PROBE_HEIGHT: u32 = 64;
+
+/// EXPERIMENT: ALIKED's matching threshold, from SEMLOC_ALIKED_MIN_COSINE while it is measured.
+fn aliked_min_match_cosine() -> Option<f32> {
+    std::env::var("SEMLOC_ALIKED_MIN_COSINE").ok().and_then(|v| v.parse().ok()).or(aliked::MIN_MATCH_COSINE)
+}
+
+/// An output dimension the graph decides ([`DenseExtractor::expected_outputs`]).
+const ANY: usize = usize::MAX;
 
 /// SuperPoint's cell size and detection settings (as in the reference implementation).
 const SUPERPOINT_CELL: usize = 8;
@@ -76,6 +90,8 @@ pub fn decoder_of(spec: &ModelSpec) -> Option<DenseDecoder> {
         Some(DenseDecoder::XFeat)
     } else if key.starts_with("superpoint") {
         Some(DenseDecoder::SuperPoint)
+    } else if key.starts_with("aliked") {
+        Some(DenseDecoder::Aliked)
     } else {
         None
     }
@@ -83,7 +99,9 @@ pub fn decoder_of(spec: &ModelSpec) -> Option<DenseDecoder> {
 
 fn decoder_from_outputs(model: &OnnxModel) -> Option<DenseDecoder> {
     let has = |role: &str| model.output_info(role).is_some();
-    if has("descriptors") && has("reliability") && has("repeatability") {
+    if has("keypoints") && has("scores") && has("descriptors") {
+        Some(DenseDecoder::Aliked)
+    } else if has("descriptors") && has("reliability") && has("repeatability") {
         Some(DenseDecoder::R2d2)
     } else if has("descriptors") && has("heatmap") && has("reliability") {
         Some(DenseDecoder::XFeat)
@@ -113,12 +131,12 @@ impl DenseExtractor {
         let model = OnnxModel::load(catalog, spec)?;
         let decoder = match spec.decoder.as_deref() {
             Some(_) => decoder_of(spec).ok_or_else(|| {
-                model.contract(format!("unknown decoder '{}' (use r2d2, disk, xfeat or superpoint)", spec.decoder.as_deref().unwrap_or("")))
+                model.contract(format!("unknown decoder '{}' (use r2d2, disk, xfeat, superpoint or aliked)", spec.decoder.as_deref().unwrap_or("")))
             })?,
             None => decoder_from_outputs(&model).or_else(|| decoder_of(spec)).ok_or_else(|| {
                 let outs: Vec<String> = model.outputs.iter().map(|o| format!("{} {:?}", o.name, o.shape)).collect();
                 model.contract(format!(
-                    "outputs {outs:?} fit no local-feature decoder: R2D2 needs descriptors+reliability+repeatability, DISK descriptors+heatmap, XFeat descriptors+heatmap+reliability, SuperPoint a 65-channel logits map and a descriptor map"
+                    "outputs {outs:?} fit no local-feature decoder: R2D2 needs descriptors+reliability+repeatability, DISK descriptors+heatmap, XFeat descriptors+heatmap+reliability, SuperPoint a 65-channel logits map and a descriptor map, ALIKED keypoints+scores+descriptors"
                 ))
             })?,
         };
@@ -173,6 +191,11 @@ impl DenseExtractor {
                 superpoint_outputs = Some((logits.name.clone(), desc.name.clone()));
                 desc.shape[1]
             }
+            DenseDecoder::Aliked => {
+                model.require_output("keypoints", 2)?;
+                model.require_output("scores", 1)?;
+                model.require_output("descriptors", 2)?.shape[1]
+            }
         };
         if dim <= 0 {
             return Err(model.contract("descriptor dimension must be fixed in the graph".into()));
@@ -185,12 +208,13 @@ impl DenseExtractor {
     }
 
     /// The outputs' layout as the decoder reads it, as (role, graph output name, shape)
-    /// for an `h` x `w` input; `D` is the descriptor dimension.
-    fn expected_outputs(&self, h: usize, w: usize) -> Vec<(&'static str, String, [usize; 4])> {
+    /// for an `h` x `w` input; `D` is the descriptor dimension. ALIKED's keypoint count K
+    /// is the graph's, whatever it is ([`ANY`]), and the same in its three outputs.
+    fn expected_outputs(&self, h: usize, w: usize) -> Vec<(&'static str, String, Vec<usize>)> {
         let name = |role: &str| self.model.spec.output_name(role).to_string();
         let (d, c) = (self.dim, SUPERPOINT_CELL);
         debug_assert_eq!(c, xfeat::STRIDE);
-        match self.decoder {
+        let shapes = match self.decoder {
             DenseDecoder::R2d2 => vec![
                 ("descriptors", name("descriptors"), [1, d, h, w]),
                 ("reliability", name("reliability"), [1, 1, h, w]),
@@ -206,7 +230,15 @@ impl DenseExtractor {
                 let (logits, desc) = self.superpoint_outputs.clone().unwrap_or_default();
                 vec![("logits", logits, [1, 65, h / c, w / c]), ("descriptors", desc, [1, d, h / c, w / c])]
             }
-        }
+            DenseDecoder::Aliked => {
+                return vec![
+                    ("keypoints", name("keypoints"), vec![ANY, 2]),
+                    ("scores", name("scores"), vec![ANY]),
+                    ("descriptors", name("descriptors"), vec![ANY, d]),
+                ]
+            }
+        };
+        shapes.into_iter().map(|(role, output, shape)| (role, output, shape.to_vec())).collect()
     }
 
     /// Runs the network once on a small grey probe image and checks every output the
@@ -219,17 +251,22 @@ impl DenseExtractor {
         let (_, _, ph, pw) = input.dim();
         let decoder = self.decoder.as_str();
         self.model.run(&input, |out| {
-            for (role, output, want) in self.expected_outputs(ph, pw) {
+            let mut count = None;
+            for (role, output, mut want) in self.expected_outputs(ph, pw) {
                 let got = out.get(&output).map_err(|_| {
                     let names: Vec<&str> = self.model.outputs.iter().map(|o| o.name.as_str()).collect();
                     self.model.contract(format!("the {decoder} decoder reads an output '{output}' ({role}), but the graph has {names:?}"))
                 })?;
+                if want.first() == Some(&ANY) {
+                    want[0] = *count.get_or_insert(got.shape().first().copied().unwrap_or(0));
+                }
                 if got.shape() != want {
                     return Err(self.model.contract(format!(
                         "output '{output}' has shape {:?} for a {ph}x{pw} probe input; the {decoder} decoder needs {want:?}{} (is `decoder` in the manifest right?)",
                         got.shape(),
                         match self.decoder {
                             DenseDecoder::XFeat | DenseDecoder::SuperPoint if role != "heatmap" => " (a grid of stride 8)",
+                            DenseDecoder::Aliked => " (one row per keypoint, as many rows in each output)",
                             _ => " (at the input's resolution)",
                         }
                     )));
@@ -255,9 +292,9 @@ impl DenseExtractor {
     /// Whether it keeps descriptor patches: when [`ExtractionConfig::descriptor_patches`]
     /// asks, for R2D2 and DISK, whose descriptor maps are at the resolution they detect at
     /// (XFeat's and SuperPoint's grids are 8 pixels apart, too coarse for a patch one
-    /// pixel across). The fingerprint and the sampling both ask here, so they agree.
+    /// pixel across; ALIKED gives no map). The fingerprint and the sampling both ask here, so they agree.
     fn keeps_patches(&self) -> bool {
-        self.config.descriptor_patches && self.detects_at_full_resolution()
+        self.config.descriptor_patches && matches!(self.decoder, DenseDecoder::R2d2 | DenseDecoder::Disk)
     }
 
     fn size_multiple(&self) -> u32 {
@@ -440,6 +477,29 @@ impl DenseExtractor {
         Ok(self.finish(candidates))
     }
 
+    fn extract_aliked(&self, image: &ImageSizes) -> Result<FeatureSet> {
+        let base = image.longest_side(self.config.max_image_size);
+        let (bw, bh) = (base.image.width() as usize, base.image.height() as usize);
+        let input = to_network_input(&base.image, self.size_multiple());
+        let candidates = self.model.run(&input, |out| {
+            let (kp, scores, desc) = (out.get("keypoints")?, out.get("scores")?, out.get("descriptors")?);
+            let count = scores.len();
+            if kp.shape() != [count, 2] || desc.shape() != [count, self.dim] {
+                return Err(self.model.contract(format!(
+                    "keypoints {:?}, scores {:?} and descriptors {:?}: ALIKED needs [K,2], [K] and [K,{}]",
+                    kp.shape(),
+                    scores.shape(),
+                    desc.shape(),
+                    self.dim
+                )));
+            }
+            let contiguous = |t: &ArrayViewD<'_, f32>| t.as_standard_layout().iter().copied().collect::<Vec<f32>>();
+            let found = aliked::decode(&contiguous(&kp), &contiguous(&scores), &contiguous(&desc), self.dim, (bw, bh), self.config.max_keypoints);
+            Ok(found.into_iter().map(|(k, d)| (keypoint(&base, k.x, k.y, k.score), d, Vec::new())).collect::<Vec<_>>())
+        })?;
+        Ok(self.finish(candidates))
+    }
+
     /// The sampler of descriptor patches on a [1,D,H,W] descriptor map, when it keeps
     /// them ([`Self::keeps_patches`]).
     fn patch_sampler<'a>(&self, desc: &'a ArrayViewD<'a, f32>) -> Option<PatchSampler<'a>> {
@@ -539,7 +599,7 @@ impl LocalFeatureExtractor for DenseExtractor {
             f += ":enlarged";
         }
         // Spelled out only when on, so that features cached without it keep their key.
-        if c.subpixel && self.decoder != DenseDecoder::SuperPoint {
+        if c.subpixel && matches!(self.decoder, DenseDecoder::R2d2 | DenseDecoder::Disk | DenseDecoder::XFeat) {
             f += ":subpixel";
         }
         if self.keeps_patches() {
@@ -557,12 +617,13 @@ impl LocalFeatureExtractor for DenseExtractor {
     }
 
     fn detects_at_full_resolution(&self) -> bool {
-        matches!(self.decoder, DenseDecoder::R2d2 | DenseDecoder::Disk)
+        matches!(self.decoder, DenseDecoder::R2d2 | DenseDecoder::Disk | DenseDecoder::Aliked)
     }
 
     fn match_options(&self) -> MatchOptions {
         match self.decoder {
             DenseDecoder::XFeat => MatchOptions { min_similarity: Some(xfeat::MIN_MATCH_COSINE), ..Default::default() },
+            DenseDecoder::Aliked => MatchOptions { min_similarity: aliked_min_match_cosine(), ..Default::default() },
             _ => MatchOptions::default(),
         }
     }
@@ -573,6 +634,7 @@ impl LocalFeatureExtractor for DenseExtractor {
             DenseDecoder::Disk => self.extract_disk(image),
             DenseDecoder::XFeat => self.extract_xfeat(image),
             DenseDecoder::SuperPoint => self.extract_superpoint(image),
+            DenseDecoder::Aliked => self.extract_aliked(image),
         }
     }
 }

@@ -6,6 +6,7 @@
 //! extractor ([`classic`]) needs no model file so that the tools run anywhere.
 //! Keypoints are always returned in original-image pixel coordinates.
 
+pub mod aliked;
 pub mod classic;
 pub mod dense;
 pub mod featuremetric;

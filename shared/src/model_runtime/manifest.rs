@@ -16,12 +16,15 @@
 //! precision = "int8"            # float32 (default) | int8
 //! derived_from = { name = "r2d2", sha256 = "c0e6..." }  # a variant: the float model it was made from
 //! quantization = { method = "...", calibration = "...", float_nodes = [...], parity = { ... } }
+//! rewrite = { method = "...", parity = { ... } }  # a variant that computes the same values faster
 //! ```
 //!
-//! A variant (an entry with `derived_from`, written by `scripts/quantize_models.py`) is
-//! not chosen by name: it stands in for the model it derives from when a tool asks for
-//! its precision (`--profile fast`), and it describes images in that model's descriptor
-//! space, so maps built with one accept queries run with the other.
+//! A variant (an entry with `derived_from`) is not chosen by name, and it describes images
+//! in the descriptor space of the model it derives from, so maps built with one accept
+//! queries run with the other. A quantized variant (`quantization`, written by
+//! `scripts/quantize_models.py`) stands in for its model when a tool asks for its precision
+//! (`--profile int8`); a rewrite (`rewrite`, written by `scripts/aliked_sparse_head.py`: the
+//! same computation in another order, checked against its model) stands in for it always.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -93,6 +96,16 @@ pub struct QuantizationRecord {
     pub parity: BTreeMap<String, f64>,
 }
 
+/// How a rewritten variant was made and how close it came to its model (as the rewriting
+/// tool measured it; kept for people, not read by the pipeline).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RewriteRecord {
+    pub method: String,
+    /// Parity figures against the model it derives from (keypoints found, cosines, run times).
+    pub parity: BTreeMap<String, f64>,
+}
+
 #[derive(Clone, Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ModelSpec {
@@ -123,6 +136,8 @@ pub struct ModelSpec {
     pub derived_from: Option<ModelRef>,
     #[serde(default)]
     pub quantization: Option<QuantizationRecord>,
+    #[serde(default)]
+    pub rewrite: Option<RewriteRecord>,
 }
 
 impl ModelSpec {
@@ -198,14 +213,21 @@ impl ModelCatalog {
                     return Err(Error::Manifest {
                         path: manifest_path.clone(),
                         reason: format!(
-                            "model '{}' derives from '{}' (sha256 {}), which this manifest {}; re-run scripts/quantize_models.py on the current models",
+                            "model '{}' derives from '{}' (sha256 {}), which this manifest {}; re-run {} on the current models",
                             m.name,
                             d.name,
                             d.sha256,
-                            if base.is_some() { "has with another hash or task" } else { "does not list" }
+                            if base.is_some() { "has with another hash or task" } else { "does not list" },
+                            if m.rewrite.is_some() { "scripts/aliked_sparse_head.py" } else { "scripts/quantize_models.py" }
                         ),
                     });
                 }
+            }
+            if m.rewrite.is_some() && m.derived_from.is_none() {
+                return Err(Error::Manifest {
+                    path: manifest_path.clone(),
+                    reason: format!("model '{}' is a rewrite (`rewrite`) of no model: it needs `derived_from`", m.name),
+                });
             }
             if let Some(bad) = m.dynamic.iter().find(|d| !m.labels.contains(d)) {
                 return Err(Error::Manifest {
@@ -247,19 +269,14 @@ impl ModelCatalog {
         Ok(Some(self.with_precision(base, precision)))
     }
 
-    /// The manifest's variant of `base` in `precision` (derived from that very file), or
-    /// `base` itself when it has that precision or the manifest has no such variant: the
-    /// caller tells the two apart by the returned spec's `precision`.
+    /// The manifest's variant of `base` in `precision` (derived from that very file): its
+    /// rewrite when `base` has that precision and the manifest has one, else its quantized
+    /// variant; `base` itself when the manifest has no such variant. The caller tells them
+    /// apart by the returned spec's `precision`.
     pub fn with_precision<'a>(&'a self, base: &'a ModelSpec, precision: Precision) -> &'a ModelSpec {
-        if base.precision == precision {
-            return base;
-        }
-        self.models
-            .iter()
-            .find(|m| {
-                m.precision == precision && m.derived_from.as_ref().is_some_and(|d| d.name == base.name && d.sha256.trim().eq_ignore_ascii_case(base.sha256.trim()))
-            })
-            .unwrap_or(base)
+        let derives = |m: &ModelSpec| m.derived_from.as_ref().is_some_and(|d| d.name == base.name && d.sha256.trim().eq_ignore_ascii_case(base.sha256.trim()));
+        let same = base.precision == precision;
+        self.models.iter().find(|m| m.precision == precision && derives(m) && (m.rewrite.is_some() || !same)).unwrap_or(base)
     }
 
     /// The models of `task` a tool can name (variants stand in for them, see [`Self::with_precision`]).
@@ -320,6 +337,21 @@ labels = ["road", "car"]
         assert_eq!(c.select(Task::LocalFeatures, None, Precision::Int8).unwrap().unwrap().name, "r2d2-int8");
         let err = c.select(Task::LocalFeatures, Some("r2d2-int8"), Precision::Float32).unwrap_err().to_string();
         assert!(err.contains("variant of 'r2d2'"), "{err}");
+    }
+
+    #[test]
+    fn a_rewrite_stands_in_for_its_model_at_its_precision() {
+        let text = format!("{}\n[[model]]\nname = \"r2d2-sparse\"\nfile = \"r2d2.sparse.onnx\"\nsha256 = \"dd44\"\ntask = \"local_features\"\nderived_from = {{ name = \"r2d2\", sha256 = \"aa11\" }}\nrewrite = {{ method = \"reordered\", parity = {{ cosine_min = 0.99999 }} }}\n", variant("aa11"));
+        let c = catalog(&text).unwrap();
+        let base = c.get("r2d2").unwrap();
+        let float = c.with_precision(base, Precision::Float32);
+        assert_eq!((float.name.as_str(), float.family_name(), float.lineage_sha256()), ("r2d2-sparse", "r2d2", "aa11".to_string()));
+        assert_eq!(c.with_precision(base, Precision::Int8).name, "r2d2-int8", "the quantized variant still answers for int8");
+        assert_eq!(c.select(Task::LocalFeatures, Some("r2d2"), Precision::Float32).unwrap().unwrap().name, "r2d2-sparse");
+        let names: Vec<&str> = c.by_task(Task::LocalFeatures).map(|m| m.name.as_str()).collect();
+        assert_eq!(names, ["r2d2"], "a rewrite is not named either");
+        let orphan = text.replace("derived_from = { name = \"r2d2\", sha256 = \"aa11\" }\nrewrite", "rewrite");
+        assert!(catalog(&orphan).unwrap_err().to_string().contains("needs `derived_from`"));
     }
 
     #[test]

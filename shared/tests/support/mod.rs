@@ -19,6 +19,17 @@ pub fn xfeat_models_dir() -> PathBuf {
     shared_dir().join("models-xfeat")
 }
 
+/// The catalog of `models-xfeat/` plus ALIKED in two sizes.
+pub fn aliked_models_dir() -> PathBuf {
+    shared_dir().join("models-aliked")
+}
+
+/// The project's models directory (`scripts/setup.sh` writes it): the ALIKED catalog with
+/// its graphs rewritten by `scripts/aliked_sparse_head.py`.
+pub fn project_models_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../target/models")
+}
+
 pub fn sacre_coeur_images() -> Vec<PathBuf> {
     let mut v: Vec<PathBuf> = std::fs::read_dir(shared_dir().join("data/sacre_coeur"))
         .unwrap()
