@@ -16,6 +16,14 @@
 # --peer-max-image-size N makes the peer detect on copies of at most N pixels a side
 # (default: the photos' own size); its files are then WORK_DIR/SCENE/peer_N_sSEED.
 #
+# With --uncalibrated, the intrinsics are withheld, as for photos of unknown cameras: each
+# map is reconstructed by SfM from its photos alone (`mapper build` without --intrinsics or
+# --poses: COLMAP calibrates the camera), then brought into the survey's frame by the
+# similarity that best fits its cameras to their surveyed centres (`mapper align --poses`,
+# its residuals in WORK_DIR/.../map_TAG_align.json), and the queries are localized without
+# intrinsics (their focal searched). Errors are then in the survey's metres as before; a
+# second table gives each map's camera error against the survey after the fit.
+#
 # With --timing, each configuration also runs once more without the cache, so that the
 # networks run, and a second table gives the median seconds per stage over every scene's
 # queries (`localizer timings`).
@@ -31,7 +39,7 @@
 #   scripts/strecha.sh [WORK_DIR] [--max-image-size N] [--scene NAME]... [--seeds N]
 #       [--configs "full -scc ..."] [--features r2d2,disk] [--mapper-args "..."] [--peer]
 #       [--peer-max-image-size N]
-#       [--split "M:R ..."] [--timing] [-- localizer query args...]
+#       [--split "M:R ..."] [--uncalibrated] [--timing] [-- localizer query args...]
 #   (defaults: ./strecha, the profile's size (--mapper-args "--profile P"; accurate: 1024),
 #   both scenes, 1 seed, full, r2d2,disk, 3:1)
 set -euo pipefail
@@ -53,6 +61,7 @@ peer_size=""
 protocol_split="3:1"
 split="$protocol_split"
 timing=0
+uncalibrated=0
 extra=()
 while [ $# -gt 0 ]; do
   case "$1" in
@@ -66,11 +75,15 @@ while [ $# -gt 0 ]; do
     --peer-max-image-size) peer_size="$2"; shift 2 ;;
     --split) split="$2"; shift 2 ;;
     --timing) timing=1; shift ;;
+    --uncalibrated) uncalibrated=1; shift ;;
     --) shift; extra=("$@"); break ;;
     *) echo "strecha.sh: unknown option $1" >&2; exit 2 ;;
   esac
 done
 [ ${#scenes[@]} -gt 0 ] || scenes=(fountain-P11 Herz-Jesus-P25)
+if [ "$peer" = 1 ] && [ "$uncalibrated" = 1 ]; then
+  echo "strecha.sh: --peer runs COLMAP SIFT with the survey's intrinsics; it does not combine with --uncalibrated" >&2; exit 2
+fi
 if [ -n "$peer_size" ] && ! [[ "$peer_size" =~ ^[0-9]+$ && "$peer_size" -ge 16 ]]; then
   echo "strecha.sh: --peer-max-image-size wants a number of pixels of at least 16, got '$peer_size'" >&2; exit 2
 fi
@@ -90,6 +103,19 @@ bin="$root/target/release"
 mkdir -p "$work"
 peer_name="peer${peer_size:+_$peer_size}"
 tag="$(echo "$features $mapper_args" | tr -c 'A-Za-z0-9,\n' '_')"
+# What the map is built from and the queries are given: the survey's intrinsics (and the
+# map's poses), or nothing (--uncalibrated).
+if [ "$uncalibrated" = 1 ]; then
+  tag="${tag}_uncalibrated"
+  calibration=()
+else
+  calibration=(--intrinsics "$data/SCENE/intrinsics.txt")
+fi
+# calibration_of SCENE: the intrinsics arguments of one scene (the array calibration_args).
+calibration_of() {
+  calibration_args=("${calibration[@]/SCENE/$1}")
+}
+align_rows=()
 
 echo "| scene, configuration | (0.05 m, 0.5 deg) % | (0.25 m, 2 deg) % | (0.5 m, 5 deg) % | median position error m | median rotation error deg | missing |"
 echo "|---|---|---|---|---|---|---|"
@@ -125,17 +151,30 @@ for scene in "${scenes[@]}"; do
     label="$scene"
     [ ${#splits[@]} = 1 ] || label="$scene, split $sp"
     split_images "$src/images" "$dir/db" "$dir/query" "${sp%:*}" "${sp#*:}" "$src/poses.txt" "$dir/query_poses.txt"
-    # shellcheck disable=SC2086
-    "$bin/mapper" build --images "$dir/db" --out "$dir/map_$tag.db" --models "$models" --features "$features" \
-      ${size:+--max-image-size "$size"} --intrinsics "$src/intrinsics.txt" --poses "$src/poses.txt" \
-      --cache "$work/network_outputs.sqlite" --quiet $mapper_args
+    calibration_of "$scene"
+    if [ "$uncalibrated" = 1 ]; then
+      # shellcheck disable=SC2086
+      "$bin/mapper" build --images "$dir/db" --out "$dir/map_${tag}_sfm.db" --models "$models" --features "$features" \
+        ${size:+--max-image-size "$size"} --cache "$work/network_outputs.sqlite" --quiet $mapper_args
+      "$bin/mapper" align "$dir/map_${tag}_sfm.db" --poses "$src/poses.txt" --out "$dir/map_$tag.db" --json > "$dir/map_${tag}_align.json"
+      align_rows+=("$("$root/.venv/bin/python" -c '
+import json, statistics, sys
+a = json.load(open(sys.argv[1]))
+e = [r["residual"] for r in a["residuals"]]
+print(f"| {sys.argv[2]} | {len(e)} | {statistics.median(e):.4f} | {max(e):.4f} |")' "$dir/map_${tag}_align.json" "$label")")
+    else
+      # shellcheck disable=SC2086
+      "$bin/mapper" build --images "$dir/db" --out "$dir/map_$tag.db" --models "$models" --features "$features" \
+        ${size:+--max-image-size "$size"} "${calibration_args[@]}" --poses "$src/poses.txt" \
+        --cache "$work/network_outputs.sqlite" --quiet $mapper_args
+    fi
     for cfg in $configs; do
       config_to_args "$cfg"
       runs=()
       for seed in $(seq 0 $((seeds - 1))); do
         out="$dir/poses_${tag}_${cfg}_s$seed.txt"
         "$bin/localizer" query --map "$dir/map_$tag.db" --images "$dir/query" --out "$out" \
-          --intrinsics "$src/intrinsics.txt" --models "$models" --report "${out%.txt}.json" \
+          ${calibration_args[@]+"${calibration_args[@]}"} --models "$models" --report "${out%.txt}.json" \
           --cache "$work/network_outputs.sqlite" --set "seed=$seed" --quiet ${config_args[@]+"${config_args[@]}"} ${extra[@]+"${extra[@]}"}
         runs+=("$out")
       done
@@ -143,7 +182,7 @@ for scene in "${scenes[@]}"; do
       if [ "$timing" = 1 ]; then
         out="$dir/timing_${tag}_${cfg}.txt"
         "$bin/localizer" query --map "$dir/map_$tag.db" --images "$dir/query" --out "$out" \
-          --intrinsics "$src/intrinsics.txt" --models "$models" --report "${out%.txt}.json" \
+          ${calibration_args[@]+"${calibration_args[@]}"} --models "$models" --report "${out%.txt}.json" \
           --quiet ${config_args[@]+"${config_args[@]}"} ${extra[@]+"${extra[@]}"}
       fi
     done
@@ -174,6 +213,12 @@ for scene in "${scenes[@]}"; do
     if [ "$peer" = 1 ]; then pooled_row "COLMAP SIFT peer${peer_size:+ at $peer_size px}" "$peer_name" "${peer_name}_sSEED/poses.txt"; fi
   fi
 done
+if [ ${#align_rows[@]} -gt 0 ]; then
+  echo
+  echo "| map (SfM without intrinsics) | cameras fitted | median camera error after the similarity, m | largest, m |"
+  echo "|---|---|---|---|"
+  printf '%s\n' "${align_rows[@]}"
+fi
 if [ "$timing" = 1 ]; then
   echo
   echo "| configuration (no cache) | queries | median total s | median seconds per stage |"

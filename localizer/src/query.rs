@@ -33,7 +33,7 @@ pub struct PipelineArgs {
     /// Stages to switch off (comma-separated).
     #[arg(long, value_delimiter = ',')]
     disable: Vec<Stage>,
-    /// `accurate` (the default) or `fast`: the extractors a query runs among the map's, and
+    /// `standard` (the default), `accurate`, `fast` or `int8`: the extractors a query runs among the map's, and
     /// the networks' settings (docs/speed.md, "Profiles and speed"); --features, --config and --set apply on top.
     #[arg(long, value_enum)]
     profile: Option<Profile>,

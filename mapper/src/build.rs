@@ -63,11 +63,11 @@ pub struct NetworkArgs {
     features: Vec<String>,
     #[command(flatten)]
     extraction: cli::ExtractionArgs,
-    /// `accurate` (R2D2 and DISK), `fast` (XFeat, the segmentation on a smaller copy) or
+    /// `standard` (ALIKED, the default), `accurate` (R2D2 and DISK), `fast` (XFeat) or
     /// `int8` (R2D2 and DISK in their INT8 variants, a shorter R2D2 pyramid): the
     /// extractors (unless --features names them) and the networks' settings
     /// (docs/speed.md, "Profiles and speed"). A map serves the queries of every profile whose extractors it holds.
-    #[arg(long, value_enum, default_value = "accurate")]
+    #[arg(long, value_enum, default_value = "standard")]
     profile: Profile,
     /// Refine the keypoints of the map's tracks on R2D2's and DISK's descriptor maps
     /// (featuremetric) and triangulate the points again from them. Needs known poses

@@ -29,7 +29,7 @@ pub struct ExtractionArgs {
     #[arg(long)]
     pub descriptor_score_raw: bool,
     /// Refine the dense extractors' keypoints to sub-pixel position on their score maps
-    /// (default: the profile's, on for `accurate` only); `--subpixel false` keeps
+    /// (default: the profile's, on for `standard` and `accurate`); `--subpixel false` keeps
     /// them on integer pixels.
     #[arg(long, num_args = 0..=1, default_missing_value = "true", value_name = "true|false")]
     pub subpixel: Option<bool>,

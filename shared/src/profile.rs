@@ -24,8 +24,10 @@ use crate::{Error, Result};
 #[serde(rename_all = "lowercase")]
 #[cfg_attr(feature = "cli", derive(clap::ValueEnum))]
 pub enum Profile {
-    /// R2D2 and DISK in float, R2D2's whole pyramid at map and query time.
+    /// ALIKED (n16, sub-pixel keypoints by construction), the segmentation network on a smaller copy of the image.
     #[default]
+    Standard,
+    /// R2D2 and DISK in float, R2D2's whole pyramid at map and query time.
     Accurate,
     /// XFeat, the segmentation network on a smaller copy of the image.
     Fast,
@@ -60,13 +62,17 @@ pub const FAST_SEGMENTATION_MAX_IMAGE_SIZE: u32 = 512;
 /// overrides): named, so that adding a model to a models directory changes no map.
 pub const ACCURATE_EXTRACTORS: [&str; 2] = ["r2d2", "disk"];
 pub const FAST_EXTRACTORS: [&str; 1] = ["xfeat"];
+pub const STANDARD_EXTRACTORS: [&str; 1] = ["aliked-n16"];
+/// The standard profile's longest image side for ALIKED.
+pub const STANDARD_MAX_IMAGE_SIZE: u32 = 1024;
 
 /// Every profile, for help texts and benchmarks.
-pub const PROFILES: [Profile; 3] = [Profile::Accurate, Profile::Fast, Profile::Int8];
+pub const PROFILES: [Profile; 4] = [Profile::Standard, Profile::Accurate, Profile::Fast, Profile::Int8];
 
 impl Profile {
     pub fn as_str(self) -> &'static str {
         match self {
+            Profile::Standard => "standard",
             Profile::Accurate => "accurate",
             Profile::Fast => "fast",
             Profile::Int8 => "int8",
@@ -76,6 +82,7 @@ impl Profile {
     /// The extractors of this profile, in the order maps store them.
     pub fn extractors(self) -> Vec<String> {
         let names: &[&str] = match self {
+            Profile::Standard => &STANDARD_EXTRACTORS,
             Profile::Accurate | Profile::Int8 => &ACCURATE_EXTRACTORS,
             Profile::Fast => &FAST_EXTRACTORS,
         };
@@ -112,6 +119,14 @@ impl Profile {
     pub fn extraction(self) -> ExtractionConfig {
         let base = ExtractionConfig::default();
         match self {
+            // ALIKED's keypoints are sub-pixel as it finds them: the map records so, and
+            // keypoint rays follow ([`LocalizerConfig::keypoint_ray_refinement`]).
+            Profile::Standard => ExtractionConfig {
+                max_image_size: STANDARD_MAX_IMAGE_SIZE,
+                segmentation_max_image_size: Some(FAST_SEGMENTATION_MAX_IMAGE_SIZE),
+                subpixel: true,
+                ..base
+            },
             // Sub-pixel keypoints (issue 25, docs/accuracy.md "Sub-pixel keypoints"): with
             // r2d2 + disk closer to the truth on the sacre_coeur leave-one-out, the
             // synthetic street and strecha fountain-P11, Herz-Jesus-P25's median 1.1 mm
@@ -134,7 +149,7 @@ impl Profile {
         let base = LocalizerConfig { extractors: self.extractors(), ..LocalizerConfig::default() };
         match self {
             Profile::Accurate => base,
-            Profile::Fast => LocalizerConfig { query_segmentation_max_image_size: Some(FAST_SEGMENTATION_MAX_IMAGE_SIZE), ..base },
+            Profile::Standard | Profile::Fast => LocalizerConfig { query_segmentation_max_image_size: Some(FAST_SEGMENTATION_MAX_IMAGE_SIZE), ..base },
             Profile::Int8 => LocalizerConfig {
                 network_precision: Precision::Int8,
                 query_min_pyramid_scale: Some(INT8_QUERY_MIN_PYRAMID_SCALE),
@@ -158,7 +173,8 @@ mod tests {
 
     #[test]
     fn a_map_is_described_by_its_profile_s_extractors_not_by_what_the_catalog_holds() {
-        let (_dir, catalog) = catalog_of(&["r2d2", "disk", "xfeat", "superpoint"]);
+        let (_dir, catalog) = catalog_of(&["r2d2", "disk", "xfeat", "aliked-n16", "superpoint"]);
+        assert_eq!(Profile::Standard.extractor_names(&[], Some(&catalog)).unwrap(), ["aliked-n16"]);
         assert_eq!(Profile::Accurate.extractor_names(&[], Some(&catalog)).unwrap(), ["r2d2", "disk"]);
         assert_eq!(Profile::Int8.extractor_names(&[], Some(&catalog)).unwrap(), ["r2d2", "disk"]);
         assert_eq!(Profile::Fast.extractor_names(&[], Some(&catalog)).unwrap(), ["xfeat"]);
@@ -178,7 +194,8 @@ mod tests {
         }
         assert_eq!(Profile::Fast.localizer_config().query_segmentation_max_image_size, Profile::Fast.extraction().segmentation_max_image_size);
         assert_eq!(Profile::Accurate.extraction().max_image_size, ExtractionConfig::default().max_image_size, "accurate is the pipeline as before");
-        let subpixel: Vec<bool> = [Profile::Accurate, Profile::Fast, Profile::Int8].iter().map(|p| p.extraction().subpixel).collect();
-        assert_eq!(subpixel, [true, false, false], "sub-pixel keypoints where they were measured to help");
+        let subpixel: Vec<bool> = PROFILES.iter().map(|p| p.extraction().subpixel).collect();
+        assert_eq!(subpixel, [true, true, false, false], "sub-pixel keypoints where they were measured to help (ALIKED's are as found)");
+        assert_eq!(Profile::default(), Profile::Standard);
     }
 }

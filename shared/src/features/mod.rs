@@ -171,7 +171,8 @@ pub struct ExtractionConfig {
     /// Refine each detection of the dense extractors (R2D2, DISK, XFeat) to sub-pixel
     /// position on the detector's own score map ([`nms::refine_peak`]); descriptors are
     /// read where they were (XFeat samples its grid at the refined position). Off here;
-    /// the `accurate` profile turns it on ([`crate::profile::Profile::extraction`]).
+    /// the `standard` and `accurate` profiles turn it on ([`crate::profile::Profile::extraction`];
+    /// ALIKED's keypoints are sub-pixel as found, so for it the setting only records that).
     pub subpixel: bool,
     /// R2D2 and DISK: keep the descriptor map around each keypoint
     /// ([`FeatureSet::patches`]) for the featuremetric refinement of queries

@@ -121,18 +121,21 @@ pub struct LocalizerConfig {
     /// instead of the triangulated point: the query keypoint moves by minus the map
     /// keypoint's reprojection residual carried into the query
     /// ([`super::pose::keypoint_ray_pose`]). Unset: for the matches of R2D2 and DISK
-    /// when the map's keypoints are sub-pixel (the `accurate` profile). A residual of
+    /// and ALIKED when the map's keypoints are sub-pixel (the `standard` and `accurate` profiles). A residual of
     /// integer keypoints is mostly their pixel grid, which does not repeat between
     /// views, and XFeat's keypoints stay on its 8-pixel cells even refined: with them it
     /// made Herz-Jesus-P25 and the synthetic street worse (docs/accuracy.md, "Keypoint
     /// rays"). `true` moves every extractor's keypoints, `false` none.
     pub keypoint_ray_refinement: Option<bool>,
+    /// EXPERIMENT: keypoint rays only for matches whose map image sees the point within
+    /// this angle of the query's direction.
+    pub keypoint_ray_max_angle_deg: Option<f64>,
 }
 
 impl Default for LocalizerConfig {
     fn default() -> Self {
         LocalizerConfig {
-            extractors: crate::profile::Profile::Accurate.extractors(),
+            extractors: crate::profile::Profile::default().extractors(),
             top_k: 10,
             scw_alpha1: 1.0,
             scw_alpha2: 1.0,
@@ -163,6 +166,7 @@ impl Default for LocalizerConfig {
             query_segmentation_max_image_size: None,
             featuremetric_refinement: false,
             keypoint_ray_refinement: None,
+            keypoint_ray_max_angle_deg: None,
         }
     }
 }
