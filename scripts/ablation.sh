@@ -1,20 +1,22 @@
 #!/usr/bin/env bash
 # Ablation of the query pipeline on the synthetic scene of data_samples (cars moved,
-# lighting changed): the map is built with r2d2+disk and espnet at the scene's surveyed
-# poses, then the queries are localized with the full pipeline and with each stage
+# lighting changed): the map is built with the profile's extractors (or --features) and
+# espnet at the scene's surveyed poses, then the queries are localized with the full pipeline and with each stage
 # disabled alone (pydnet drives DCV). With --seeds N each configuration runs with RANSAC
 # seeds 0..N-1 and every figure is the median over the seeds with its range. Prints a
 # Markdown table. The queries' network outputs are cached (`localizer query --cache`), so
 # only the first configuration runs the networks.
 #
-# The map is described at the profile's size (--mapper-args "--profile fast"; accurate:
-# up to 1024 px, which leaves the scene's 640x480 images as they are; fast: XFeat at
-# 1280 px, the images enlarged) unless --max-image-size says otherwise.
+# The map is described at the profile's size (--mapper-args "--profile fast"; standard:
+# ALIKED at 1024 px, the scene's 640x480 images enlarged; accurate: up to 1024 px, which
+# leaves them as they are; fast: XFeat at 1280 px, enlarged) unless --max-image-size says
+# otherwise.
 #
-#   scripts/ablation.sh [WORK_DIR] [--seeds N] [--features r2d2,disk] [--mapper-args "..."]
+#   scripts/ablation.sh [WORK_DIR] [--seeds N] [--features a,b] [--mapper-args "..."]
 #       [--configs "full scw ... plain"] [--max-image-size N] [--localizer-args "..."] [-- extra make-scene args]
 #   (configuration names: scripts/configs.sh)
-#   (default WORK_DIR: ./ablation, 1 seed, r2d2,disk, every configuration)
+#   (default WORK_DIR: ./ablation, 1 seed, the profile's extractors (default: standard), every
+#   configuration; models: target/models, SEMLOC_MODELS overrides)
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 # shellcheck source=configs.sh
@@ -22,7 +24,7 @@ source "$root/scripts/configs.sh"
 work="${1:-$root/ablation}"
 shift || true
 seeds=1
-features="r2d2,disk"
+features=""
 mapper_args=""
 configs="full scw scc multi cluster wransac dcv"
 size=""
@@ -40,7 +42,7 @@ while [ $# -gt 0 ]; do
     *) scene_args+=("$1"); shift ;;
   esac
 done
-models="${SEMLOC_MODELS:-$root/../shared/models}"
+models="${SEMLOC_MODELS:-$root/target/models}"
 bin="$root/target/release"
 mkdir -p "$work"
 [ -x "$bin/localizer" ] || (cd "$root" && cargo build --release --workspace --quiet)
@@ -50,7 +52,7 @@ tag="$(echo "$features $mapper_args" | tr -c 'A-Za-z0-9,\n' '_')"
 map="$work/map_$tag.db"
 # shellcheck disable=SC2086
 "$bin/mapper" build --images "$work/scene/mapping" --out "$map" --models "$models" \
-  --features "$features" ${size:+--max-image-size "$size"} --intrinsics "$work/scene/intrinsics.txt" \
+  ${features:+--features "$features"} ${size:+--max-image-size "$size"} --intrinsics "$work/scene/intrinsics.txt" \
   --poses "$work/scene/mapping_poses.txt" --cache "$work/network_outputs.sqlite" --quiet $mapper_args
 
 echo "| configuration | (0.05 m, 0.5 deg) % | (0.25 m, 2 deg) % | (0.5 m, 5 deg) % | median position error m | median rotation error deg | missing |"

@@ -6,7 +6,8 @@
 #
 #   scripts/demo.sh [WORK_DIR]      (default: ./demo)
 #
-# Models: SEMLOC_MODELS, else ../shared/models beside the checkout when it exists.
+# Models: SEMLOC_MODELS, else the project's models directory (target/models, which
+# scripts/setup.sh writes from ../shared/models-aliked) when it exists.
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 work="${1:-$root/demo}"
@@ -15,8 +16,8 @@ scripts/setup.sh
 bin="$root/target/release"
 
 models="${SEMLOC_MODELS:-}"
-if [ -z "$models" ] && [ -f "$root/../shared/models/models.toml" ]; then
-  models="$(cd "$root/../shared/models" && pwd)"
+if [ -z "$models" ] && [ -f "$root/target/models/models.toml" ]; then
+  models="$root/target/models"
 fi
 
 echo "demo: generating the synthetic scene in $work/scene"

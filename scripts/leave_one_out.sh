@@ -32,10 +32,10 @@
 # features of 9 of its 10 images.
 #
 #   scripts/leave_one_out.sh [WORK_DIR] [--max-image-size N] [--known-intrinsics]
-#       [--configs "full -scc ..."] [--seeds N] [--reuse-maps] [--features r2d2,disk] [--mapper-args "..."]
+#       [--configs "full -scc ..."] [--seeds N] [--reuse-maps] [--features a,b] [--mapper-args "..."]
 #       [--reference r2d2|sift]
-#   (defaults: ./leave_one_out; the folds at the profile's size (accurate: 1024), the
-#   reference at 1024; r2d2,disk)
+#   (defaults: ./leave_one_out; the folds with the profile's extractors at its size
+#   (standard: aliked-n16 at 1024), the reference r2d2,disk at 1024; models: target/models)
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 # shellcheck source=configs.sh
@@ -47,7 +47,7 @@ known=0
 configs=""
 seeds=1
 reuse=0
-features="r2d2,disk"
+features=""
 mapper_args=""
 reference=r2d2
 while [ $# -gt 0 ]; do
@@ -64,14 +64,14 @@ while [ $# -gt 0 ]; do
   esac
 done
 images="$root/../shared/data/sacre_coeur"
-models="${SEMLOC_MODELS:-$root/../shared/models}"
+models="${SEMLOC_MODELS:-$root/target/models}"
 bin="$root/target/release"
 mkdir -p "$work"
 [ -x "$bin/localizer" ] || (cd "$root" && cargo build --release --workspace --quiet)
 common=(--models "$models" --cache "$work/network_outputs.sqlite" --quiet)
 tag="$(echo "$features $mapper_args" | tr -c 'A-Za-z0-9,\n' '_')"
 
-[ "$reuse" = 1 ] && [ -f "$work/full.db" ] || "$bin/mapper" build --images "$images" --out "$work/full.db" --features r2d2,disk --max-image-size "${size:-1024}" --subpixel false "${common[@]}"
+[ "$reuse" = 1 ] && [ -f "$work/full.db" ] || "$bin/mapper" build --images "$images" --out "$work/full.db" --features r2d2,disk --profile accurate --max-image-size "${size:-1024}" --subpixel false "${common[@]}"
 "$bin/mapper" export-poses "$work/full.db" --out "$work/full_poses.txt"
 case "$reference" in
   r2d2) truth="$work/full_poses.txt" ;;
@@ -98,7 +98,7 @@ for img in "$images"/*.jpg; do
   done
   ln -s "$img" "$fold/query/"
   # shellcheck disable=SC2086
-  [ "$reuse" = 1 ] && [ -f "$fold/map_$tag.db" ] || "$bin/mapper" build --images "$fold/db" --out "$fold/map_$tag.db" --features "$features" ${size:+--max-image-size "$size"} "${common[@]}" $mapper_args
+  [ "$reuse" = 1 ] && [ -f "$fold/map_$tag.db" ] || "$bin/mapper" build --images "$fold/db" --out "$fold/map_$tag.db" ${features:+--features "$features"} ${size:+--max-image-size "$size"} "${common[@]}" $mapper_args
   folds+=("$fold")
 done
 

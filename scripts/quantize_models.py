@@ -26,7 +26,8 @@ The figures, and each network's float and INT8 run time (median of 3, 2 threads)
 and written to `quantization_report.json` in the output directory, with every pass.
 
 The output directory gets its own `models.toml`: the source entries (their files referenced
-by a path relative to the output directory, hashes unchanged) and, per variant, an entry
+by a path relative to the output directory, hashes unchanged; rewritten graphs, such as
+scripts/aliked_sparse_head.py's, carried over as they are) and, per variant, an entry
 `NAME-int8` with `precision = "int8"`, `derived_from = { name, sha256 }` of the float model,
 and a `quantization` table (method, calibration images, nodes kept in float, parity figures).
 The toolkit pairs a variant with its float model by that record: maps built with one accept
@@ -332,14 +333,14 @@ def main():
     out_dir = args.out.resolve()
     entries, written, report = [], 0, {}
     for spec in models:
-        if spec.get("derived_from"):
-            continue  # variants of the source are re-derived, not copied
+        if spec.get("quantization"):
+            continue  # quantized variants of the source are re-derived, not copied
         src_file = (args.models / spec["file"]).resolve()
         entry = dict(spec)
         entry["file"] = os.path.relpath(src_file, out_dir)
         entries.append(entry)
-        if spec["task"] not in QUANTIZED_TASKS or (only and spec["name"] not in only):
-            continue
+        if spec["task"] not in QUANTIZED_TASKS or (only and spec["name"] not in only) or spec.get("derived_from"):
+            continue  # other variants (rewrites of a graph) are carried over as they are
         actual = sha256_of(src_file)
         if actual != spec["sha256"].lower():
             fail(f"{src_file} has sha256 {actual}, but {manifest} says {spec['sha256']}")

@@ -37,11 +37,12 @@
 # WORK_DIR/SCENE/split_M_R. The network cache is shared.
 #
 #   scripts/strecha.sh [WORK_DIR] [--max-image-size N] [--scene NAME]... [--seeds N]
-#       [--configs "full -scc ..."] [--features r2d2,disk] [--mapper-args "..."] [--peer]
+#       [--configs "full -scc ..."] [--features a,b] [--mapper-args "..."] [--peer]
 #       [--peer-max-image-size N]
 #       [--split "M:R ..."] [--uncalibrated] [--timing] [-- localizer query args...]
-#   (defaults: ./strecha, the profile's size (--mapper-args "--profile P"; accurate: 1024),
-#   both scenes, 1 seed, full, r2d2,disk, 3:1)
+#   (defaults: ./strecha, the project's models directory target/models (SEMLOC_MODELS
+#   overrides), the profile's extractors and size (--mapper-args "--profile P" and
+#   -- --profile P; standard: aliked-n16 at 1024), both scenes, 1 seed, full, 3:1)
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 # shellcheck source=configs.sh
@@ -54,7 +55,7 @@ size=""
 scenes=()
 seeds=1
 configs="full"
-features="r2d2,disk"
+features=""
 mapper_args=""
 peer=0
 peer_size=""
@@ -97,7 +98,7 @@ if [ "$(printf '%s\n' "${splits[@]}" | sort -u | wc -l)" != ${#splits[@]} ]; the
   echo "strecha.sh: --split names a split twice: '$split'" >&2; exit 2
 fi
 data="$root/../shared/data/strecha"
-models="${SEMLOC_MODELS:-$root/../shared/models}"
+models="${SEMLOC_MODELS:-$root/target/models}"
 bin="$root/target/release"
 [ -x "$bin/localizer" ] || (cd "$root" && cargo build --release --workspace --quiet)
 mkdir -p "$work"
@@ -154,7 +155,7 @@ for scene in "${scenes[@]}"; do
     calibration_of "$scene"
     if [ "$uncalibrated" = 1 ]; then
       # shellcheck disable=SC2086
-      "$bin/mapper" build --images "$dir/db" --out "$dir/map_${tag}_sfm.db" --models "$models" --features "$features" \
+      "$bin/mapper" build --images "$dir/db" --out "$dir/map_${tag}_sfm.db" --models "$models" ${features:+--features "$features"} \
         ${size:+--max-image-size "$size"} --cache "$work/network_outputs.sqlite" --quiet $mapper_args
       "$bin/mapper" align "$dir/map_${tag}_sfm.db" --poses "$src/poses.txt" --out "$dir/map_$tag.db" --json > "$dir/map_${tag}_align.json"
       align_rows+=("$("$root/.venv/bin/python" -c '
@@ -164,7 +165,7 @@ e = [r["residual"] for r in a["residuals"]]
 print(f"| {sys.argv[2]} | {len(e)} | {statistics.median(e):.4f} | {max(e):.4f} |")' "$dir/map_${tag}_align.json" "$label")")
     else
       # shellcheck disable=SC2086
-      "$bin/mapper" build --images "$dir/db" --out "$dir/map_$tag.db" --models "$models" --features "$features" \
+      "$bin/mapper" build --images "$dir/db" --out "$dir/map_$tag.db" --models "$models" ${features:+--features "$features"} \
         ${size:+--max-image-size "$size"} "${calibration_args[@]}" --poses "$src/poses.txt" \
         --cache "$work/network_outputs.sqlite" --quiet $mapper_args
     fi
@@ -228,6 +229,6 @@ if [ "$timing" = 1 ]; then
     for scene in "${scenes[@]}"; do
       for sp in "${splits[@]}"; do reports+=("$(split_dir "$scene" "$sp")/timing_${tag}_${cfg}.json"); done
     done
-    "$bin/localizer" timings --reports "${reports[@]}" --row "$cfg ($features, ${size:-profile} px)"
+    "$bin/localizer" timings --reports "${reports[@]}" --row "$cfg (${features:-the profile's extractors}, ${size:-profile} px)"
   done
 fi

@@ -9,7 +9,7 @@ fn build_map(scene: &Path, out: &Path) {
     let o = run(
         "mapper",
         &[
-            "build", "--images", s(&scene.join("mapping")), "--out", s(out), "--models", s(&models()), "--features", "r2d2,disk",
+            "build", "--images", s(&scene.join("mapping")), "--out", s(out), "--models", s(&models()), "--features", "r2d2,disk", "--profile", "accurate",
             "--max-image-size", "640", "--intrinsics", s(&scene.join("intrinsics.txt")), "--poses", s(&scene.join("mapping_poses.txt")), "--quiet",
         ],
     );
@@ -139,7 +139,7 @@ fn synthetic_queries_are_localized_within_a_quarter_metre_and_two_degrees() {
     let o = run(
         "localizer",
         &[
-            "query", "--map", s(&map), "--images", s(&queries), "--out", s(&poses), "--intrinsics", s(&intr_path), "--models", s(&models()),
+            "query", "--profile", "accurate", "--map", s(&map), "--images", s(&queries), "--out", s(&poses), "--intrinsics", s(&intr_path), "--models", s(&models()),
             "--report", s(&report), "--viz", s(&dir.path().join("viz")), "--cache", s(&dir.path().join("query_cache.sqlite")),
         ],
     );
@@ -218,7 +218,7 @@ fn synthetic_queries_are_localized_within_a_quarter_metre_and_two_degrees() {
     let o = run(
         "localizer",
         &[
-            "query", "--map", s(&map), "--images", s(&queries), "--out", s(&poses_cached), "--intrinsics", s(&intr_path), "--models",
+            "query", "--profile", "accurate", "--map", s(&map), "--images", s(&queries), "--out", s(&poses_cached), "--intrinsics", s(&intr_path), "--models",
             s(&models()), "--report", s(&cached_report), "--cache", s(&dir.path().join("query_cache.sqlite")), "--quiet",
         ],
     );
@@ -249,7 +249,7 @@ fn synthetic_queries_are_localized_within_a_quarter_metre_and_two_degrees() {
         let o = run(
             "localizer",
             &[
-                "query", "--map", s(&map), "--images", s(&fm_queries), "--out", s(&poses), "--intrinsics", s(&intr_path), "--models",
+                "query", "--profile", "accurate", "--map", s(&map), "--images", s(&fm_queries), "--out", s(&poses), "--intrinsics", s(&intr_path), "--models",
                 s(&models()), "--report", s(&report), "--cache", s(&dir.path().join("query_cache.sqlite")), "--quiet", "--set", "featuremetric_refinement=true",
             ],
         );

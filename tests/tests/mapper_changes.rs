@@ -16,7 +16,7 @@ fn the_repainted_facades_of_a_later_survey_are_reported_and_no_unchanged_one() {
     synthetic_scene(&first, &["--seed", "7", "--no-depth-preview"]);
     synthetic_scene(&second, &["--seed", "7", "--survey", "2", "--no-depth-preview"]);
     let (map, updated, cache) = (dir.path().join("map.db"), dir.path().join("updated.db"), dir.path().join("cache.db"));
-    let models = models();
+    let models = project_models();
     let o = run(
         "mapper",
         &["build", "--images", s(&first.join("mapping")), "--out", s(&map), "--models", s(&models), "--intrinsics", s(&first.join("intrinsics.txt")), "--poses", s(&first.join("mapping_poses.txt")), "--cache", s(&cache), "--quiet"],

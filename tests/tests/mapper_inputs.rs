@@ -87,7 +87,7 @@ fn a_single_readable_image_is_not_a_map() {
 fn missing_onnx_runtime_library_says_which_command_to_run() {
     let dir = temp_dir("noort");
     let o = std::process::Command::new(binary("mapper"))
-        .args(["build", "--images", s(&sacre_coeur()), "--out", s(&dir.path().join("m.db")), "--models", s(&models()), "--features", "disk", "--quiet"])
+        .args(["build", "--images", s(&sacre_coeur()), "--out", s(&dir.path().join("m.db")), "--models", s(&models()), "--features", "disk", "--profile", "accurate", "--quiet"])
         .env("SEMLOC_ORT_LIB", dir.path().join("libonnxruntime.so.missing"))
         .output()
         .unwrap();
@@ -105,7 +105,7 @@ fn model_file_that_does_not_match_its_hash_is_named() {
     std::fs::write(models.join("disk_depth.onnx"), b"truncated").unwrap();
     let manifest = std::fs::read_to_string(common::models().join("models.toml")).unwrap();
     std::fs::write(models.join("models.toml"), manifest).unwrap();
-    let o = run("mapper", &["build", "--images", s(&sacre_coeur()), "--out", s(&dir.path().join("m.db")), "--models", s(&models), "--features", "disk", "--quiet"]);
+    let o = run("mapper", &["build", "--images", s(&sacre_coeur()), "--out", s(&dir.path().join("m.db")), "--models", s(&models), "--features", "disk", "--profile", "accurate", "--quiet"]);
     assert!(!o.status.success());
     let e = stderr(&o);
     assert!(e.contains("disk_depth.onnx") && e.contains("sha256"), "{e}");
@@ -128,7 +128,7 @@ fn an_onnx_runtime_library_that_does_not_load_is_named_as_found() {
     let lib = dir.path().join("libonnxruntime.so.1.32.0");
     std::fs::write(&lib, b"not a shared library").unwrap();
     let o = std::process::Command::new(binary("mapper"))
-        .args(["build", "--images", s(&sacre_coeur()), "--out", s(&dir.path().join("m.db")), "--models", s(&models()), "--features", "disk", "--quiet"])
+        .args(["build", "--images", s(&sacre_coeur()), "--out", s(&dir.path().join("m.db")), "--models", s(&models()), "--features", "disk", "--profile", "accurate", "--quiet"])
         .env("SEMLOC_ORT_LIB", &lib)
         .output()
         .unwrap();

@@ -9,7 +9,7 @@ fn sacre_coeur_map_registers_the_images_and_labels_points_by_majority_vote() {
     let out = dir.path().join("sacre_coeur.db");
     let o = run(
         "mapper",
-        &["build", "--images", s(&sacre_coeur()), "--out", s(&out), "--models", s(&models()), "--features", "r2d2,disk", "--quiet"],
+        &["build", "--images", s(&sacre_coeur()), "--out", s(&out), "--models", s(&models()), "--features", "r2d2,disk", "--profile", "accurate", "--quiet"],
     );
     assert!(o.status.success(), "build failed: {}", stderr(&o));
     let st = inspect(&out);

@@ -32,7 +32,7 @@ fn extractors_of(map: &Path) -> Vec<String> {
     inspect(map)["build_config"]["extractors"].as_array().unwrap().iter().map(|e| e.as_str().unwrap().to_string()).collect()
 }
 
-/// A catalog with one more local-feature model (XFeat) gives the accurate profile exactly
+/// A catalog with one more local-feature model (XFeat) gives a profile (accurate) exactly
 /// the map and the poses it gave before; the fast profile asks for XFeat by name.
 #[test]
 fn adding_a_model_to_the_models_directory_changes_no_map_and_no_pose() {
@@ -41,7 +41,7 @@ fn adding_a_model_to_the_models_directory_changes_no_map_and_no_pose() {
     synthetic_scene(&scene, &["--seed", "3", "--mapping", "4", "--queries", "2", "--width", "320", "--height", "240", "--no-depth-preview"]);
     let (before, after) = (dir.path().join("models.db"), dir.path().join("models_xfeat.db"));
     for (models, map) in [(models(), &before), (xfeat_models(), &after)] {
-        let o = build(&scene, &models, map, &["--max-image-size", "320"]);
+        let o = build(&scene, &models, map, &["--max-image-size", "320", "--profile", "accurate"]);
         assert!(o.status.success(), "{}", stderr(&o));
         assert_eq!(extractors_of(map), ["r2d2", "disk"], "the accurate profile's extractors, with {}", models.display());
     }
@@ -51,8 +51,8 @@ fn adding_a_model_to_the_models_directory_changes_no_map_and_no_pose() {
         std::fs::read_to_string(&out).unwrap()
     };
     assert_eq!(poses(&before), poses(&after));
-    let (o1, q1, _) = query(&scene, &models(), &before, &dir.path().join("q_models"), &[]);
-    let (o2, q2, _) = query(&scene, &xfeat_models(), &after, &dir.path().join("q_models_xfeat"), &[]);
+    let (o1, q1, _) = query(&scene, &models(), &before, &dir.path().join("q_models"), &["--profile", "accurate"]);
+    let (o2, q2, _) = query(&scene, &xfeat_models(), &after, &dir.path().join("q_models_xfeat"), &["--profile", "accurate"]);
     assert!(o1.status.success() && o2.status.success(), "{}\n{}", stderr(&o1), stderr(&o2));
     assert!(!q1.is_empty() && q1 == q2, "the queries' poses are byte-identical:\n{q1}\n{q2}");
 
@@ -60,6 +60,9 @@ fn adding_a_model_to_the_models_directory_changes_no_map_and_no_pose() {
     let o = build(&scene, &models(), &dir.path().join("fast.db"), &["--profile", "fast"]);
     assert!(!o.status.success() && stderr(&o).contains("no xfeat model") && stderr(&o).contains("--features"), "{}", stderr(&o));
     assert!(!dir.path().join("fast.db").exists());
+    // So does the standard profile (the default) ALIKED.
+    let o = build(&scene, &xfeat_models(), &dir.path().join("standard.db"), &[]);
+    assert!(!o.status.success() && stderr(&o).contains("standard profile") && stderr(&o).contains("no aliked-n16 model"), "{}", stderr(&o));
 }
 
 /// One map of XFeat and the model-free extractor: each query runs the extractors its

@@ -21,8 +21,17 @@ use super::Keypoint;
 /// Its backbone pools to 1/32 of the input: height and width are padded to multiples of this.
 pub const SIZE_MULTIPLE: u32 = 32;
 /// Scores a keypoint must exceed: the reference code's default `detection_threshold`.
+/// Kept by measurement: every keypoint of the graph's 4,096 instead (threshold 0) moved
+/// strecha's medians (every image a query once, aliked-n16 at 1024 px, 3 seeds) from
+/// 0.0014 / 0.0075 m (fountain-P11 / Herz-Jesus-P25) to 0.0018 / 0.0071 m, and without
+/// keypoint rays from 0.0029 / 0.0059 m to 0.0033 / 0.0063 m.
 pub const DETECTION_THRESHOLD: f32 = 0.2;
-/// Mutual nearest neighbours match only when their cosine similarity exceeds this.
+/// Plain mutual nearest neighbours, no threshold on the cosine. Measured: on strecha's
+/// neighbouring pairs (1024 px, against the survey's epipolar geometry) a cosine above
+/// 0.7 drops most wrong matches (Herz-Jesus-P25: 16.5 % of them beyond 4 px, 2.9 % with
+/// it) but also 3-6 % of the right ones (within 1 px); RANSAC removes the wrong ones
+/// anyway, and the poses were worse with it (the same runs: 0.0018 / 0.0076 m against
+/// 0.0014 / 0.0075 m).
 pub const MIN_MATCH_COSINE: Option<f32> = None;
 
 /// The first `max_keypoints` keypoints of one ALIKED output (rows of `keypoints`, `scores`
@@ -31,14 +40,12 @@ pub const MIN_MATCH_COSINE: Option<f32> = None;
 /// height) of the input (the image without its padding), in network-input pixels, with
 /// their descriptors. The keypoint's `repeatability` is its score and its `reliability` 1.
 pub fn decode(keypoints: &[f32], scores: &[f32], descriptors: &[f32], dim: usize, valid: (usize, usize), max_keypoints: usize) -> Vec<(Keypoint, Vec<f32>)> {
-    // EXPERIMENT: SEMLOC_ALIKED_THRESHOLD while the threshold is measured.
-    let threshold = std::env::var("SEMLOC_ALIKED_THRESHOLD").ok().and_then(|v| v.parse().ok()).unwrap_or(DETECTION_THRESHOLD);
     let inside = |x: f32, y: f32| x >= -0.5 && y >= -0.5 && x < valid.0 as f32 - 0.5 && y < valid.1 as f32 - 0.5;
     keypoints
         .chunks_exact(2)
         .zip(scores)
         .zip(descriptors.chunks_exact(dim))
-        .filter(|((xy, &score), _)| score > threshold && inside(xy[0], xy[1]))
+        .filter(|((xy, &score), _)| score > DETECTION_THRESHOLD && inside(xy[0], xy[1]))
         .take(max_keypoints)
         .map(|((xy, &score), d)| (Keypoint { x: xy[0], y: xy[1], scale: 1.0, score, reliability: 1.0, repeatability: score }, d.to_vec()))
         .collect()

@@ -64,16 +64,6 @@ impl DenseDecoder {
 const PROBE_WIDTH: u32 = 96;
 const PROBE_HEIGHT: u32 = 64;
 
-/// EXPERIMENT: ALIKED's matching threshold, from SEMLOC_ALIKED_MIN_COSINE while it is measured.
-fn aliked_min_match_cosine() -> Option<f32> {
-    std::env::var("SEMLOC_ALIKED_MIN_COSINE").ok().and_then(|v| v.parse().ok()).or(aliked::MIN_MATCH_COSINE)
-}
-
-/// EXPERIMENT: SEMLOC_ALIKED_SCALES=1,0.7,0.5 describes the image at these fractions of its size, keypoints pooled.
-fn aliked_scales() -> Vec<f32> {
-    std::env::var("SEMLOC_ALIKED_SCALES").ok().map(|v| v.split(',').filter_map(|s| s.trim().parse().ok()).collect::<Vec<f32>>()).filter(|v| !v.is_empty()).unwrap_or_else(|| vec![1.0])
-}
-
 /// An output dimension the graph decides ([`DenseExtractor::expected_outputs`]).
 const ANY: usize = usize::MAX;
 
@@ -489,32 +479,25 @@ impl DenseExtractor {
         // median 0.0149 [0.0145-0.0152] m; enlarged to 1024 px 100 %, 0.0079 [0.0078-0.0079] m
         // (1280 px: 100 %, 0.0081 m). Its 5x5 peaks and soft-argmax are in input pixels, so
         // a small image has few keypoints and coarse ones.
-        let top = image.scaled_longest_side(self.config.max_image_size);
-        let (tw, th) = top.image.dimensions();
-        let mut candidates = Vec::new();
-        for s in aliked_scales() {
-            let base = if s == 1.0 { top.clone() } else { image.exact(((tw as f32 * s).round() as u32).max(32), ((th as f32 * s).round() as u32).max(32)) };
-            let (bw, bh) = (base.image.width() as usize, base.image.height() as usize);
-            let input = to_network_input(&base.image, self.size_multiple());
-            let found = self.model.run(&input, |out| {
-                let (kp, scores, desc) = (out.get("keypoints")?, out.get("scores")?, out.get("descriptors")?);
-                let count = scores.len();
-                if kp.shape() != [count, 2] || desc.shape() != [count, self.dim] {
-                    return Err(self.model.contract(format!(
-                        "keypoints {:?}, scores {:?} and descriptors {:?}: ALIKED needs [K,2], [K] and [K,{}]",
-                        kp.shape(),
-                        scores.shape(),
-                        desc.shape(),
-                        self.dim
-                    )));
-                }
-                let contiguous = |t: &ArrayViewD<'_, f32>| t.as_standard_layout().iter().copied().collect::<Vec<f32>>();
-                let found = aliked::decode(&contiguous(&kp), &contiguous(&scores), &contiguous(&desc), self.dim, (bw, bh), self.config.max_keypoints);
-                Ok(found.into_iter().map(|(k, d)| (keypoint(&base, k.x, k.y, k.score), d, Vec::new())).collect::<Vec<_>>())
-            })?;
-            candidates.extend(found);
-        }
-        top_k_by(&mut candidates, self.config.max_keypoints, |c| c.0.score);
+        let base = image.scaled_longest_side(self.config.max_image_size);
+        let (bw, bh) = (base.image.width() as usize, base.image.height() as usize);
+        let input = to_network_input(&base.image, self.size_multiple());
+        let candidates = self.model.run(&input, |out| {
+            let (kp, scores, desc) = (out.get("keypoints")?, out.get("scores")?, out.get("descriptors")?);
+            let count = scores.len();
+            if kp.shape() != [count, 2] || desc.shape() != [count, self.dim] {
+                return Err(self.model.contract(format!(
+                    "keypoints {:?}, scores {:?} and descriptors {:?}: ALIKED needs [K,2], [K] and [K,{}]",
+                    kp.shape(),
+                    scores.shape(),
+                    desc.shape(),
+                    self.dim
+                )));
+            }
+            let contiguous = |t: &ArrayViewD<'_, f32>| t.as_standard_layout().iter().copied().collect::<Vec<f32>>();
+            let found = aliked::decode(&contiguous(&kp), &contiguous(&scores), &contiguous(&desc), self.dim, (bw, bh), self.config.max_keypoints);
+            Ok(found.into_iter().map(|(k, d)| (keypoint(&base, k.x, k.y, k.score), d, Vec::new())).collect::<Vec<_>>())
+        })?;
         Ok(self.finish(candidates))
     }
 
@@ -616,9 +599,6 @@ impl LocalFeatureExtractor for DenseExtractor {
         if matches!(self.decoder, DenseDecoder::XFeat | DenseDecoder::Aliked) {
             f += ":enlarged";
         }
-        if self.decoder == DenseDecoder::Aliked && aliked_scales() != [1.0] {
-            f += &format!(":scales{:?}", aliked_scales());
-        }
         // Spelled out only when on, so that features cached without it keep their key.
         if c.subpixel && matches!(self.decoder, DenseDecoder::R2d2 | DenseDecoder::Disk | DenseDecoder::XFeat) {
             f += ":subpixel";
@@ -644,7 +624,7 @@ impl LocalFeatureExtractor for DenseExtractor {
     fn match_options(&self) -> MatchOptions {
         match self.decoder {
             DenseDecoder::XFeat => MatchOptions { min_similarity: Some(xfeat::MIN_MATCH_COSINE), ..Default::default() },
-            DenseDecoder::Aliked => MatchOptions { min_similarity: aliked_min_match_cosine(), ..Default::default() },
+            DenseDecoder::Aliked => MatchOptions { min_similarity: aliked::MIN_MATCH_COSINE, ..Default::default() },
             _ => MatchOptions::default(),
         }
     }

@@ -127,9 +127,6 @@ pub struct LocalizerConfig {
     /// made Herz-Jesus-P25 and the synthetic street worse (docs/accuracy.md, "Keypoint
     /// rays"). `true` moves every extractor's keypoints, `false` none.
     pub keypoint_ray_refinement: Option<bool>,
-    /// EXPERIMENT: keypoint rays only for matches whose map image sees the point within
-    /// this angle of the query's direction.
-    pub keypoint_ray_max_angle_deg: Option<f64>,
 }
 
 impl Default for LocalizerConfig {
@@ -166,7 +163,6 @@ impl Default for LocalizerConfig {
             query_segmentation_max_image_size: None,
             featuremetric_refinement: false,
             keypoint_ray_refinement: None,
-            keypoint_ray_max_angle_deg: None,
         }
     }
 }

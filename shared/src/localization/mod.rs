@@ -219,19 +219,11 @@ pub fn localize(
         // whose keypoints were (an integer keypoint's residual is where its pixel grid
         // fell, which does not repeat in another view).
         let moves_extractor: Vec<bool> = models.extractors.iter().map(|e| config.keypoint_ray_refinement == Some(true) || (map.catalog.config.subpixel && e.detects_at_full_resolution())).collect();
-        let query_center = checked.pose.center();
         let map_residual = |m: &Correspondence| {
             if !moves_extractor[m.extractor] {
                 return None;
             }
             let (_, keypoint, map_camera, map_pose) = map_keypoint(m)?;
-            // EXPERIMENT: only views that see the point from a direction alike.
-            if let Some(max_angle) = config.keypoint_ray_max_angle_deg {
-                let (a, b) = (m.point - map_pose.center(), m.point - query_center);
-                if a.angle(&b).to_degrees() > max_angle {
-                    return None;
-                }
-            }
             featuremetric::pixel_offset_in_view(map_camera, map_pose, (keypoint.x as f64, keypoint.y as f64), &m.point, camera, &checked.pose)
         };
         let (refined, moves) = pose::keypoint_ray_pose(camera, &pool, &checked, map_residual, &ransac);

@@ -15,10 +15,10 @@ use shared::geometry::read_poses;
 use integration_tests::plot::{line_panels, stacked_bars, Panel, Series};
 
 /// Query stages in pipeline order, as the report's `timings_ms` names them.
-const STAGES: [&str; 12] =
-    ["decode", "net_r2d2", "net_disk", "net_xfeat", "net_espnet", "net_pydnet", "retrieval", "matching_scw", "matching_2d3d_scc", "cluster", "ransac", "dcv"];
+const STAGES: [&str; 13] =
+    ["decode", "net_r2d2", "net_disk", "net_xfeat", "net_aliked-n16", "net_espnet", "net_pydnet", "retrieval", "matching_scw", "matching_2d3d_scc", "cluster", "ransac", "dcv"];
 /// The maps and query runs of scripts/profiles.sh, each with its label.
-const PROFILE_RUNS: [(&str, &str); 4] = [("accurate", "accurate"), ("int8", "int8"), ("fast", "fast (XFeat, 1280 px)"), ("fast_1024", "fast at 1024 px")];
+const PROFILE_RUNS: [(&str, &str); 5] = [("standard", "standard (ALIKED n16, 1024 px)"), ("accurate", "accurate"), ("int8", "int8"), ("fast", "fast (XFeat, 1280 px)"), ("fast_1024", "fast at 1024 px")];
 const ABLATIONS: [(&str, &str); 7] = [
     ("full", "full pipeline"),
     ("scw", "without scw"),
@@ -325,10 +325,10 @@ fn profiles_section(out: &Path, md: &mut String) -> Result<()> {
         stacked_bars(&dir.join("profiles.png"), "median time per query, by stage and profile", &categories, &parts, &values, "seconds")?;
         let _ = writeln!(md, "\n![per-stage time per profile](profiles/profiles.png)\n");
     }
-    if let Ok(text) = read_text(&dir.join("serve_fast.txt")) {
+    if let Ok(text) = read_text(&dir.join("serve_standard.txt")) {
         let requests = text.lines().filter(|l| l.split_whitespace().count() == 3).count();
         let p50 = text.lines().find_map(|l| l.strip_prefix("p50 ")).unwrap_or("-");
-        let _ = writeln!(md, "`localizer serve --profile fast` on the fast map, the 5 photos posted one after the other (3 rounds, {requests} requests, nothing queued): p50 {p50} ms.\n");
+        let _ = writeln!(md, "`localizer serve` (the standard profile) on the standard map, the 5 photos posted one after the other (3 rounds, {requests} requests, nothing queued): p50 {p50} ms.\n");
     }
     Ok(())
 }

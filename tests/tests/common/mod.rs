@@ -43,6 +43,13 @@ pub fn xfeat_models() -> PathBuf {
     shared_dir().join("models-xfeat")
 }
 
+/// The project's models directory (`scripts/setup.sh` writes it): the catalog of
+/// `../shared/models-aliked` with its ALIKED graphs rewritten (the standard profile's).
+#[allow(dead_code)]
+pub fn project_models() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../target/models")
+}
+
 /// A fresh temporary folder, removed when dropped.
 pub fn temp_dir(tag: &str) -> tempfile::TempDir {
     tempfile::Builder::new().prefix(&format!("semloc-e2e-{tag}-")).tempdir().expect("a temporary folder")
