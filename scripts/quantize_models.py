@@ -222,7 +222,7 @@ def weighted_nodes(model_path):
     return [n.name for n in onnx.load(model_path).graph.node if n.op_type in WEIGHTED_OPS]
 
 
-def quantize_model(spec, source, target, calibration, parity_inputs, method):
+def quantize_model(spec, source, target, calibration, parity_inputs, method, max_time_ratio=MAX_TIME_RATIO):
     """Quantizes, checks parity and keeps failing nodes in float; returns (float nodes,
     figures), or None when no variant both passes parity and runs faster than float.
 
@@ -258,9 +258,9 @@ def quantize_model(spec, source, target, calibration, parity_inputs, method):
             outcome["int8_seconds"] = round(t_int8, 3)
             shape = "x".join(str(d) for d in parity_inputs[0].shape[2:])
             print(f"  time at {shape}: float {t_float:.3f} s, int8 {t_int8:.3f} s ({t_int8 / t_float:.2f}x)")
-            if t_int8 > MAX_TIME_RATIO * t_float:
+            if t_int8 > max_time_ratio * t_float:
                 os.unlink(target)
-                outcome["written"] = f"no: parity passes but it saves too little time (more than {MAX_TIME_RATIO}x the float model's)"
+                outcome["written"] = f"no: parity passes but it saves too little time (more than {max_time_ratio}x the float model's)"
                 print(f"  not written: {outcome['written'][4:]}", file=sys.stderr)
                 return None, outcome
             flat = {f"{o}_{k}": round(v, 4) for o, f in figures.items() for k, v in f.items()}
@@ -300,6 +300,9 @@ def main():
                    help="activation ranges: percentile (99.999 %%, the default: closest parity on all four shared models), minmax or entropy")
     p.add_argument("--parity-images", type=int, default=2)
     p.add_argument("--parity-size", type=int, default=640, help="longest side of parity inputs")
+    p.add_argument("--max-time-ratio", type=float, default=MAX_TIME_RATIO,
+                   help=f"write a variant only if it takes at most this share of its float model's time (default {MAX_TIME_RATIO}; "
+                        "at small --parity-size the timing is noise, so a test of the parity and the record sets it high)")
     args = p.parse_args()
 
     manifest = args.models / "models.toml"
@@ -348,7 +351,7 @@ def main():
         calibration = [network_input(images[f], spec, args.calibration_size, landscape_crop=True) for f in calibration_files]
         parity_inputs = [network_input(images[f], spec, args.parity_size) for f in parity_files]
         target = out_dir / f"{Path(spec['file']).stem}.int8.onnx"
-        result, outcome = quantize_model(spec, src_file, target, calibration, parity_inputs, args.calibration_method)
+        result, outcome = quantize_model(spec, src_file, target, calibration, parity_inputs, args.calibration_method, args.max_time_ratio)
         outcome["input"] = "x".join(str(d) for d in parity_inputs[0].shape[2:])
         report[spec["name"]] = outcome
         if result is None:

@@ -1,7 +1,12 @@
 //! The trade-offs between speed and accuracy the tools name (`--profile`), chosen by
-//! measurement (docs/speed.md, "Profiles and speed"):
-//! - `accurate` (the default) describes images with R2D2 and DISK in float, R2D2 on its
-//!   whole pyramid: the pipeline as it has always run;
+//! measurement (docs/accuracy.md, "The standard profile"; docs/speed.md, "Profiles and speed"):
+//! - `standard` (the default) describes images with ALIKED n16 at 1024 px (smaller ones
+//!   enlarged), whose keypoints are sub-pixel as found, and the segmentation network on a
+//!   copy of 512 px: as precise as `accurate` on strecha's fountain-P11 and the synthetic
+//!   street in a fraction of its time;
+//! - `accurate` describes images with R2D2 and DISK in float, R2D2 on its whole pyramid
+//!   (the default before issue 39): still the better for maps of photos of unknown
+//!   cameras (sacre_coeur's leave-one-out 10/10 against 7/10) and on Herz-Jesus-P25;
 //! - `fast` with XFeat, a network made for CPUs, at up to 1280 px, and the segmentation
 //!   network on a copy of 512 px;
 //! - `int8` with R2D2 and DISK as `accurate`, in their INT8 variants where the models

@@ -303,7 +303,7 @@ fn a_model_whose_outputs_do_not_fit_its_decoder_is_refused_before_any_image() {
     let models = dir.path().join("models");
     std::fs::create_dir_all(&models).unwrap();
     let (bundle, cache) = (dir.path().join("map.db"), dir.path().join("cache.sqlite"));
-    for (decoder, must_name) in [("disk", vec!["'feat'", "output 'descriptors'", "[1, 64, 8, 12]", "[1, 64, 64, 96]"]), ("r2d2", vec!["'feat'", "'repeatability'"])] {
+    for (decoder, must_name) in [("disk", vec!["'feat'", "output 'descriptors'", "[1, 64, 8, 12]", "[1, 64, 64, 96]"]), ("r2d2", vec!["'feat'", "'repeatability'"]), ("aliked", vec!["'feat'", "'keypoints'"])] {
         std::fs::write(
             models.join("models.toml"),
             format!("[[model]]\nname = \"feat\"\nfile = \"{}\"\nsha256 = \"{sha}\"\ntask = \"local_features\"\nsize_multiple = 32\ndecoder = \"{decoder}\"\n", s(&xfeat)),

@@ -16,6 +16,10 @@ fn quantize(out: &Path) {
         .arg(root.join("scripts/quantize_models.py"))
         .args(["--models", s(&models()), "--out", s(out), "--images", s(&sacre_coeur()), "--only", "r2d2"])
         .args(["--calibration-images", "3", "--calibration-size", "256", "--parity-images", "1", "--parity-size", "320"])
+        // What this test checks is the parity search and the record; at 320 px the time
+        // gate measures noise (r2d2 with its first convolution in float: 0.72x at the
+        // profile's size, 0.82x here on an AVX2 machine), so it is opened.
+        .args(["--max-time-ratio", "2.0"])
         .output()
         .expect("run the quantization tool");
     assert!(o.status.success(), "{}\n{}", stdout(&o), stderr(&o));
