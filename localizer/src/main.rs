@@ -3,6 +3,7 @@
 //!
 mod eval;
 mod field;
+mod metrics;
 mod query;
 mod serve;
 mod timings;

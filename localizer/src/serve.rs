@@ -19,8 +19,8 @@
 //! - `GET /`: the field page (a photo from a phone to a place on the plan;
 //!   [`crate::field`]); `GET /map/overview`: the plan view it draws, computed at start.
 //! - `GET /health`: the map, its image and point counts, the models and their hashes, uptime.
-//! - `GET /metrics`: requests by status, failures and latency quantiles, in the Prometheus
-//!   text format.
+//! - `GET /metrics`: requests by status, failures, a latency histogram and the uptime, in
+//!   the OpenMetrics text format ([`crate::metrics`]).
 //!
 //! One localization runs at a time: the networks (ONNX Runtime) and the matcher (GEMM)
 //! already use every core, so a second in parallel would only split them and make both
@@ -47,6 +47,7 @@ use serde::Serialize;
 use tokio::sync::{mpsc, oneshot};
 
 use crate::field::{plan_camera, MapOverview, PlanCamera};
+use crate::metrics::ServeMetrics;
 use crate::query::{BadInput, Localized, Pipeline, PipelineArgs, SccMatches};
 use shared::localization::QueryReport;
 use shared::plan::PlanFrame;
@@ -153,15 +154,6 @@ struct Job {
     reply: oneshot::Sender<(StatusCode, Answer)>,
 }
 
-#[derive(Default)]
-struct Metrics {
-    by_status: BTreeMap<u16, u64>,
-    /// The latest latencies (seconds) of `POST /localize`, for the quantiles.
-    latencies: VecDeque<f64>,
-}
-
-const LATENCY_WINDOW: usize = 1024;
-
 /// How many finished requests are kept for `GET /localize/{id}` and their pictures: a
 /// few pages' latest answers (each keeps its query's file, a few MB).
 const KEPT_ANSWERS: usize = 16;
@@ -227,7 +219,7 @@ struct AppState {
     board: Arc<Mutex<Board>>,
     /// `GET /map/overview`'s body.
     overview: Bytes,
-    metrics: Mutex<Metrics>,
+    metrics: ServeMetrics,
     health: serde_json::Value,
     started: Instant,
     timeout: Duration,
@@ -254,7 +246,7 @@ pub fn run(args: ServeArgs) -> Result<()> {
     let board = Arc::new(Mutex::new(Board::default()));
     let worker_board = board.clone();
     let worker = std::thread::Builder::new().name("localize".into()).spawn(move || work(pipeline, frame, queue, &worker_board)).context("cannot start the worker thread")?;
-    let state = Arc::new(AppState { jobs, board, overview, metrics: Mutex::new(Metrics::default()), health, started: Instant::now(), timeout: Duration::from_secs_f64(args.timeout_s), max_pixels: args.max_pixels });
+    let state = Arc::new(AppState { jobs, board, overview, metrics: ServeMetrics::new(), health, started: Instant::now(), timeout: Duration::from_secs_f64(args.timeout_s), max_pixels: args.max_pixels });
     let app = Router::new()
         .route("/", get(page_handler))
         .route("/map/overview", get(overview_handler))
@@ -363,18 +355,7 @@ async fn localize(State(state): State<Arc<AppState>>, request: Request) -> Respo
     let wait = !request.uri().query().is_some_and(|q| q.split('&').any(|kv| kv == "wait=false"));
     let (status, answer) = localize_inner(&state, request, wait).await;
     let seconds = started.elapsed().as_secs_f64();
-    {
-        let mut m = state.metrics.lock().unwrap_or_else(|p| p.into_inner());
-        *m.by_status.entry(status.as_u16()).or_default() += 1;
-        // A request queued without waiting (202) took no time to answer: its latency
-        // would only pull the quantiles down.
-        if status != StatusCode::ACCEPTED {
-            m.latencies.push_back(seconds);
-            if m.latencies.len() > LATENCY_WINDOW {
-                m.latencies.pop_front();
-            }
-        }
-    }
+    state.metrics.record(status.as_u16(), seconds);
     eprintln!("{} POST /localize {} bytes {} {:.1} ms {}", now(), length, status.as_u16(), seconds * 1e3, answer.name);
     if status == StatusCode::ACCEPTED {
         // Queued without waiting: where it stands, to be asked again at `GET /localize/{id}`.
@@ -574,23 +555,8 @@ async fn health_handler(State(state): State<Arc<AppState>>, _headers: HeaderMap)
 }
 
 async fn metrics_handler(State(state): State<Arc<AppState>>) -> Response {
-    let m = state.metrics.lock().unwrap_or_else(|p| p.into_inner());
-    let mut out = String::new();
-    out.push_str("# HELP semloc_requests_total Requests to POST /localize, by HTTP status.\n# TYPE semloc_requests_total counter\n");
-    for (status, n) in &m.by_status {
-        out.push_str(&format!("semloc_requests_total{{status=\"{status}\"}} {n}\n"));
+    match state.metrics.encode(state.started.elapsed().as_secs_f64()) {
+        Ok(text) => ([(header::CONTENT_TYPE, crate::metrics::CONTENT_TYPE)], text).into_response(),
+        Err(e) => (StatusCode::INTERNAL_SERVER_ERROR, format!("the metrics could not be encoded: {e}\n")).into_response(),
     }
-    let failures: u64 = m.by_status.iter().filter(|(s, _)| **s != 200 && **s != 202).map(|(_, n)| n).sum();
-    out.push_str(&format!("# HELP semloc_failures_total Requests to POST /localize answered neither 200 nor 202 (queued without waiting).\n# TYPE semloc_failures_total counter\nsemloc_failures_total {failures}\n"));
-    let mut sorted: Vec<f64> = m.latencies.iter().copied().collect();
-    sorted.sort_by(f64::total_cmp);
-    out.push_str(&format!("# HELP semloc_request_duration_seconds Latency of POST /localize over the latest {LATENCY_WINDOW} requests.\n# TYPE semloc_request_duration_seconds summary\n"));
-    for q in [0.5, 0.9, 0.99] {
-        if let Some(v) = shared::evaluation::quantile(&sorted, q) {
-            out.push_str(&format!("semloc_request_duration_seconds{{quantile=\"{q}\"}} {v:.6}\n"));
-        }
-    }
-    out.push_str(&format!("semloc_request_duration_seconds_sum {:.6}\nsemloc_request_duration_seconds_count {}\n", sorted.iter().sum::<f64>(), sorted.len()));
-    out.push_str(&format!("# HELP semloc_uptime_seconds Seconds since the server started.\n# TYPE semloc_uptime_seconds gauge\nsemloc_uptime_seconds {:.3}\n", state.started.elapsed().as_secs_f64()));
-    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], out).into_response()
 }

@@ -182,7 +182,8 @@ fn the_server_answers_as_localizer_query_under_load_and_bad_input() {
     let (status, body) = request(&address, "GET", "/health", None, None, b"");
     assert_eq!(status, 200, "{body}");
     let (status, metrics) = request(&address, "GET", "/metrics", None, None, b"");
-    assert!(status == 200 && metrics.contains("semloc_requests_total{status=\"200\"}") && metrics.contains("quantile=\"0.5\""), "{metrics}");
+    assert_eq!(status, 200, "{metrics}");
+    check_metrics(&metrics, &histogram, sequential.len());
     assert!(rss_end as f64 <= 1.10 * rss_10 as f64, "resident memory grew from {rss_10} KiB to {rss_end} KiB");
     drop(server);
 
@@ -206,4 +207,36 @@ fn the_server_answers_as_localizer_query_under_load_and_bad_input() {
     assert!(statuses.iter().any(|s| s.0 == 503), "{statuses:?}");
     assert!(statuses.iter().filter(|s| s.0 == 200).count() >= 1, "{statuses:?}");
     assert!(statuses.iter().all(|s| s.0 == 200 || s.0 == 503), "{statuses:?}");
+}
+
+/// `/metrics` read back with a Prometheus text-format parser, as a scraper reads it: the
+/// requests by status are the ones the clients counted (`sequential` good queries before
+/// the load), and the latency is a histogram a dashboard can take a p95 from: cumulative
+/// buckets from 0.1 s to minutes, every request in `+Inf`, a positive sum.
+fn check_metrics(text: &str, statuses: &BTreeMap<u16, usize>, sequential: usize) {
+    let scrape = prometheus_parse::Scrape::parse(text.lines().map(|l| Ok(l.to_string()))).expect("/metrics parses");
+    let value = |sample: &prometheus_parse::Sample| match &sample.value {
+        prometheus_parse::Value::Counter(v) | prometheus_parse::Value::Gauge(v) | prometheus_parse::Value::Untyped(v) => *v,
+        other => panic!("{}: not a number: {other:?}", sample.metric),
+    };
+    let mut expected = statuses.clone();
+    *expected.entry(200).or_default() += sequential;
+    for (status, n) in &expected {
+        let sample = scrape
+            .samples
+            .iter()
+            .find(|s| s.metric == "semloc_requests_total" && s.labels.get("status") == Some(&status.to_string()[..]))
+            .unwrap_or_else(|| panic!("no semloc_requests_total for status {status} in\n{text}"));
+        assert_eq!(value(sample) as usize, *n, "status {status}:\n{text}");
+    }
+    let answered: usize = expected.iter().filter(|(s, _)| **s != 202).map(|(_, n)| n).sum();
+    let latency = scrape.samples.iter().find(|s| s.metric == "semloc_request_duration_seconds").unwrap_or_else(|| panic!("no latency histogram in\n{text}"));
+    let prometheus_parse::Value::Histogram(buckets) = &latency.value else { panic!("the latency is not a histogram: {:?}", latency.value) };
+    let bounds: Vec<f64> = buckets.iter().map(|b| b.less_than).collect();
+    assert!(bounds.first() == Some(&0.1) && bounds.iter().any(|&b| b >= 120.0) && bounds.last() == Some(&f64::INFINITY), "{bounds:?}");
+    assert!(buckets.windows(2).all(|w| w[0].less_than < w[1].less_than && w[0].count <= w[1].count), "{buckets:?}");
+    assert_eq!(buckets.last().map(|b| b.count as usize), Some(answered), "{text}");
+    let scalar = |name: &str| scrape.samples.iter().find(|s| s.metric == name).map(value).unwrap_or_else(|| panic!("no {name} in\n{text}"));
+    assert_eq!(scalar("semloc_request_duration_seconds_count") as usize, answered, "{text}");
+    assert!(scalar("semloc_request_duration_seconds_sum") > 0.0, "{text}");
 }
