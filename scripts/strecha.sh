@@ -229,6 +229,8 @@ if [ "$timing" = 1 ]; then
     for scene in "${scenes[@]}"; do
       for sp in "${splits[@]}"; do reports+=("$(split_dir "$scene" "$sp")/timing_${tag}_${cfg}.json"); done
     done
-    "$bin/localizer" timings --reports "${reports[@]}" --row "$cfg (${features:-the profile's extractors}, ${size:-profile} px)"
+    row_extractors="$features"
+    [ -n "$row_extractors" ] || row_extractors="the profile's extractors"
+    "$bin/localizer" timings --reports "${reports[@]}" --row "$cfg ($row_extractors, ${size:-profile} px)"
   done
 fi

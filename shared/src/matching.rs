@@ -14,7 +14,7 @@
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::features::FeatureSet;
+use crate::features::{FeatureSet, LocalFeatureExtractor};
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
@@ -23,6 +23,14 @@ pub struct MatchOptions {
     pub ratio: Option<f32>,
     /// Keep matches whose similarity (1 - d^2/2) is at least this.
     pub min_similarity: Option<f32>,
+}
+
+impl MatchOptions {
+    /// How `extractor`'s descriptors are matched: mutual nearest neighbours, with the
+    /// similarity threshold the extractor asks for.
+    pub fn for_extractor(extractor: &dyn LocalFeatureExtractor) -> Self {
+        Self { min_similarity: extractor.min_match_similarity(), ..Default::default() }
+    }
 }
 
 

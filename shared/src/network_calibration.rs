@@ -19,7 +19,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::localization::stages::adaptive_ordinal_cost;
+use crate::depth::adaptive_ordinal_cost;
 use crate::semantics::{LabelSet, UNLABELED};
 
 /// What the map measured of its networks (the bundle's `network_calibration`).

@@ -67,7 +67,7 @@ pub const FAST_SEGMENTATION_MAX_IMAGE_SIZE: u32 = 512;
 /// overrides): named, so that adding a model to a models directory changes no map.
 pub const ACCURATE_EXTRACTORS: [&str; 2] = ["r2d2", "disk"];
 pub const FAST_EXTRACTORS: [&str; 1] = ["xfeat"];
-pub const STANDARD_EXTRACTORS: [&str; 1] = ["aliked-n16"];
+pub const STANDARD_EXTRACTORS: [&str; 1] = crate::features::DEFAULT_EXTRACTORS;
 /// The standard profile's longest image side for ALIKED.
 pub const STANDARD_MAX_IMAGE_SIZE: u32 = 1024;
 
@@ -202,5 +202,6 @@ mod tests {
         let subpixel: Vec<bool> = PROFILES.iter().map(|p| p.extraction().subpixel).collect();
         assert_eq!(subpixel, [true, true, false, false], "sub-pixel keypoints where they were measured to help (ALIKED's are as found)");
         assert_eq!(Profile::default(), Profile::Standard);
+        assert_eq!(LocalizerConfig::default().extractors, Profile::default().extractors(), "a query's settings default to the default profile's extractors");
     }
 }

@@ -4,7 +4,7 @@
 //!
 //! Two ways in: [`MapBundle::open`] reads and checks everything (mapping rewrites the
 //! whole map), [`MapCatalog::open`] reads the catalog and leaves the per-image rows to a
-//! [`FeatureStore`], which checks each row when a query reads it.
+//! [`super::FeatureStore`], which checks each row when a query reads it.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -14,7 +14,6 @@ use rusqlite::types::FromSql;
 use rusqlite::{Connection, OpenFlags, OptionalExtension, Row};
 
 use crate::network_calibration::NetworkCalibration;
-use super::store::{FeatureStore, OpenedMap};
 use super::{BuildConfig, Codebook, ExtractorRecord, ImageFeatures, MapBundle, MapCatalog, MapImage, MapPoint, ModelRecord, Observation, SCHEMA_VERSION};
 use crate::blob;
 use crate::camera::{Camera, CameraModel, IntrinsicsSource};
@@ -337,7 +336,7 @@ impl Reader<'_> {
 
 impl Reader<'_> {
     /// A read-only connection to the bundle at `path`, of this schema version.
-    fn connect(path: &Path) -> Result<Connection> {
+    pub(super) fn connect(path: &Path) -> Result<Connection> {
         if !path.is_file() {
             return Err(Error::Invalid(format!("map bundle {} does not exist (build one with `mapper build`)", path.display())));
         }
@@ -357,7 +356,7 @@ impl Reader<'_> {
 
     /// The catalog, every row of its tables checked, with the row counts of every table
     /// and the recorded scene scale (absent in bundles written before it was recorded).
-    fn catalog(&self) -> Result<(MapCatalog, BTreeMap<String, usize>, Option<f64>)> {
+    pub(super) fn catalog(&self) -> Result<(MapCatalog, BTreeMap<String, usize>, Option<f64>)> {
         let meta = self.metadata()?;
         let rows = self.table_rows(&meta)?;
         self.check_row_counts(&rows, &CATALOG_TABLES)?;
@@ -400,7 +399,7 @@ impl Reader<'_> {
     /// The scene scale of a bundle that did not record it, from the observations that
     /// [`MapBundle::scene_scale`] samples (row k of the table is observation k - 1), in
     /// one pass over the observations table.
-    fn sampled_scene_scale(&self, catalog: &MapCatalog, observations: usize) -> Result<f64> {
+    pub(super) fn sampled_scene_scale(&self, catalog: &MapCatalog, observations: usize) -> Result<f64> {
         let step = super::scene_scale_step(observations);
         let sql = format!("SELECT o.image_id, p.x, p.y, p.z FROM observations o JOIN points3d p ON p.point_id = o.point_id WHERE (o.rowid - 1) % {step} = 0 ORDER BY o.rowid");
         let mut pairs = Vec::new();
@@ -414,23 +413,6 @@ impl Reader<'_> {
             Ok(())
         })?;
         Ok(super::median_camera_distance(pairs.into_iter()))
-    }
-}
-
-impl MapCatalog {
-    /// Opens a bundle for queries: reads and checks its catalog, and hands back a store
-    /// that reads each image's features when they are asked for, in time and memory
-    /// that do not grow with the map's other images.
-    pub fn open(path: &Path) -> Result<OpenedMap> {
-        let db = Reader::connect(path)?;
-        let reader = Reader { db: &db, path };
-        let (catalog, table_rows, recorded_scale) = reader.catalog()?;
-        let scene_scale = match recorded_scale {
-            Some(s) => s,
-            None => reader.sampled_scene_scale(&catalog, table_rows.get("observations").copied().unwrap_or(0))?,
-        };
-        let features = FeatureStore::new(db, path, &catalog, &table_rows);
-        Ok(OpenedMap { catalog, features, scene_scale, table_rows })
     }
 }
 

@@ -210,3 +210,20 @@ impl FeatureStore {
         Ok(out)
     }
 }
+
+impl MapCatalog {
+    /// Opens a bundle for queries: reads and checks its catalog, and hands back a store
+    /// that reads each image's features when they are asked for, in time and memory
+    /// that do not grow with the map's other images.
+    pub fn open(path: &Path) -> Result<OpenedMap> {
+        let db = Reader::connect(path)?;
+        let reader = Reader { db: &db, path };
+        let (catalog, table_rows, recorded_scale) = reader.catalog()?;
+        let scene_scale = match recorded_scale {
+            Some(s) => s,
+            None => reader.sampled_scene_scale(&catalog, table_rows.get("observations").copied().unwrap_or(0))?,
+        };
+        let features = FeatureStore::new(db, path, &catalog, &table_rows);
+        Ok(OpenedMap { catalog, features, scene_scale, table_rows })
+    }
+}

@@ -25,7 +25,6 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-pub use super::homography::{estimate_homography, estimate_homography_scored};
 
 /// RANSAC settings. `max_error_px` is the threshold `e_t` of Eqs. 5 and 6, in the unit of
 /// the estimator's error (pixels for the estimators of this module).

@@ -24,7 +24,6 @@ use super::nms::{local_maxima, refine_peak};
 use super::{aliked, xfeat};
 use super::{l2_normalize_rows, top_k_by, ExtractionConfig, FeatureSet, Keypoint, LocalFeatureExtractor, ENHANCED_SUFFIX};
 use crate::image::{fit_longest_side, sample_bilinear, to_network_input, ImageSizes, Resized};
-use crate::matching::MatchOptions;
 use crate::model_runtime::{ModelCatalog, ModelSpec, OnnxModel};
 use crate::{Error, Result};
 
@@ -621,11 +620,11 @@ impl LocalFeatureExtractor for DenseExtractor {
         matches!(self.decoder, DenseDecoder::R2d2 | DenseDecoder::Disk | DenseDecoder::Aliked)
     }
 
-    fn match_options(&self) -> MatchOptions {
+    fn min_match_similarity(&self) -> Option<f32> {
         match self.decoder {
-            DenseDecoder::XFeat => MatchOptions { min_similarity: Some(xfeat::MIN_MATCH_COSINE), ..Default::default() },
-            DenseDecoder::Aliked => MatchOptions { min_similarity: aliked::MIN_MATCH_COSINE, ..Default::default() },
-            _ => MatchOptions::default(),
+            DenseDecoder::XFeat => Some(xfeat::MIN_MATCH_COSINE),
+            DenseDecoder::Aliked => aliked::MIN_MATCH_COSINE,
+            _ => None,
         }
     }
 

@@ -17,12 +17,15 @@ use ::image::RgbImage;
 use serde::{Deserialize, Serialize};
 
 use crate::image::ImageSizes;
-use crate::matching::MatchOptions;
 use crate::model_runtime::{ModelCatalog, OnnxModel, Precision, Task};
 use crate::{Error, Result};
 
 /// Name of the extractor that needs no model file.
 pub const CLASSIC: &str = "classic";
+/// The extractors a query runs unless told otherwise: the default profile's
+/// ([`crate::profile::STANDARD_EXTRACTORS`]), named here so that the query's settings need
+/// not know the profiles that are made of them.
+pub const DEFAULT_EXTRACTORS: [&str; 1] = ["aliked-n16"];
 /// Suffix that turns an R2D2-type extractor into the paper's enhanced descriptor (Eq. 2).
 pub const ENHANCED_SUFFIX: &str = "-enhanced";
 /// R2D2's pyramid: each level 2^(1/4) smaller than the one above.
@@ -225,10 +228,12 @@ pub trait LocalFeatureExtractor: Send + Sync {
     fn network(&self) -> Option<&OnnxModel> {
         None
     }
-    /// How its descriptors are matched (mutual nearest neighbours; XFeat's with its own
-    /// cosine threshold), wherever they are: map pairs, SCW and the query's 2D-3D matches.
-    fn match_options(&self) -> MatchOptions {
-        MatchOptions::default()
+    /// The least cosine similarity a match of its descriptors needs, if any (XFeat's
+    /// own threshold; mutual nearest neighbours alone for the others), wherever they are
+    /// matched: map pairs, SCW and the query's 2D-3D matches
+    /// ([`crate::matching::MatchOptions::for_extractor`]).
+    fn min_match_similarity(&self) -> Option<f32> {
+        None
     }
     /// Whether its score and descriptor maps are at the resolution it detects at (R2D2,
     /// DISK), so that a keypoint can be placed between pixels, rather than on a coarser

@@ -132,7 +132,7 @@ pub struct LocalizerConfig {
 impl Default for LocalizerConfig {
     fn default() -> Self {
         LocalizerConfig {
-            extractors: crate::profile::Profile::default().extractors(),
+            extractors: crate::features::DEFAULT_EXTRACTORS.iter().map(|n| n.to_string()).collect(),
             top_k: 10,
             scw_alpha1: 1.0,
             scw_alpha2: 1.0,

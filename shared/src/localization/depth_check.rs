@@ -8,7 +8,7 @@
 use nalgebra::Vector3;
 
 use super::correspondences::Correspondence;
-use super::stages::adaptive_ordinal_cost;
+use crate::depth::adaptive_ordinal_cost;
 use super::LocalizerConfig;
 use crate::camera::Camera;
 use crate::depth::DepthMap;

@@ -138,7 +138,7 @@ impl QueryModels {
 
     /// How each extractor's descriptors are matched, in the order of `extractors`.
     pub fn match_options(&self) -> Vec<MatchOptions> {
-        self.extractors.iter().map(|e| e.match_options()).collect()
+        self.extractors.iter().map(|e| MatchOptions::for_extractor(e.as_ref())).collect()
     }
 
     /// The networks that would run for `precision` but have no variant of it here.

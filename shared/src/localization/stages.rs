@@ -1,6 +1,7 @@
 //! The paper's verification stages as pure functions: the semantic consistency weight
-//! (SCW, Eq. 1), candidate selection, pose clustering against wrong retrievals, and the
-//! adaptive ordinal cost of depth consistency verification (DCV, Eqs. 3-4). The rules of
+//! (SCW, Eq. 1), candidate selection and pose clustering against wrong retrievals (the
+//! adaptive ordinal cost of depth consistency verification, Eqs. 3-4, is
+//! [`crate::depth::adaptive_ordinal_cost`], which the map's calibration uses too). The rules of
 //! the semantic consistency check (SCC) and DCV's threshold are in [`super::rules`].
 
 use crate::geometry::Pose;
@@ -42,40 +43,6 @@ pub fn largest_pose_cluster(poses: &[Option<Pose>], max_distance: f64, max_angle
     best
 }
 
-/// Ranks (0 = smallest) of the values, ties by index.
-fn ranks(v: &[f64]) -> Vec<usize> {
-    let mut order: Vec<usize> = (0..v.len()).collect();
-    order.sort_by(|&a, &b| v[a].total_cmp(&v[b]).then(a.cmp(&b)));
-    let mut r = vec![0; v.len()];
-    for (rank, &i) in order.iter().enumerate() {
-        r[i] = rank;
-    }
-    r
-}
-
-/// The adaptive ordinal cost of DCV (Eq. 4), divided by its mean: for match k with
-/// estimated depth EDV_k (Eq. 3, from the pose) and predicted depth PDV_k (from the depth
-/// network), `C_k = |D[i] - D[j]|` where D holds the PDVs sorted ascending, i is the rank of
-/// EDV_k among the EDVs and j the rank of PDV_k among the PDVs. Unlike a plain rank
-/// difference, the cost is measured in the predicted depth's own spacing, so a swap of
-/// two nearly equal depths costs little. All zeros when every cost is zero.
-pub fn adaptive_ordinal_cost(estimated_depths: &[f64], predicted_depths: &[f64]) -> Vec<f64> {
-    let n = estimated_depths.len().min(predicted_depths.len());
-    if n == 0 {
-        return Vec::new();
-    }
-    let (edv, pdv) = (&estimated_depths[..n], &predicted_depths[..n]);
-    let mut sorted = pdv.to_vec();
-    sorted.sort_by(f64::total_cmp);
-    let (ri, rj) = (ranks(edv), ranks(pdv));
-    let cost: Vec<f64> = (0..n).map(|k| (sorted[ri[k]] - sorted[rj[k]]).abs()).collect();
-    let mean = cost.iter().sum::<f64>() / n as f64;
-    if mean <= 0.0 {
-        return vec![0.0; n];
-    }
-    cost.iter().map(|c| c / mean).collect()
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -107,38 +74,5 @@ mod tests {
         let by_angle = vec![at(1.0, 0.0), at(1.0, 40.0), at(1.0, 2.0), at(1.0, 42.0), at(1.0, 41.0)];
         assert_eq!(largest_pose_cluster(&by_angle, 0.5, 10.0), vec![1, 3, 4]);
         assert_eq!(largest_pose_cluster(&by_angle, 0.5, 50.0).len(), 5, "within 50 degrees they all agree");
-    }
-
-    #[test]
-    fn ordinal_cost_flags_the_match_whose_depth_order_is_wrong() {
-        // Predicted depth is a monotone (non-linear) function of the true depth, except
-        // for match 3, whose 3D point is far although the network sees it near.
-        let edv = [1.0, 2.0, 3.0, 40.0, 5.0, 6.0, 7.0, 8.0];
-        let pdv = [0.10, 0.18, 0.25, 0.05, 0.36, 0.40, 0.43, 0.45];
-        let c = adaptive_ordinal_cost(&edv, &pdv);
-        // By hand: D = sorted PDVs = [.05 .10 .18 .25 .36 .40 .43 .45]; EDV ranks
-        // [0 1 2 7 3 4 5 6], PDV ranks [1 2 3 0 4 5 6 7]; |D[i] - D[j]| =
-        // [.05 .08 .07 .40 .11 .04 .03 .02], mean 0.1.
-        let by_hand = [0.5, 0.8, 0.7, 4.0, 1.1, 0.4, 0.3, 0.2];
-        assert!(c.iter().zip(by_hand).all(|(a, b)| (a - b).abs() < 1e-9), "{c:?}");
-        // A consistent ordering costs nothing, whatever the scale of the prediction.
-        assert!(adaptive_ordinal_cost(&[1.0, 2.0, 3.0], &[10.0, 200.0, 3000.0]).iter().all(|&x| x == 0.0));
-    }
-
-    /// Two swaps of neighbouring ranks: the ordinary ordinal cost |i - j| cannot tell them
-    /// apart; the adaptive one measures each in the predicted depth's own spacing, so the
-    /// swap of two nearly equal depths costs little and the one across a gap costs much.
-    #[test]
-    fn the_adaptive_cost_differs_from_the_ordinary_one_where_depths_are_unevenly_spaced() {
-        let pdv = [1.0, 1.01, 1.02, 5.0, 9.0];
-        let edv = [2.0, 1.0, 3.0, 5.0, 4.0];
-        let c = adaptive_ordinal_cost(&edv, &pdv);
-        // D[i] - D[j]: 0.01, 0.01, 0, 4, 4 (mean 1.604).
-        let mean = 8.02 / 5.0;
-        let by_hand = [0.01 / mean, 0.01 / mean, 0.0, 4.0 / mean, 4.0 / mean];
-        assert!(c.iter().zip(by_hand).all(|(a, b)| (a - b).abs() < 1e-9), "{c:?}");
-        // The ordinary cost: ranks differ by one for all four swapped matches.
-        let ordinary = [1.0, 1.0, 0.0, 1.0, 1.0];
-        assert!(c[0] < 0.01 && c[3] > 2.4, "the two swaps cost differently: {c:?}, ordinary {ordinary:?}");
     }
 }

@@ -145,10 +145,10 @@ pub struct PairMatches {
 }
 
 /// Mutual nearest-neighbour matches of each pair, per extractor (each matched as its
-/// extractor says, [`crate::features::LocalFeatureExtractor::match_options`]): from the
+/// extractor says, [`MatchOptions::for_extractor`]): from the
 /// cache when it holds a pair's matches of every extractor, else matched and stored there.
 pub fn match_images(images: &[DescribedImage], pairs: &[(usize, usize)], models: &MappingModels, cache: Option<&NetworkOutputCache>) -> Result<PairMatches> {
-    let options: Vec<MatchOptions> = models.extractors.iter().map(|e| e.match_options()).collect();
+    let options: Vec<MatchOptions> = models.extractors.iter().map(|e| MatchOptions::for_extractor(e.as_ref())).collect();
     let fingerprints: Vec<String> = models.extractors.iter().zip(&options).map(|(e, o)| matches_fingerprint(&e.fingerprint(), o)).collect();
     // Looked up first (the cache's connection belongs to one thread), then the missing
     // pairs matched in parallel, then stored in one transaction.
