@@ -239,7 +239,7 @@ fn xfeat_against_reference(image: &image::RgbImage) -> (f64, Vec<f32>, Vec<f32>)
     let config = ExtractionConfig { max_image_size: 1536, max_keypoints: 4096, ..Default::default() };
     let ex = build_extractors(&["xfeat".into()], Some(&cat), &config).unwrap();
     assert_eq!(ex[0].descriptor_dim(), 64);
-    assert_eq!(ex[0].match_options().min_similarity, Some(0.82), "XFeat's own matching threshold");
+    assert_eq!(ex[0].min_match_similarity(), Some(0.82), "XFeat's own matching threshold");
     let set = ex[0].extract(image).unwrap();
     assert_unit_norm(&set);
     let ours: std::collections::HashMap<(i64, i64), usize> = set.keypoints.iter().enumerate().map(|(i, k)| ((k.x.round() as i64, k.y.round() as i64), i)).collect();
