@@ -6,11 +6,10 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 
-use shared::camera::{read_intrinsics, IntrinsicsSource};
+use shared::camera::{read_intrinsics, Camera};
 use shared::geometry::format_pose_line;
-use shared::localization::rules::SccVerdict;
-use shared::localization::{localize, query_camera, LocalizerConfig, MapIndex, QueryDetails, QueryImage, QueryModels, QueryReport, Stage};
-use shared::model_runtime::{sha256_hex, ModelCatalog};
+use shared::localization::{BadInput, Localized, Localizer, LocalizerConfig, MapIndex, QueryOutputs, QueryReport, Stage};
+use shared::model_runtime::ModelCatalog;
 use shared::network_cache::NetworkOutputCache;
 use shared::profile::Profile;
 
@@ -106,68 +105,6 @@ fn query_paths(inputs: &[PathBuf]) -> Result<Vec<(String, PathBuf)>> {
     Ok(out)
 }
 
-/// At most this many match lines per picture, evenly sampled, so that a person can read it.
-const VIZ_MAX_LINES: usize = 150;
-
-/// What the SCC picture shows (Fig. 2): the query's matches against its best candidate,
-/// kept (cyan), kept by the map's calibration where the paper's plain rules would remove
-/// them (yellow) and removed (red).
-#[derive(Clone, Debug)]
-pub struct SccMatches {
-    /// The candidate: its name in the map and where its image file is.
-    pub database_name: String,
-    pub database_path: PathBuf,
-    pub lines: Vec<shared::viz::MatchLine>,
-}
-
-impl SccMatches {
-    /// The lines to draw of a query's best candidate; `None` when no candidate was kept.
-    pub fn of(map: &MapIndex, details: &QueryDetails) -> Result<Option<SccMatches>> {
-        use shared::viz::{CYAN, RED, YELLOW};
-        let Some(best) = details.best_candidate else { return Ok(None) };
-        let db_features = map.features.image(best)?;
-        let step = (details.best_matches.len() / VIZ_MAX_LINES).max(1);
-        let lines = details
-            .best_matches
-            .iter()
-            .step_by(step)
-            .map(|&(qk, dk, x, verdict)| {
-                let q = details.features[x].keypoints[qk];
-                let d = db_features.features[details.map_extractors[x]].features.keypoints[dk];
-                let colour = match verdict {
-                    SccVerdict::Keep => CYAN,
-                    SccVerdict::KeptByMap => YELLOW,
-                    SccVerdict::Dynamic | SccVerdict::LabelMismatch => RED,
-                };
-                ((q.x, q.y), (d.x, d.y), colour)
-            })
-            .collect();
-        let database_name = map.catalog.images[best].name.clone();
-        let database_path = map.catalog.image_paths().remove(&database_name).unwrap_or_else(|| map.catalog.config.images_folder.join(&database_name));
-        Ok(Some(SccMatches { database_name, database_path, lines }))
-    }
-
-    /// The picture: the query beside the candidate, read from the map's images folder.
-    pub fn figure(&self, query: &image::RgbImage) -> Result<image::RgbImage> {
-        let db_image = shared::image::load_rgb(&self.database_path).with_context(|| format!("the map's image {} is not readable", self.database_path.display()))?;
-        Ok(shared::viz::matches_figure(query, &db_image, &self.lines, 480))
-    }
-}
-
-fn write_viz(dir: &Path, name: &str, query: &image::RgbImage, details: &QueryDetails, matches: Option<&SccMatches>) -> Result<()> {
-    use shared::viz::{depth_figure, CYAN, RED};
-    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    let stem = Path::new(name).file_stem().map(|s| s.to_string_lossy().replace('/', "_")).unwrap_or_default();
-    if let Some(matches) = matches {
-        matches.figure(query)?.save(dir.join(format!("{stem}_scc.png")))?;
-    }
-    if let Some(depth) = &details.depth {
-        let points: Vec<_> = details.dcv.iter().map(|(c, _, ok)| ((c.pixel.0 as f32, c.pixel.1 as f32), if *ok { CYAN } else { RED })).collect();
-        depth_figure(query, depth, &points, 480).save(dir.join(format!("{stem}_dcv.png")))?;
-    }
-    Ok(())
-}
-
 /// The settings: the profile's, then the `--config` file, then each `--set NAME=VALUE`,
 /// then `--features`.
 fn configuration(args: &PipelineArgs) -> Result<LocalizerConfig> {
@@ -187,129 +124,43 @@ fn configuration(args: &PipelineArgs) -> Result<LocalizerConfig> {
     Ok(config)
 }
 
-/// Everything a query runs with, loaded once.
-pub struct Pipeline {
-    pub map: MapIndex,
-    pub models: QueryModels,
-    pub config: LocalizerConfig,
-    pub disabled: BTreeSet<Stage>,
-    pub intrinsics: BTreeMap<String, shared::camera::Camera>,
-}
-
-impl Pipeline {
-    pub fn load(args: &PipelineArgs, cache: Option<NetworkOutputCache>) -> Result<Pipeline> {
-        let disabled: BTreeSet<Stage> = args.disable.iter().copied().collect();
-        let config = configuration(args)?;
-        let map = MapIndex::open(&args.map)?;
-        map.features.set_cache_budget(args.map_cache_mib << 20);
-        let held: Vec<&str> = map.catalog.extractors.iter().map(|e| e.name.as_str()).collect();
-        if let Some(missing) = args.features.iter().find(|f| !held.contains(&f.as_str())) {
-            bail!("--features names {missing}, which the map {} does not hold (it holds {})", args.map.display(), held.join(", "));
-        }
-        let catalog = ModelCatalog::resolve_dir(args.models.as_deref()).map(|d| ModelCatalog::load(&d)).transpose()?;
-        let models = QueryModels::for_map(&map.catalog, catalog.as_ref(), &config, !disabled.contains(&Stage::Dcv), cache)
-            .context("the map's models must be available to describe queries the same way (pass --models)")?;
-        if let (Some(note), Some(profile)) = (&models.extractor_note, args.profile) {
-            eprintln!("warning: profile {}: {note}", profile.as_str());
-        }
-        let missing = models.missing_variants(config.network_precision);
-        if !missing.is_empty() {
-            eprintln!(
-                "warning: the models directory has no {} variant of {}: {} run in {} (scripts/quantize_models.py writes variants)",
-                config.network_precision.as_str(),
-                missing.join(", "),
-                if missing.len() == 1 { "it" } else { "they" },
-                models.records.iter().find(|r| missing.contains(&r.name)).map_or("float32", |r| r.precision.as_str())
-            );
-        }
-        let intrinsics = args.intrinsics.as_deref().map(read_intrinsics).transpose()?.unwrap_or_default();
-        Ok(Pipeline { map, models, config, disabled, intrinsics })
+/// The map, its networks and the settings `args` name, loaded ([`Localizer`]), and the
+/// queries' intrinsics; the loader's warnings printed.
+pub fn load(args: &PipelineArgs, cache: Option<NetworkOutputCache>) -> Result<(Localizer, BTreeMap<String, Camera>)> {
+    let disabled: BTreeSet<Stage> = args.disable.iter().copied().collect();
+    let config = configuration(args)?;
+    let map = MapIndex::open(&args.map)?;
+    map.features.set_cache_budget(args.map_cache_mib << 20);
+    let held: Vec<&str> = map.catalog.extractors.iter().map(|e| e.name.as_str()).collect();
+    if let Some(missing) = args.features.iter().find(|f| !held.contains(&f.as_str())) {
+        bail!("--features names {missing}, which the map {} does not hold (it holds {})", args.map.display(), held.join(", "));
     }
-
-    /// A run of this pipeline, with `intrinsics` for the queries' cameras.
-    pub fn run<'a>(&'a self, intrinsics: &'a BTreeMap<String, shared::camera::Camera>, viz: Option<&'a Path>) -> QueryRun<'a> {
-        QueryRun { map: &self.map, models: &self.models, config: &self.config, disabled: &self.disabled, intrinsics, viz, keep_matches: false }
+    let catalog = ModelCatalog::resolve_dir(args.models.as_deref()).map(|d| ModelCatalog::load(&d)).transpose()?;
+    let localizer = Localizer::new(map, catalog.as_ref(), config, disabled, cache).context("the map's models must be available to describe queries the same way (pass --models)")?;
+    if let (Some(note), Some(profile)) = (&localizer.models.extractor_note, args.profile) {
+        eprintln!("warning: profile {}: {note}", profile.as_str());
     }
-}
-
-/// What a query run needs besides the query.
-pub struct QueryRun<'a> {
-    map: &'a MapIndex,
-    models: &'a QueryModels,
-    config: &'a LocalizerConfig,
-    disabled: &'a BTreeSet<Stage>,
-    intrinsics: &'a BTreeMap<String, shared::camera::Camera>,
-    viz: Option<&'a Path>,
-    /// Hand back the SCC picture's lines with each answer ([`Localized::matches`]).
-    pub keep_matches: bool,
-}
-
-/// One query's outcome.
-pub struct Localized {
-    pub report: QueryReport,
-    pub pose: Option<shared::geometry::Pose>,
-    /// The SCC picture's lines, when asked for and a candidate was kept.
-    pub matches: Option<SccMatches>,
-}
-
-/// A query that could not even be tried: its file is not a whole image, or its
-/// intrinsics do not fit it. Said even with --quiet; the command fails once the other
-/// queries are done.
-pub struct BadInput(pub String);
-
-impl QueryRun<'_> {
-    /// Localizes one query file. An error is a failure of the machinery (a network, the
-    /// cache), which ends the command.
-    pub fn localize_file(&self, name: &str, path: &Path, bar: &indicatif::ProgressBar) -> Result<std::result::Result<Localized, BadInput>> {
-        let decode_started = std::time::Instant::now();
-        let read = std::fs::read(path).map_err(|e| e.to_string()).and_then(|bytes| Ok((shared::image::decode_rgb(&bytes)?, bytes)));
-        let decode_ms = decode_started.elapsed().as_secs_f64() * 1e3;
-        let (image, bytes) = match read {
-            Ok(read) => read,
-            Err(why) => return Ok(Err(BadInput(format!("cannot read image {}: {why}", path.display())))),
-        };
-        let (camera, source) = match query_camera(&self.map.catalog, name, path, image.width(), image.height(), self.intrinsics) {
-            Ok(c) => c,
-            Err(e) => return Ok(Err(BadInput(e.to_string()))),
-        };
-        // The cache key is the file's content, as the mapper's.
-        let sha256 = self.models.cache.is_some().then(|| sha256_hex(&bytes));
-        let query = QueryImage { name, image: &image, sha256 };
-        let (mut report, pose, details) = localize(self.map, self.models, self.config, self.disabled, &query, &camera, matches!(source, IntrinsicsSource::File | IntrinsicsSource::Map))
-            .with_context(|| format!("cannot localize {}", path.display()))?;
-        report.timings_ms.insert("decode".into(), decode_ms);
-        // Decode to pose, without the pictures of --viz.
-        report.timings_ms.insert("total".into(), decode_started.elapsed().as_secs_f64() * 1e3);
-        let mut matches = None;
-        if self.viz.is_some() || self.keep_matches {
-            match SccMatches::of(self.map, &details) {
-                Ok(m) => matches = m,
-                Err(e) => bar.suspend(|| eprintln!("{name}: no matches picture: {e:#}")),
-            }
-        }
-        if let Some(dir) = self.viz {
-            if let Err(e) = write_viz(dir, name, &image, &details, matches.as_ref()) {
-                bar.suspend(|| eprintln!("{name}: no pictures: {e:#}"));
-            }
-        }
-        if report.focal_source.is_empty() {
-            report.focal_source = source.name().to_string();
-        }
-        Ok(Ok(Localized { report, pose, matches: matches.filter(|_| self.keep_matches) }))
+    if let Some(warning) = localizer.precision_warning() {
+        eprintln!("warning: {warning}");
     }
+    let intrinsics = args.intrinsics.as_deref().map(read_intrinsics).transpose()?.unwrap_or_default();
+    Ok((localizer, intrinsics))
 }
 
 pub fn run(args: QueryArgs) -> Result<()> {
     let cache = args.cache.as_deref().map(NetworkOutputCache::open).transpose()?;
-    let pipeline = Pipeline::load(&args.pipeline, cache)?;
+    let (localizer, intrinsics) = load(&args.pipeline, cache)?;
     let queries = query_paths(&args.images)?;
-    let run = pipeline.run(&pipeline.intrinsics, args.viz.as_deref());
+    let outputs = QueryOutputs { pictures: args.viz.as_deref(), keep_matches: false };
     let bar = shared::cli::bar(queries.len(), "localizing", args.quiet);
     let (mut lines, mut reports, mut bad_input) = (String::new(), Vec::new(), Vec::new());
     for (name, path) in &queries {
         bar.set_message(name.clone());
-        match run.localize_file(name, path, &bar)? {
-            Ok(Localized { report, pose, .. }) => {
+        match localizer.localize_file(name, path, &intrinsics, outputs)? {
+            Ok(Localized { report, pose, notes, .. }) => {
+                for note in notes {
+                    bar.suspend(|| eprintln!("{note}"));
+                }
                 if let Some(why) = &report.failure {
                     bar.suspend(|| eprintln!("{name}: not localized: {why}"));
                 }

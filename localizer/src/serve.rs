@@ -48,8 +48,8 @@ use tokio::sync::{mpsc, oneshot};
 
 use crate::field::{plan_camera, MapOverview, PlanCamera};
 use crate::metrics::ServeMetrics;
-use crate::query::{BadInput, Localized, Pipeline, PipelineArgs, SccMatches};
-use shared::localization::QueryReport;
+use crate::query::PipelineArgs;
+use shared::localization::{BadInput, Localized, Localizer, QueryOutputs, QueryReport, SccMatches};
 use shared::plan::PlanFrame;
 
 #[derive(Args, Debug)]
@@ -229,14 +229,14 @@ struct AppState {
 pub fn run(args: ServeArgs) -> Result<()> {
     anyhow::ensure!(args.queue >= 1, "--queue must be at least 1");
     anyhow::ensure!(args.timeout_s > 0.0 && args.timeout_s.is_finite(), "--timeout-s must be a positive number of seconds");
-    let pipeline = Pipeline::load(&args.pipeline, None)?;
-    let map = &pipeline.map;
+    let (localizer, intrinsics) = crate::query::load(&args.pipeline, None)?;
+    let map = &localizer.map;
     let health = serde_json::json!({
         "map": args.pipeline.map_path().display().to_string(),
         "images": map.catalog.images.len(),
         "registered_images": map.catalog.images.iter().filter(|im| im.pose.is_some()).count(),
         "points": map.table_rows.get("points3d").copied().unwrap_or(0),
-        "models": pipeline.models.records.iter().map(|r| serde_json::json!({"name": r.describe(), "task": r.task, "sha256": r.sha256})).collect::<Vec<_>>(),
+        "models": localizer.models.records.iter().map(|r| serde_json::json!({"name": r.describe(), "task": r.task, "sha256": r.sha256})).collect::<Vec<_>>(),
     });
     let map_name = args.pipeline.map_path().file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     let overview = MapOverview::compute(map, &map_name)?;
@@ -245,7 +245,7 @@ pub fn run(args: ServeArgs) -> Result<()> {
     let (jobs, queue) = mpsc::channel::<Job>(args.queue);
     let board = Arc::new(Mutex::new(Board::default()));
     let worker_board = board.clone();
-    let worker = std::thread::Builder::new().name("localize".into()).spawn(move || work(pipeline, frame, queue, &worker_board)).context("cannot start the worker thread")?;
+    let worker = std::thread::Builder::new().name("localize".into()).spawn(move || work(localizer, intrinsics, frame, queue, &worker_board)).context("cannot start the worker thread")?;
     let state = Arc::new(AppState { jobs, board, overview, metrics: ServeMetrics::new(), health, started: Instant::now(), timeout: Duration::from_secs_f64(args.timeout_s), max_pixels: args.max_pixels });
     let app = Router::new()
         .route("/", get(page_handler))
@@ -290,7 +290,7 @@ async fn shutdown_signal() {
 
 /// The worker: one localization at a time, in arrival order. The query goes through
 /// `localizer query`'s own code (from a file, so that EXIF is read the same way).
-fn work(pipeline: Pipeline, frame: PlanFrame, mut queue: mpsc::Receiver<Job>, board: &Mutex<Board>) {
+fn work(localizer: Localizer, given_intrinsics: BTreeMap<String, shared::camera::Camera>, frame: PlanFrame, mut queue: mpsc::Receiver<Job>, board: &Mutex<Board>) {
     // A folder for the queries being localized, removed when the worker stops.
     let dir = match tempfile::Builder::new().prefix("semloc-serve-").tempdir() {
         Ok(d) => d,
@@ -299,23 +299,23 @@ fn work(pipeline: Pipeline, frame: PlanFrame, mut queue: mpsc::Receiver<Job>, bo
             return;
         }
     };
-    let hidden = indicatif::ProgressBar::hidden();
     while let Some(job) = queue.blocking_recv() {
         lock(board).start(job.id);
         let mut matches = None;
         let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| -> Result<(StatusCode, Answer)> {
             let path = dir.path().join(&job.name);
             std::fs::write(&path, &job.bytes).with_context(|| format!("cannot write {}", path.display()))?;
-            let mut intrinsics = pipeline.intrinsics.clone();
+            let mut intrinsics = given_intrinsics.clone();
             if let Some(camera) = job.camera.clone() {
                 intrinsics.insert(job.name.clone(), camera);
             }
-            let mut run = pipeline.run(&intrinsics, None);
-            run.keep_matches = true;
-            let result = run.localize_file(&job.name, &path, &hidden);
+            let result = localizer.localize_file(&job.name, &path, &intrinsics, QueryOutputs { pictures: None, keep_matches: true });
             let _ = std::fs::remove_file(&path);
             Ok(match result? {
-                Ok(Localized { report, pose, matches: m }) => {
+                Ok(Localized { report, pose, matches: m, notes }) => {
+                    for note in notes {
+                        eprintln!("{note}");
+                    }
                     let status = if report.localized { StatusCode::OK } else { StatusCode::UNPROCESSABLE_ENTITY };
                     matches = m;
                     (status, Answer::of(job.id, report, pose, &frame, matches.as_ref()))

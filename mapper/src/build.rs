@@ -9,12 +9,12 @@ use clap::Args;
 use shared::camera::read_intrinsics;
 use shared::image::file_name;
 use shared::features::ExtractionConfig;
-use shared::mapping::{self, KnownPoses, MapSettings, MappingModels, PairSelection, SfmStart};
+use shared::mapping::{self, KnownPoses, MapSettings, MappingModels, MappingObserver, PairSelection, StageClock};
 use shared::model_runtime::ModelCatalog;
 use shared::network_cache::NetworkOutputCache;
 use shared::profile::Profile;
-use shared::cli;
-use shared::sfm::{SfmMethod, HELPER_LINE_PREFIX};
+use shared::cli::{self, MappingProgress};
+use shared::sfm::SfmMethod;
 
 #[derive(Args, Debug)]
 pub struct BuildArgs {
@@ -108,8 +108,7 @@ pub struct PairArgs {
 impl PairArgs {
     /// The global descriptor of every image (stage 3) and the pairs they choose (stage 4).
     pub fn select(&self, images: &mut [mapping::DescribedImage], models: &MappingModels) -> Result<(mapping::GlobalDescriptors, Vec<(usize, usize)>)> {
-        let global = mapping::global_descriptors(images, models, self.vlad_words, None)?;
-        Ok((global, mapping::select_pairs(self.pairs, images)))
+        Ok(mapping::global_descriptors_and_pairs(images, models, self.pairs, self.vlad_words)?)
     }
 }
 
@@ -162,17 +161,14 @@ fn folder_of(path: &Path) -> PathBuf {
 }
 
 pub fn run(args: BuildArgs) -> Result<()> {
-    let mut clock = cli::StageClock::default();
-    let say = |msg: String| if !args.work.quiet { eprintln!("{msg}") };
+    let mut clock = StageClock::default();
+    let mut progress = MappingProgress::new(args.work.quiet);
     let mut folder = shared::image::list_images(&args.images)?;
     if !folder.other_files.is_empty() {
         let names: Vec<String> = folder.other_files.iter().map(|p| file_name(p)).collect();
-        say(format!("skipping {} files that are not images: {}", names.len(), names.join(", ")));
+        progress.note(&format!("skipping {} files that are not images: {}", names.len(), names.join(", ")));
     }
     let reference_model = args.from_colmap.as_deref().map(|dir| reference_model(dir, &args.images, &mut folder.images)).transpose()?;
-    if folder.images.len() < 2 {
-        bail!("{} holds {} images; a map needs at least 2", args.images.display(), folder.images.len());
-    }
     if args.networks.featuremetric && args.poses.is_none() && args.from_colmap.is_none() {
         bail!("--featuremetric refines the keypoints of a map at known poses: give them with --poses or --from-colmap, or build without --featuremetric");
     }
@@ -186,89 +182,23 @@ pub fn run(args: BuildArgs) -> Result<()> {
         ),
     };
     let cache = args.work.open_cache(&args.out)?;
-    say(format!("mapping {} images with {models}", folder.images.len()));
-    clock.done("load models");
-
-    let mut described = describe_with_progress(&models, &cache, &folder.images, &intrinsics, args.work.quiet)?;
-    let unreadable = std::mem::take(&mut described.unreadable);
-    if !unreadable.is_empty() {
-        eprintln!("warning: {} unreadable images (corrupt or truncated) left out of the map: {}", unreadable.len(), unreadable.join(", "));
-    }
-    let n = described.images.len();
-    if n < 2 {
-        bail!("only {n} readable images remain in {}; a map needs at least 2", args.images.display());
-    }
-    let (keypoints, from_cache, sets) = (described.keypoints(), described.feature_sets_from_cache(), n * models.extractors.len());
-    say(format!("features: {keypoints} keypoints over {n} images ({from_cache} of {sets} feature sets from the cache {})", cache.path().display()));
-    clock.done("features");
-
-    let mut images = described.images;
-    let (global, pairs) = args.pairs.select(&mut images, &models)?;
-    clock.done("global descriptors");
-    let matched = match_with_progress(&images, &pairs, &models, &cache, args.work.quiet)?;
-    say(format!("matches: {} pairs x {} extractors ({} pairs from the cache)", pairs.len(), models.extractors.len(), matched.from_cache));
-    let from_cache = mapping::CacheUse { feature_sets: sets, feature_sets_from_cache: from_cache, pairs: pairs.len(), pairs_from_cache: matched.from_cache };
-    let matches = matched.matches;
-    clock.done("matching");
-
     let (work_dir, _temporary_work) = args.work.work_dir(&args.out)?;
-    let start = known_poses.as_ref().map_or(SfmStart::Scratch(args.sfm), SfmStart::KnownPoses);
-    let reconstruction = reconstruct_with_progress(&images, &pairs, &matches, start, args.refine_intrinsics, &work_dir, args.work.quiet);
-    let mut reconstruction = reconstruction.context("structure from motion failed; no bundle was written")?;
-    clock.done("COLMAP");
-    if args.networks.featuremetric {
-        let patches_of = |image: usize, extractor: usize| cache.get_patches(&images[image].sha256, &models.extractors[extractor].fingerprint());
-        let moves = mapping::refine_track_keypoints(&images, &reconstruction.model, patches_of).context("cannot read the descriptor patches from the network-output cache")?;
-        reconstruction = featuremetric_reconstruction(&mut images, &moves, &pairs, &matches, start, reconstruction, args.refine_intrinsics, &work_dir, args.work.quiet)?;
-        clock.done("featuremetric keypoints");
-    }
-
-    let points = mapping::attach_points(&reconstruction.model, &images);
-    clock.done("labels");
-    let bundle = mapping::assemble_bundle(images, &reconstruction, points, global, &models, &settings, pairs.len())?;
-    bundle.write(&args.out).with_context(|| format!("cannot write the bundle {}", args.out.display()))?;
-    clock.done("write bundle");
-
-    let report = mapping::BuildReport::new(&args.out, &bundle, &reconstruction, unreadable, from_cache, &clock.stages, clock.total_seconds());
-    args.work.write_report(&report)?;
-    say(report.to_string());
-    say(format!("stage times: {}", clock.summary()));
-    Ok(())
-}
-
-/// The points of `first` triangulated again from the track keypoints moved by `moves`
-/// ([`mapping::refine_track_keypoints`]), the moves and both mean reprojection errors
-/// said. The bundle keeps the keypoints where they were detected:
-/// the map's descriptors were sampled there, and the queries measure from that.
-#[allow(clippy::too_many_arguments)]
-fn featuremetric_reconstruction(
-    images: &mut [mapping::DescribedImage],
-    moves: &mapping::TrackKeypointMoves,
-    pairs: &[(usize, usize)],
-    matches: &[Vec<Vec<shared::matching::Match>>],
-    start: SfmStart<'_>,
-    first: mapping::Reconstruction,
-    refine_intrinsics: bool,
-    work_dir: &Path,
-    quiet: bool,
-) -> Result<mapping::Reconstruction> {
-    moves.apply(images);
-    let again = reconstruct_with_progress(images, pairs, matches, start, refine_intrinsics, &work_dir.join("featuremetric"), quiet);
-    moves.undo(images);
-    let again = again.context("triangulating the points again from the featuremetric keypoints failed; no bundle was written")?;
-    if !quiet {
-        eprintln!(
-            "featuremetric keypoints: {} of {} track keypoints moved (median {:.2} px); points {} -> {}, mean reprojection error {:.3} -> {:.3} px",
-            moves.moves.len(),
-            moves.track_keypoints,
-            moves.median_shift_px(),
-            first.model.points.len(),
-            again.model.points.len(),
-            first.summary.mean_reprojection_error,
-            again.summary.mean_reprojection_error
-        );
-    }
-    Ok(again)
+    clock.done("load models");
+    let request = mapping::BuildRequest {
+        images: folder.images,
+        out: args.out.clone(),
+        models: &models,
+        settings,
+        intrinsics,
+        known_poses,
+        sfm: args.sfm,
+        refine_intrinsics: args.refine_intrinsics,
+        cache: &cache,
+        work_dir: &work_dir,
+        clock,
+    };
+    let (_, report) = mapping::build_map(request, &mut progress)?;
+    args.work.write_report(&report)
 }
 
 /// The cameras (by image name) and poses of an existing COLMAP model, used as given;
@@ -298,64 +228,4 @@ fn reference_model(dir: &Path, folder: &Path, images: &mut Vec<PathBuf>) -> Resu
     }
     *images = kept;
     Ok((intrinsics, KnownPoses { file: dir.to_path_buf(), poses }))
-}
-
-/// [`mapping::describe_images`] with a progress bar; files that are not whole images are
-/// said even when quiet.
-pub(crate) fn describe_with_progress(
-    models: &MappingModels,
-    cache: &NetworkOutputCache,
-    paths: &[PathBuf],
-    intrinsics: &std::collections::BTreeMap<String, shared::camera::Camera>,
-    quiet: bool,
-) -> Result<mapping::DescribedImages> {
-    let bar = cli::bar(paths.len(), "features", quiet);
-    let mut on_image = |path: &Path, unreadable: Option<&shared::Error>| {
-        if let Some(e) = unreadable {
-            bar.suspend(|| eprintln!("warning: left out of the map: {e}"));
-        }
-        bar.set_message(file_name(path));
-        bar.inc(1);
-    };
-    let described = mapping::describe_images(models, cache, paths, intrinsics, &mut on_image);
-    bar.finish_and_clear();
-    Ok(described?)
-}
-
-/// [`mapping::match_images`] with a spinner.
-pub(crate) fn match_with_progress(
-    images: &[mapping::DescribedImage],
-    pairs: &[(usize, usize)],
-    models: &MappingModels,
-    cache: &NetworkOutputCache,
-    quiet: bool,
-) -> Result<mapping::PairMatches> {
-    let spinner = cli::spinner("matching", quiet);
-    spinner.set_message(format!("{} pairs x {} extractors", pairs.len(), models.extractors.len()));
-    let matched = mapping::match_images(images, pairs, models, Some(cache));
-    spinner.finish_and_clear();
-    Ok(matched?)
-}
-
-/// [`mapping::reconstruct`] with a spinner showing the helper's progress lines (printed
-/// instead when stderr is not a terminal, unless quiet; warnings always).
-pub(crate) fn reconstruct_with_progress(
-    images: &[mapping::DescribedImage],
-    pairs: &[(usize, usize)],
-    matches: &[Vec<Vec<shared::matching::Match>>],
-    start: SfmStart<'_>,
-    refine_intrinsics: bool,
-    work_dir: &Path,
-    quiet: bool,
-) -> shared::Result<mapping::Reconstruction> {
-    let spinner = cli::spinner("COLMAP", quiet);
-    let mut on_line = |line: &str| match line.strip_prefix(HELPER_LINE_PREFIX) {
-        Some(msg) if msg.starts_with("warning:") => spinner.suspend(|| eprintln!("COLMAP {msg}")),
-        Some(msg) if spinner.is_hidden() && !quiet => eprintln!("COLMAP: {msg}"),
-        Some(msg) => spinner.set_message(msg.to_string()),
-        None => {}
-    };
-    let reconstruction = mapping::reconstruct(images, pairs, matches, start, refine_intrinsics, work_dir, &mut on_line);
-    spinner.finish_and_clear();
-    reconstruction
 }

@@ -14,10 +14,11 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 
 use shared::image::file_name;
-use shared::mapping::Share;
+use shared::mapping::{self, Share};
 use shared::network_cache::NetworkOutputCache;
 
-use crate::build::{describe_with_progress, match_with_progress, NetworkArgs, PairArgs};
+use crate::build::{NetworkArgs, PairArgs};
+use shared::cli::MappingProgress;
 
 #[derive(Args, Debug)]
 pub struct DescribeArgs {
@@ -90,7 +91,7 @@ pub fn describe(args: DescribeArgs) -> Result<()> {
     };
     let (_, models) = args.networks.load()?;
     let cache = NetworkOutputCache::open(&args.cache)?;
-    let described = describe_with_progress(&models, &cache, &paths, &BTreeMap::new(), args.quiet)?;
+    let described = mapping::describe_observed(&models, &cache, &paths, &BTreeMap::new(), &mut MappingProgress::new(args.quiet))?;
     if !args.quiet {
         let sets = described.images.len() * models.extractors.len();
         eprintln!(
@@ -128,7 +129,7 @@ pub fn match_pairs(args: MatchArgs) -> Result<()> {
     let folder = shared::image::list_images(&args.images)?.images;
     let (_, models) = args.networks.load()?;
     let source = NetworkOutputCache::open_read_only(&args.cache)?;
-    let described = describe_with_progress(&models, &source, &folder, &BTreeMap::new(), args.quiet)?;
+    let described = mapping::describe_observed(&models, &source, &folder, &BTreeMap::new(), &mut MappingProgress::new(args.quiet))?;
     let mut images = described.images;
     if images.len() < 2 {
         bail!("only {} readable images in {}; a map needs at least 2", images.len(), args.images.display());
@@ -136,7 +137,7 @@ pub fn match_pairs(args: MatchArgs) -> Result<()> {
     let (_, pairs) = args.pairs.select(&mut images, &models)?;
     let share = args.share.of(&pairs);
     let out = NetworkOutputCache::open(&args.out)?;
-    let matched = match_with_progress(&images, &share, &models, &out, args.quiet)?;
+    let matched = mapping::match_observed(&images, &share, &models, &out, &mut MappingProgress::new(args.quiet))?;
     if !args.quiet {
         eprintln!(
             "matched share {} ({} of {} pairs x {} extractors) into {} in {:.1} s ({} pairs were there already)",

@@ -1,21 +1,21 @@
 //! `mapper update`: a map changed after a scene change without moving it: new images
 //! registered into the existing reconstruction (its poses and cameras fixed), removed
 //! images retired with the points only they observed (`shared::mapping::plan_update`,
-//! `kept_model`, `settle_registration`, `updated_bundle`).
+//! then `shared::mapping::update_map`).
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::{ensure, Context, Result};
 use clap::Args;
 
 use shared::bundle::MapBundle;
 use shared::camera::read_intrinsics;
-use shared::cli;
+use shared::cli::MappingProgress;
 use shared::image::file_name;
-use shared::mapping::{self, MappingModels, SfmStart, UpdateReport, UpdateStep};
+use shared::mapping::{self, MappingModels, MappingObserver, StageClock};
 use shared::model_runtime::ModelCatalog;
 
-use crate::build::{describe_with_progress, match_with_progress, reconstruct_with_progress, WorkArgs};
+use crate::build::WorkArgs;
 
 #[derive(Args, Debug)]
 pub struct UpdateArgs {
@@ -57,8 +57,7 @@ pub struct UpdateArgs {
 }
 
 pub fn run(args: UpdateArgs) -> Result<()> {
-    let mut clock = cli::StageClock::default();
-    let say = |msg: String| if !args.work.quiet { eprintln!("{msg}") };
+    let mut clock = StageClock::default();
     let old = MapBundle::open(&args.bundle)?;
     let parent_sha256 = shared::files::sha256_of_file(&args.bundle)?;
     let mut remove = args.remove.clone();
@@ -85,79 +84,36 @@ pub fn run(args: UpdateArgs) -> Result<()> {
     mapping::check_same_models(&old, &models)?;
     let out = args.out.clone().unwrap_or_else(|| args.bundle.clone());
     let cache = args.work.open_cache(&out)?;
+    let (work_dir, _temporary_work) = args.work.work_dir(&out)?;
     clock.done("load models");
 
     let intrinsics = mapping::update_cameras(&old, &plan, args.intrinsics.as_deref().map(read_intrinsics).transpose()?.unwrap_or_default());
-    say(format!("updating {}: {} images kept, {} removed, {} to add, with {models}", args.bundle.display(), plan.kept.len(), plan.removed.len(), plan.added.len()));
-    let kept = describe_with_progress(&models, &cache, &kept_paths, &intrinsics, args.work.quiet)?;
-    ensure!(kept.unreadable.is_empty(), "map images that are no longer readable: {} (remove them with --remove)", kept.unreadable.join(", "));
-    let mut images = kept.images;
-    mapping::carry_over_kept(&old, &plan, &mut images, &kept_paths)?;
-    let first_new = images.len();
-    let added = describe_with_progress(&models, &cache, &added_paths, &intrinsics, args.work.quiet)?;
-    if !added.unreadable.is_empty() {
-        eprintln!("warning: {} unreadable images (corrupt or truncated) not added: {}", added.unreadable.len(), added.unreadable.join(", "));
-    }
-    images.extend(added.images);
-    let from_cache: usize = images[..first_new].iter().map(|im| im.feature_sets_from_cache).sum();
-    say(format!("features: {from_cache} of {} feature sets of the map's images from the cache {}", first_new * models.extractors.len(), cache.path().display()));
-    clock.done("features");
-
-    let global = mapping::global_descriptors(&mut images, &models, settings.vlad_words, old.codebook.as_ref())?;
-    clock.done("global descriptors");
-    let pairs = mapping::new_pairs(&mapping::select_pairs(settings.pairs, &images), first_new);
-    let matches = match_with_progress(&images, &pairs, &models, &cache, args.work.quiet)?.matches;
-    clock.done("matching");
-
-    let (start, points_retired) = mapping::kept_model(&old, &plan);
-    let (work_dir, _temporary_work) = args.work.work_dir(&out)?;
-    let unchanged = || format!("the map could not be updated; {} was not changed", args.bundle.display());
-    let sfm_start = SfmStart::Existing { model: &start, new_poses: new_poses.as_ref() };
-    let mut reconstruction = reconstruct_with_progress(&images, &pairs, &matches, sfm_start, false, &work_dir, args.work.quiet).with_context(unchanged)?;
-    let registration = mapping::settle_registration(&mut reconstruction, &start, &images, first_new).with_context(unchanged)?;
-    clock.done("COLMAP");
-
-    let points = mapping::attach_points(&reconstruction.model, &images);
-    clock.done("labels");
-    let step = UpdateStep { parent_sha256: &parent_sha256, images_folder: args.add.as_ref().map(|d| d.canonicalize().unwrap_or_else(|_| d.clone())), unreadable: &added.unreadable };
-    let bundle = mapping::updated_bundle(&old, &plan, images, &reconstruction, points, global, &models, &settings, pairs.len(), step)?;
-    bundle.write(&out).with_context(|| format!("cannot write the updated bundle {}", out.display()))?;
-    clock.done("write bundle");
-    let changes = report_changes(&old, &bundle, first_new, args.changes.as_deref(), args.work.quiet);
-    clock.done("changes");
-
-    let report = UpdateReport::new(&out, &old, &bundle, &plan, points_retired, registration, &pairs, first_new, changes.as_ref(), &clock.stages, clock.total_seconds());
-    args.work.write_report(&report)?;
-    if !report.images_not_registered.is_empty() {
-        eprintln!("warning: {} new images could not be registered (kept unregistered): {}", report.images_not_registered.len(), report.images_not_registered.join(", "));
-    }
-    say(report.to_string());
-    say(format!("stage times: {}", clock.summary()));
-    Ok(())
-}
-
-/// What changed (`mapper changes`), written to `dir` when given; only when new images
-/// were registered to ask. The map is written by now: a report that cannot be made is a
-/// warning, not a failure.
-fn report_changes(old: &MapBundle, bundle: &MapBundle, first_new: usize, dir: Option<&Path>, quiet: bool) -> Option<mapping::ChangeReport> {
-    if !bundle.images[first_new..].iter().any(|im| im.pose.is_some()) {
-        return None;
-    }
-    match mapping::scene_changes(old, bundle, &mapping::ChangeSettings::default()) {
-        Ok(report) => {
-            if let Some(dir) = dir {
-                if let Err(e) = crate::changes::write_changes(&report, old, dir) {
-                    eprintln!("warning: the change report could not be written to {}: {e:#}", dir.display());
-                }
+    let request = mapping::UpdateRequest {
+        old: &old,
+        old_path: &args.bundle,
+        parent_sha256,
+        plan: &plan,
+        kept_paths,
+        added_paths,
+        added_folder: args.add.as_ref().map(|d| d.canonicalize().unwrap_or_else(|_| d.clone())),
+        new_poses,
+        models: &models,
+        settings,
+        intrinsics,
+        out,
+        cache: &cache,
+        work_dir: &work_dir,
+        clock,
+    };
+    let mut progress = MappingProgress::new(args.work.quiet);
+    let updated = mapping::update_map(request, &mut progress)?;
+    if let Some(changes) = &updated.changes {
+        if let Some(dir) = &args.changes {
+            if let Err(e) = crate::changes::write_changes(changes, &old, dir) {
+                eprintln!("warning: the change report could not be written to {}: {e:#}", dir.display());
             }
-            if !quiet {
-                eprintln!("{}", crate::changes::summary(&report).trim_end());
-            }
-            Some(report)
         }
-        Err(e) => {
-            eprintln!("warning: cannot tell what changed: {e}");
-            None
-        }
+        progress.note(crate::changes::summary(changes).trim_end());
     }
+    args.work.write_report(&updated.report)
 }

@@ -1,14 +1,15 @@
 //! What the command-line tools share (the `cli` feature, which only they enable): one
 //! style of progress bars, hidden when asked to be quiet or when stderr is not a terminal
-//! (indicatif draws nothing there); stage timings; and how a command's result becomes
+//! (indicatif draws nothing there), a mapping run's among them; and how a command's result becomes
 //! its message and exit status.
 
 use std::process::ExitCode;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::features::{DescriptorScore, ExtractionConfig};
+use crate::mapping::MappingObserver;
 
 /// The feature extraction settings a map is built with (the rest keep their defaults).
 #[derive(clap::Args, Debug, Clone)]
@@ -77,33 +78,59 @@ pub fn spinner(what: &str, quiet: bool) -> ProgressBar {
     pb
 }
 
-/// Seconds per stage of a command, in the order the stages ran.
-pub struct StageClock {
-    started: Instant,
-    lap: Instant,
-    pub stages: Vec<(&'static str, f64)>,
+/// A mapping run's progress as bars (a stage image by image) and spinners (the others),
+/// its notes unless quiet, its warnings always.
+pub struct MappingProgress {
+    quiet: bool,
+    stage: &'static str,
+    bar: ProgressBar,
 }
 
-impl Default for StageClock {
-    fn default() -> Self {
-        StageClock { started: Instant::now(), lap: Instant::now(), stages: Vec::new() }
+impl MappingProgress {
+    pub fn new(quiet: bool) -> Self {
+        MappingProgress { quiet, stage: "", bar: ProgressBar::hidden() }
     }
 }
 
-impl StageClock {
-    /// Ends the stage `name` (it began when the previous one ended).
-    pub fn done(&mut self, name: &'static str) {
-        self.stages.push((name, std::mem::replace(&mut self.lap, Instant::now()).elapsed().as_secs_f64()));
+impl MappingObserver for MappingProgress {
+    fn stage_started(&mut self, stage: &'static str, items: Option<usize>, detail: &str) {
+        self.stage = stage;
+        self.bar = match items {
+            Some(n) => bar(n, stage, self.quiet),
+            None => spinner(stage, self.quiet),
+        };
+        if !detail.is_empty() {
+            self.bar.set_message(detail.to_string());
+        }
     }
 
-    pub fn total_seconds(&self) -> f64 {
-        self.started.elapsed().as_secs_f64()
+    fn item_done(&mut self, name: &str) {
+        self.bar.set_message(name.to_string());
+        self.bar.inc(1);
     }
 
-    /// `stage 1.2s, other 0.3s | total 1.5s`.
-    pub fn summary(&self) -> String {
-        let parts: Vec<String> = self.stages.iter().map(|(n, t)| format!("{n} {t:.1}s")).collect();
-        format!("{} | total {:.1}s", parts.join(", "), self.total_seconds())
+    /// On the spinner; printed instead when stderr is not a terminal (unless quiet).
+    fn progress(&mut self, message: &str) {
+        if self.bar.is_hidden() && !self.quiet {
+            eprintln!("{}: {message}", self.stage);
+        } else {
+            self.bar.set_message(message.to_string());
+        }
+    }
+
+    fn stage_finished(&mut self) {
+        self.bar.finish_and_clear();
+        self.bar = ProgressBar::hidden();
+    }
+
+    fn note(&mut self, message: &str) {
+        if !self.quiet {
+            self.bar.suspend(|| eprintln!("{message}"));
+        }
+    }
+
+    fn warning(&mut self, message: &str) {
+        self.bar.suspend(|| eprintln!("{message}"));
     }
 }
 

@@ -46,6 +46,12 @@ pub enum Error {
 pub type Result<T, E = Error> = std::result::Result<T, E>;
 
 impl Error {
+    /// This error under what was being done when it happened (`doing: error`), as the
+    /// tools print a cause under its context.
+    pub fn context(self, doing: &str) -> Self {
+        Error::Invalid(format!("{doing}: {self}"))
+    }
+
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         Error::Io { path: path.into(), error: source }
     }

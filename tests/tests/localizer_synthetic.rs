@@ -1,5 +1,7 @@
 //! `localizer query` end to end on the synthetic scene (cars moved, lighting changed),
-//! with the real models, and on bad input.
+//! with the real models of the default (`standard`) profile, and on bad input. The
+//! `accurate` profile's own parts (featuremetric refinement, INT8 variants) are tested in
+//! `accurate_profile.rs`.
 
 mod common;
 use common::*;
@@ -9,8 +11,7 @@ fn build_map(scene: &Path, out: &Path) {
     let o = run(
         "mapper",
         &[
-            "build", "--images", s(&scene.join("mapping")), "--out", s(out), "--models", s(&models()), "--features", "r2d2,disk", "--profile", "accurate",
-            "--max-image-size", "640", "--intrinsics", s(&scene.join("intrinsics.txt")), "--poses", s(&scene.join("mapping_poses.txt")), "--quiet",
+            "build", "--images", s(&scene.join("mapping")), "--out", s(out), "--models", s(&project_models()), "--intrinsics", s(&scene.join("intrinsics.txt")), "--poses", s(&scene.join("mapping_poses.txt")), "--quiet",
         ],
     );
     assert!(o.status.success(), "{}", stderr(&o));
@@ -105,8 +106,21 @@ fn measured_confusion_matches_a_known_one(scene: &Path, map: &Path) {
     assert_eq!(rules.check(car, building), SccVerdict::KeptByMap, "{:?}", rules.report);
     assert_eq!(rules.check(vegetation, building), SccVerdict::KeptByMap, "{:?}", rules.report);
     assert_eq!(rules.check(building, building), SccVerdict::Keep, "{:?}", rules.report);
-    assert_eq!(rules.check(sky, building), SccVerdict::LabelMismatch, "{:?}", rules.report);
     assert_eq!(rules.check(road, building), SccVerdict::LabelMismatch, "{:?}", rules.report);
+    // Every pair of a checked label and a scene label that no track's true labels bring
+    // together is a mismatch (which pairs the truth has depends on where the extractor puts
+    // its keypoints: ALIKED's on rooflines have sky and building in one track).
+    let mut never_together = 0;
+    let checked_ids: Vec<u8> = checked.iter().map(|name| bundle.labels.index_of(name).unwrap()).collect();
+    for &a in &checked_ids {
+        for b in [road, sidewalk, building, vegetation, sky] {
+            if a != b && a != car && expected[a as usize][b as usize] == 0.0 {
+                assert_eq!(rules.check(a, b), SccVerdict::LabelMismatch, "{} and {}: {:?}", bundle.labels.names[a as usize], bundle.labels.names[b as usize], rules.report);
+                never_together += 1;
+            }
+        }
+    }
+    assert!(never_together >= 1, "pairs the truth never has in one track: {never_together}");
     let plain = SemanticRules::for_map(&bundle.labels, &calibration, RuleSource::Plain, &config);
     assert_eq!((plain.check(car, building), plain.check(vegetation, building)), (SccVerdict::Dynamic, SccVerdict::LabelMismatch));
 }
@@ -139,7 +153,7 @@ fn synthetic_queries_are_localized_within_a_quarter_metre_and_two_degrees() {
     let o = run(
         "localizer",
         &[
-            "query", "--profile", "accurate", "--map", s(&map), "--images", s(&queries), "--out", s(&poses), "--intrinsics", s(&intr_path), "--models", s(&models()),
+            "query", "--map", s(&map), "--images", s(&queries), "--out", s(&poses), "--intrinsics", s(&intr_path), "--models", s(&project_models()),
             "--report", s(&report), "--viz", s(&dir.path().join("viz")), "--cache", s(&dir.path().join("query_cache.sqlite")),
         ],
     );
@@ -189,9 +203,9 @@ fn synthetic_queries_are_localized_within_a_quarter_metre_and_two_degrees() {
     let first = &entries[0];
     assert_eq!(first["localized"], true);
     assert!(first["counts"]["scc_dynamic"].as_u64().unwrap() > 0 || first["counts"]["scc_label_mismatch"].as_u64().unwrap() > 0, "{first}");
-    // The map's keypoints are sub-pixel and its extractors R2D2 and DISK: by default the
+    // The map's keypoints are sub-pixel and its extractor ALIKED: by default the
     // final pose is refined against the map keypoints' rays, every inlier's query
-    // keypoint moved by its map keypoint's residual (well under a pixel at 640 px).
+    // keypoint moved by its map keypoint's residual (well under a pixel).
     for q in entries.iter().filter(|q| q["localized"] == true) {
         let c = &q["counts"];
         assert_eq!(c["keypoint_ray_moved"], c["final_inliers"], "{q}");
@@ -203,7 +217,7 @@ fn synthetic_queries_are_localized_within_a_quarter_metre_and_two_degrees() {
     assert!(first["rules"]["scc"]["min_likelihood_ratio"].is_number(), "{first}");
     assert_eq!(first["rules"]["dcv"]["rules"], "calibrated", "{first}");
     assert!(first["rules"]["dcv"]["median_rank_correlation"].is_number() && first["rules"]["dcv"]["threshold"].is_number(), "{first}");
-    for key in ["total", "decode", "net_r2d2", "net_disk", "net_espnet", "net_pydnet", "retrieval", "matching_scw", "ransac", "dcv"] {
+    for key in ["total", "decode", "net_aliked-n16", "net_espnet", "net_pydnet", "retrieval", "matching_scw", "ransac", "dcv"] {
         assert!(first["timings_ms"][key].is_number(), "timing {key} missing: {first}");
     }
     // The focal from the file, used as given.
@@ -218,8 +232,8 @@ fn synthetic_queries_are_localized_within_a_quarter_metre_and_two_degrees() {
     let o = run(
         "localizer",
         &[
-            "query", "--profile", "accurate", "--map", s(&map), "--images", s(&queries), "--out", s(&poses_cached), "--intrinsics", s(&intr_path), "--models",
-            s(&models()), "--report", s(&cached_report), "--cache", s(&dir.path().join("query_cache.sqlite")), "--quiet",
+            "query", "--map", s(&map), "--images", s(&queries), "--out", s(&poses_cached), "--intrinsics", s(&intr_path), "--models",
+            s(&project_models()), "--report", s(&cached_report), "--cache", s(&dir.path().join("query_cache.sqlite")), "--quiet",
         ],
     );
     // --quiet silences progress, not lost input.
@@ -230,52 +244,13 @@ fn synthetic_queries_are_localized_within_a_quarter_metre_and_two_degrees() {
     assert_eq!(localized.len(), entries.iter().filter(|q| q["localized"] == true).count(), "{rc}");
     assert!(localized.iter().all(|q| q["networks_cached"] == true), "{rc}");
 
-    // The featuremetric refinement: the networks run once more to keep descriptor
-    // patches (and cache them), it moves the inliers' keypoints, and the queries stay
-    // localized as well; a second run finds everything in the cache. Two of the queries,
-    // so that the suite's time stays within its budget.
-    let fm_queries = dir.path().join("featuremetric_queries");
-    std::fs::create_dir_all(&fm_queries).unwrap();
-    let fm_names = ["query_000.png", "query_001.png"];
-    for name in fm_names {
-        std::fs::copy(scene.join("queries").join(name), fm_queries.join(name)).unwrap();
-    }
-    let fm_gt = dir.path().join("featuremetric_queries_poses.txt");
-    let gt_lines: Vec<String> = std::fs::read_to_string(scene.join("queries_poses.txt")).unwrap().lines().filter(|l| fm_names.iter().any(|n| l.starts_with(n))).map(String::from).collect();
-    assert_eq!(gt_lines.len(), fm_names.len());
-    std::fs::write(&fm_gt, gt_lines.join("\n") + "\n").unwrap();
-    let featuremetric = |out: &str| {
-        let (poses, report) = (dir.path().join(format!("{out}.txt")), dir.path().join(format!("{out}.json")));
-        let o = run(
-            "localizer",
-            &[
-                "query", "--profile", "accurate", "--map", s(&map), "--images", s(&fm_queries), "--out", s(&poses), "--intrinsics", s(&intr_path), "--models",
-                s(&models()), "--report", s(&report), "--cache", s(&dir.path().join("query_cache.sqlite")), "--quiet", "--set", "featuremetric_refinement=true",
-            ],
-        );
-        assert!(o.status.success(), "{}", stderr(&o));
-        let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
-        (std::fs::read_to_string(&poses).unwrap(), r.as_array().unwrap().clone())
-    };
-    let (fm_poses, fm) = featuremetric("poses_featuremetric");
-    assert_eq!(fm.len(), fm_names.len(), "{fm:?}");
-    assert!(fm.iter().all(|q| q["localized"] == true && q["networks_cached"] == false), "{fm:?}");
-    for q in &fm {
-        let c = &q["counts"];
-        let (moved, inliers) = (c["featuremetric_moved"].as_u64().unwrap(), c["final_inliers"].as_u64().unwrap());
-        assert!(moved > inliers / 2 && moved <= inliers, "{q}");
-        let shift = c["featuremetric_median_shift_px"].as_f64().unwrap();
-        assert!(shift > 0.0 && shift < 1.5, "within the patch (one network pixel, 1 px at 640 px): {q}");
-        assert!(q["timings_ms"]["featuremetric"].is_number(), "{q}");
-        assert_eq!(c["keypoint_ray_moved"].as_u64().unwrap(), 0, "the featuremetric moves include the rays': {q}");
-    }
-    let fm_eval = dir.path().join("poses_featuremetric.txt");
-    let ev = run("localizer", &["eval", "--poses", s(&fm_eval), "--gt", s(&fm_gt), "--json"]);
-    let v: serde_json::Value = serde_json::from_slice(&ev.stdout).unwrap();
-    assert_eq!(v["recall"][0]["fraction"].as_f64().unwrap(), 1.0, "{v}");
-    let (again, fm_cached) = featuremetric("poses_featuremetric_cached");
-    assert!(fm_cached.iter().all(|q| q["networks_cached"] == true), "{fm_cached:?}");
-    assert_eq!(again, fm_poses, "the patches come back from the cache as they were computed");
+    // The featuremetric refinement reads descriptor maps, which ALIKED does not give:
+    // asked for, it is refused by name instead of doing nothing.
+    let o = run(
+        "localizer",
+        &["query", "--map", s(&map), "--images", s(&scene.join("queries")), "--out", s(&dir.path().join("fm.txt")), "--models", s(&project_models()), "--set", "featuremetric_refinement=true", "--quiet"],
+    );
+    assert!(!o.status.success() && stderr(&o).contains("featuremetric") && stderr(&o).contains("aliked-n16"), "{}", stderr(&o));
 
     // A bundle of another schema version, and a truncated bundle, are refused by name.
     let other = dir.path().join("other.db");
@@ -283,11 +258,11 @@ fn synthetic_queries_are_localized_within_a_quarter_metre_and_two_degrees() {
     let db = rusqlite::Connection::open(&other).unwrap();
     db.execute("UPDATE metadata SET value = '99' WHERE key = 'schema_version'", []).unwrap();
     drop(db);
-    let o = run("localizer", &["query", "--map", s(&other), "--images", s(&queries), "--out", s(&dir.path().join("p2.txt")), "--models", s(&models())]);
+    let o = run("localizer", &["query", "--map", s(&other), "--images", s(&queries), "--out", s(&dir.path().join("p2.txt")), "--models", s(&project_models())]);
     assert!(!o.status.success() && stderr(&o).contains("schema version 99") && stderr(&o).contains("other.db"), "{}", stderr(&o));
     let truncated = dir.path().join("truncated.db");
     let bytes = std::fs::read(&map).unwrap();
     std::fs::write(&truncated, &bytes[..bytes.len() / 3]).unwrap();
-    let o = run("localizer", &["query", "--map", s(&truncated), "--images", s(&queries), "--out", s(&dir.path().join("p3.txt")), "--models", s(&models())]);
+    let o = run("localizer", &["query", "--map", s(&truncated), "--images", s(&queries), "--out", s(&dir.path().join("p3.txt")), "--models", s(&project_models())]);
     assert!(!o.status.success() && stderr(&o).contains("truncated.db"), "{}", stderr(&o));
 }

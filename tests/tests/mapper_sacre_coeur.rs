@@ -1,4 +1,5 @@
-//! `mapper build` on the real photos of ../shared/data/sacre_coeur with the real models.
+//! `mapper build` on the real photos of ../shared/data/sacre_coeur with the real models of
+//! the default (`standard`) profile, cameras unknown.
 
 mod common;
 use common::*;
@@ -9,23 +10,24 @@ fn sacre_coeur_map_registers_the_images_and_labels_points_by_majority_vote() {
     let out = dir.path().join("sacre_coeur.db");
     let o = run(
         "mapper",
-        &["build", "--images", s(&sacre_coeur()), "--out", s(&out), "--models", s(&models()), "--features", "r2d2,disk", "--profile", "accurate", "--quiet"],
+        &["build", "--images", s(&sacre_coeur()), "--out", s(&out), "--models", s(&project_models()), "--quiet"],
     );
     assert!(o.status.success(), "build failed: {}", stderr(&o));
     let st = inspect(&out);
     assert!(st["registered_images"].as_u64().unwrap() >= 9, "{st}");
-    assert!(st["points3d"].as_u64().unwrap() >= 3000, "{st}");
+    // ALIKED n16 at 1024 px: 2,767 points measured (R2D2 + DISK made 3,000 and more).
+    assert!(st["points3d"].as_u64().unwrap() >= 2000, "{st}");
     assert!(st["mean_reprojection_error_px"].as_f64().unwrap() <= 1.5, "{st}");
     assert_eq!(st["schema_version"], shared::bundle::SCHEMA_VERSION);
-    assert_eq!(st["extractors"].as_object().unwrap().len(), 2);
+    assert_eq!(st["extractors"].as_object().unwrap().keys().collect::<Vec<_>>(), ["aliked-n16"], "{st}");
     assert_eq!(st["global_descriptor"]["kind"], "vlad");
     // The models used, whatever their order in the manifest, with the manifest's hashes.
-    let manifest = shared::model_runtime::ModelCatalog::load(&models()).unwrap();
+    let manifest = shared::model_runtime::ModelCatalog::load(&project_models()).unwrap();
     let mut used: Vec<(String, String)> = st["models"].as_array().unwrap().iter().map(|m| (m["name"].as_str().unwrap().to_string(), m["task"].as_str().unwrap().to_string())).collect();
     used.sort();
     assert_eq!(
         used,
-        vec![("disk".into(), "local_features".into()), ("espnet".into(), "semantic_segmentation".into()), ("pydnet".into(), "monocular_depth".into()), ("r2d2".into(), "local_features".into())]
+        vec![("aliked-n16".into(), "local_features".into()), ("espnet".into(), "semantic_segmentation".into()), ("pydnet".into(), "monocular_depth".into())]
     );
     for m in st["models"].as_array().unwrap() {
         let spec = manifest.get(m["name"].as_str().unwrap()).unwrap();
@@ -52,7 +54,8 @@ fn sacre_coeur_map_registers_the_images_and_labels_points_by_majority_vote() {
 fn check_network_calibration(st: &serde_json::Value) {
     let seg = &st["network_calibration"]["segmentation"];
     let agreement = seg["agreement_rate"].as_f64().unwrap();
-    assert!(agreement > 0.3 && agreement < 1.0, "{seg}");
+    // Neither none nor all (0.31 measured with ALIKED at 1024 px and espnet at 512).
+    assert!(agreement > 0.2 && agreement < 1.0, "{seg}");
     assert!(seg["tracks"].as_u64().unwrap() > 1000, "{seg}");
     let person = seg["dynamic_classes"].as_array().unwrap().iter().find(|d| d["name"] == "person").expect("person is a dynamic class");
     assert!(person["on_points"].as_u64().unwrap() > 500 && person["relative_rate"].as_f64().unwrap() > 0.5, "{person}");

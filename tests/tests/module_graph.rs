@@ -252,6 +252,53 @@ fn the_front_ends_files_never_import_round_a_circle() {
     }
 }
 
+/// The longest a front end's function may be: the front ends parse arguments, draw
+/// progress and print reports; a longer function is a pipeline that belongs in `shared`.
+const FRONT_END_MAX_FUNCTION_LINES: usize = 80;
+
+/// Each function of the file `source` (free, or in an impl or trait) and its lines.
+fn function_lengths(source: &str) -> Vec<(String, usize)> {
+    struct Lengths(Vec<(String, usize)>);
+    impl Lengths {
+        fn add(&mut self, name: &syn::Ident, span: proc_macro2::Span) {
+            self.0.push((name.to_string(), span.end().line + 1 - span.start().line));
+        }
+    }
+    impl<'a> Visit<'a> for Lengths {
+        fn visit_item_fn(&mut self, f: &'a syn::ItemFn) {
+            self.add(&f.sig.ident, syn::spanned::Spanned::span(f));
+            syn::visit::visit_item_fn(self, f);
+        }
+        fn visit_impl_item_fn(&mut self, f: &'a syn::ImplItemFn) {
+            self.add(&f.sig.ident, syn::spanned::Spanned::span(f));
+            syn::visit::visit_impl_item_fn(self, f);
+        }
+    }
+    let mut lengths = Lengths(Vec::new());
+    lengths.visit_file(&syn::parse_file(source).expect("the source parses"));
+    lengths.0
+}
+
+#[test]
+fn the_front_ends_functions_are_short() {
+    let mut long = Vec::new();
+    for front_end in ["mapper", "localizer"] {
+        let modules = modules(&workspace().join(front_end).join("src"));
+        assert!(modules.len() > 3, "{front_end}: {modules:?}");
+        for path in modules.values() {
+            for (name, lines) in function_lengths(&std::fs::read_to_string(path).unwrap()) {
+                if lines > FRONT_END_MAX_FUNCTION_LINES {
+                    long.push(format!("{}: {name} ({lines} lines)", path.display()));
+                }
+            }
+        }
+    }
+    assert!(long.is_empty(), "front-end functions over {FRONT_END_MAX_FUNCTION_LINES} lines (move the pipeline into shared): {long:?}");
+    // The measure itself: a function of 3 lines, one of 4 in an impl.
+    let measured = function_lengths("fn a() {\n    1;\n}\nstruct S;\nimpl S {\n    fn b() {\n        1;\n        2;\n    }\n}\n");
+    assert_eq!(measured, [("a".to_string(), 3), ("b".to_string(), 4)]);
+}
+
 #[test]
 fn a_circle_and_an_import_against_the_flow_are_found() {
     let dir = tempfile::tempdir().unwrap();

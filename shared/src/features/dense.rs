@@ -620,6 +620,10 @@ impl LocalFeatureExtractor for DenseExtractor {
         matches!(self.decoder, DenseDecoder::R2d2 | DenseDecoder::Disk | DenseDecoder::Aliked)
     }
 
+    fn keeps_descriptor_patches(&self) -> bool {
+        self.keeps_patches()
+    }
+
     fn min_match_similarity(&self) -> Option<f32> {
         match self.decoder {
             DenseDecoder::XFeat => Some(xfeat::MIN_MATCH_COSINE),

@@ -241,6 +241,11 @@ pub trait LocalFeatureExtractor: Send + Sync {
     fn detects_at_full_resolution(&self) -> bool {
         false
     }
+    /// Whether it hands back a descriptor patch around each keypoint when
+    /// [`ExtractionConfig::descriptor_patches`] asks (the featuremetric refinement's input).
+    fn keeps_descriptor_patches(&self) -> bool {
+        false
+    }
     /// Keypoints and descriptors of one image (original resolution; the extractor takes
     /// the sizes it needs from `image`, which keeps them for the other networks).
     fn extract_from(&self, image: &ImageSizes) -> Result<FeatureSet>;

@@ -29,6 +29,7 @@ pub mod config;
 pub mod correspondences;
 pub mod depth_check;
 pub mod intrinsics;
+pub mod localizer;
 pub mod networks;
 pub mod pose;
 pub mod report;
@@ -50,6 +51,7 @@ use crate::Result;
 pub use config::{LocalizerConfig, Stage};
 pub use correspondences::Correspondence;
 pub use intrinsics::query_camera;
+pub use localizer::{BadInput, Localized, Localizer, QueryOutputs, SccMatches};
 pub use networks::{QueryImage, QueryModels};
 pub use report::{CandidateReport, MatchCounts, QueryDetails, QueryReport};
 

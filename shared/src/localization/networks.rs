@@ -86,6 +86,13 @@ impl QueryModels {
             Ok(e)
         };
         let extractors = map_extractors.iter().map(|&x| build(x)).collect::<Result<Vec<_>>>()?;
+        if config.featuremetric_refinement && !extractors.iter().any(|e| e.keeps_descriptor_patches()) {
+            let names: Vec<&str> = extractors.iter().map(|e| e.name()).collect();
+            return Err(Error::Invalid(format!(
+                "the featuremetric refinement reads descriptor maps, which only r2d2 and disk keep, and this query runs {}: run one of them (--features, --profile accurate) on a map that holds it, or leave featuremetric_refinement off",
+                names.join(", ")
+            )));
+        }
         // VLAD retrieval reads the codebook's extractor (a global descriptor model needs none).
         let retrieval_extractor = match (&bundle.codebook, bundle.global_descriptor_kind.starts_with("onnx:")) {
             (Some(cb), false) if !map_extractors.iter().any(|&x| bundle.extractors[x].name == cb.extractor) => {

@@ -17,6 +17,9 @@
 //! 8. [`assemble_bundle`]: everything the localizer needs, in one [`MapBundle`] (it runs
 //!    stage 7 on what it assembled).
 //!
+//! [`build_map`] runs them in that order for `mapper build`, and [`update_map`] the
+//! update's for `mapper update`, each telling a [`MappingObserver`] how far it is.
+//!
 //! [`to_colmap`] turns a bundle back into a COLMAP model, with the same
 //! [`KeypointLayout`] as the build. [`fit_alignment`] and [`apply_alignment`] bring a
 //! finished map into a surveyed frame (`mapper align`); [`plan_update`], [`check_same_models`], [`kept_model`],
@@ -30,6 +33,7 @@ mod featuremetric;
 mod images;
 mod keypoint_layout;
 mod pairs;
+mod pipeline;
 mod points;
 mod reconstruct;
 mod update;
@@ -44,6 +48,7 @@ pub use featuremetric::{refine_track_keypoints, KeypointMove, TrackKeypointMoves
 pub use images::{describe_image, describe_images, read_image, DescribedImage, DescribedImages, ReadImage};
 pub use keypoint_layout::KeypointLayout;
 pub use pairs::{global_descriptors, match_images, select_pairs, GlobalDescriptors, PairMatches, PairSelection, Share, DEFAULT_RETRIEVAL_PAIRS, EXHAUSTIVE_PAIRS_MAX_IMAGES};
+pub use pipeline::{build_map, describe_observed, global_descriptors_and_pairs, match_observed, reconstruct_observed, update_map, BuildRequest, MappingObserver, StageClock, Unobserved, UpdateRequest, UpdatedMap};
 pub use points::{attach_points, MapPoints};
 pub use reconstruct::{group_cameras, reconstruct, KnownPoses, MapCameras, Reconstruction, SfmStart};
 pub use update::{

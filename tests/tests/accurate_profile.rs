@@ -1,8 +1,12 @@
-//! INT8 variants end to end (the synthetic scene of `localizer_synthetic`, r2d2+disk): `scripts/quantize_models.py` writes r2d2's, chooses and checks
-//! the nodes it keeps in float and records the variant in its manifest; a map built with
-//! the float model localizes queries run with the variant (`--profile int8`) and the
-//! reverse, each saying which variant ran; a models directory whose r2d2 is another model
-//! altogether is refused.
+//! The `accurate` profile's own parts end to end, on one R2D2 + DISK map of the synthetic
+//! scene of `localizer_synthetic` (R2D2's pyramid is the suite's slowest network, so it
+//! runs for one map and few queries):
+//! - the featuremetric refinement on R2D2's and DISK's descriptor maps;
+//! - INT8 variants: `scripts/quantize_models.py` writes r2d2's, chooses and checks the
+//!   nodes it keeps in float and records the variant in its manifest; a map built with
+//!   the float model localizes queries run with the variant (`--profile int8`) and the
+//!   reverse, each saying which variant ran; a models directory whose r2d2 is another
+//!   model altogether is refused.
 
 mod common;
 use common::*;
@@ -56,8 +60,59 @@ fn network<'a>(report: &'a serde_json::Value, name: &str) -> &'a serde_json::Val
     report[0]["networks"].as_array().unwrap().iter().find(|n| n["name"] == name).unwrap_or_else(|| panic!("no {name} in {report}"))
 }
 
+/// The featuremetric refinement: the networks run once more to keep descriptor patches
+/// (and cache them), it moves the inliers' keypoints, and the queries stay localized; a
+/// second run finds everything in the cache. Two of the queries, so that the suite's time
+/// stays within its budget. The first run's report.
+fn featuremetric_refinement(scene: &Path, models: &Path, map: &Path, dir: &Path) -> serde_json::Value {
+    let fm_queries = dir.join("featuremetric_queries");
+    std::fs::create_dir_all(&fm_queries).unwrap();
+    let fm_names = ["query_000.png", "query_001.png"];
+    for name in fm_names {
+        std::fs::copy(scene.join("queries").join(name), fm_queries.join(name)).unwrap();
+    }
+    let fm_gt = dir.join("featuremetric_queries_poses.txt");
+    let gt_lines: Vec<String> = std::fs::read_to_string(scene.join("queries_poses.txt")).unwrap().lines().filter(|l| fm_names.iter().any(|n| l.starts_with(n))).map(String::from).collect();
+    assert_eq!(gt_lines.len(), fm_names.len());
+    std::fs::write(&fm_gt, gt_lines.join("\n") + "\n").unwrap();
+    let featuremetric = |out: &str| {
+        let (poses, report) = (dir.join(format!("{out}.txt")), dir.join(format!("{out}.json")));
+        let o = run(
+            "localizer",
+            &[
+                "query", "--map", s(map), "--images", s(&fm_queries), "--out", s(&poses), "--intrinsics", s(&scene.join("queries_intrinsics.txt")), "--models",
+                s(models), "--report", s(&report), "--cache", s(&dir.join("query_cache.sqlite")), "--profile", "accurate", "--quiet", "--set", "featuremetric_refinement=true",
+            ],
+        );
+        assert!(o.status.success(), "{}", stderr(&o));
+        let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+        (std::fs::read_to_string(&poses).unwrap(), r.as_array().unwrap().clone())
+    };
+    let (fm_poses, fm) = featuremetric("poses_featuremetric");
+    assert_eq!(fm.len(), fm_names.len(), "{fm:?}");
+    assert!(fm.iter().all(|q| q["localized"] == true && q["networks_cached"] == false), "{fm:?}");
+    for q in &fm {
+        let c = &q["counts"];
+        let (moved, inliers) = (c["featuremetric_moved"].as_u64().unwrap(), c["final_inliers"].as_u64().unwrap());
+        assert!(moved > inliers / 2 && moved <= inliers, "{q}");
+        let shift = c["featuremetric_median_shift_px"].as_f64().unwrap();
+        assert!(shift > 0.0 && shift < 1.5, "within the patch (one network pixel, 1 px at 640 px): {q}");
+        assert!(q["timings_ms"]["featuremetric"].is_number(), "{q}");
+        assert_eq!(c["keypoint_ray_moved"].as_u64().unwrap(), 0, "the featuremetric moves include the rays': {q}");
+    }
+    let fm_eval = dir.join("poses_featuremetric.txt");
+    let ev = run("localizer", &["eval", "--poses", s(&fm_eval), "--gt", s(&fm_gt), "--json"]);
+    let v: serde_json::Value = serde_json::from_slice(&ev.stdout).unwrap();
+    assert_eq!(v["recall"][0]["fraction"].as_f64().unwrap(), 1.0, "{v}");
+    let (again, fm_cached) = featuremetric("poses_featuremetric_cached");
+    assert!(fm_cached.iter().all(|q| q["networks_cached"] == true), "{fm_cached:?}");
+    assert_eq!(again, fm_poses, "the patches come back from the cache as they were computed");
+
+    serde_json::Value::Array(fm)
+}
+
 #[test]
-fn int8_variants_are_checked_recorded_and_interchangeable_with_their_float_models() {
+fn accurate_maps_refine_queries_featuremetrically_and_take_int8_variants_of_their_models() {
     let dir = temp_dir("int8");
     let int8 = dir.path().join("models");
     quantize(&int8);
@@ -81,19 +136,18 @@ fn int8_variants_are_checked_recorded_and_interchangeable_with_their_float_model
     let scene = dir.path().join("scene");
     synthetic_scene(&scene, &["--seed", "11", "--mapping", "10", "--queries", "4", "--no-depth-preview"]);
 
-    // A float map, queried with the float model and with its INT8 variant.
+    // A float map: the accurate profile's queries with the featuremetric refinement
+    // (in float), and the queries of its INT8 variant.
     let float_map = dir.path().join("float.db");
     build(&scene, &int8, &float_map, "accurate");
-    let (accurate, accurate_report) = query(&scene, &int8, &float_map, "accurate", dir.path());
-    let (fast, fast_report) = query(&scene, &int8, &float_map, "int8", dir.path());
+    let accurate_report = featuremetric_refinement(&scene, &int8, &float_map, dir.path());
     assert_eq!(network(&accurate_report, "r2d2")["precision"], "float32");
     assert!(network(&accurate_report, "r2d2").get("variant").is_none(), "{accurate_report}");
+    let (fast, fast_report) = query(&scene, &int8, &float_map, "int8", dir.path());
     assert_eq!(network(&fast_report, "r2d2")["precision"], "int8");
     assert_eq!(network(&fast_report, "r2d2")["variant"]["name"], "r2d2-int8");
     assert_eq!(network(&fast_report, "espnet")["precision"], "float32", "espnet has no variant here");
-    for (profile, v) in [("accurate", &accurate), ("int8", &fast)] {
-        assert_eq!(v["recall"][0]["fraction"].as_f64().unwrap(), 1.0, "{profile} queries of the float map: {v}");
-    }
+    assert_eq!(fast["recall"][0]["fraction"].as_f64().unwrap(), 1.0, "int8 queries of the float map: {fast}");
 
     // A map built with the variant records it, and takes float queries.
     let int8_map = dir.path().join("int8.db");
