@@ -88,7 +88,7 @@ impl Localizer {
         let query = QueryImage { name, image: &image, sha256 };
         let given = matches!(source, IntrinsicsSource::File | IntrinsicsSource::Map);
         let (mut report, pose, details) =
-            localize(&self.map, &self.models, &self.config, &self.disabled, &query, &camera, given).map_err(|e| Error::Invalid(format!("cannot localize {}: {e}", path.display())))?;
+            localize(&self.map, &self.models, &self.config, &self.disabled, &query, &camera, given).map_err(|e| e.context(&format!("cannot localize {}", path.display())))?;
         report.timings_ms.insert("decode".into(), decode_ms);
         // Decode to pose, without the pictures.
         report.timings_ms.insert("total".into(), decode_started.elapsed().as_secs_f64() * 1e3);
@@ -155,7 +155,7 @@ impl SccMatches {
     /// The picture: the query beside the candidate, read from the map's images folder.
     pub fn figure(&self, query: &::image::RgbImage) -> Result<::image::RgbImage> {
         let db_image = crate::image::load_rgb(&self.database_path)
-            .map_err(|e| Error::Invalid(format!("the map's image {} is not readable: {e}", self.database_path.display())))?;
+            .map_err(|e| e.context(&format!("the map's image {} is not readable", self.database_path.display())))?;
         Ok(crate::viz::matches_figure(query, &db_image, &self.lines, 480))
     }
 }
