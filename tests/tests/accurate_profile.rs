@@ -1,6 +1,7 @@
 //! The `accurate` profile's own parts end to end, on one R2D2 + DISK map of the synthetic
-//! scene of `localizer_synthetic` (R2D2's pyramid is the suite's slowest network, so it
-//! runs for one map and few queries):
+//! scene of `localizer_synthetic`, rendered at 320x240 (R2D2's pyramid is the suite's
+//! slowest network: 12 s per 640x480 query on the 2-core machine, 3 s at 320x240; the
+//! test took 730 s at 640x480 and about 230 s at this size):
 //! - the featuremetric refinement on R2D2's and DISK's descriptor maps;
 //! - INT8 variants: `scripts/quantize_models.py` writes r2d2's, chooses and checks the
 //!   nodes it keeps in float and records the variant in its manifest; a map built with
@@ -96,7 +97,7 @@ fn featuremetric_refinement(scene: &Path, models: &Path, map: &Path, dir: &Path)
         let (moved, inliers) = (c["featuremetric_moved"].as_u64().unwrap(), c["final_inliers"].as_u64().unwrap());
         assert!(moved > inliers / 2 && moved <= inliers, "{q}");
         let shift = c["featuremetric_median_shift_px"].as_f64().unwrap();
-        assert!(shift > 0.0 && shift < 1.5, "within the patch (one network pixel, 1 px at 640 px): {q}");
+        assert!(shift > 0.0 && shift < 1.5, "within the patch (one network pixel, 1 px at 320 px): {q}");
         assert!(q["timings_ms"]["featuremetric"].is_number(), "{q}");
         assert_eq!(c["keypoint_ray_moved"].as_u64().unwrap(), 0, "the featuremetric moves include the rays': {q}");
     }
@@ -134,7 +135,7 @@ fn accurate_maps_refine_queries_featuremetrically_and_take_int8_variants_of_thei
     assert!(!entries.iter().any(|m| m["name"].as_str() == Some("espnet-int8")), "--only r2d2 quantizes r2d2 alone");
 
     let scene = dir.path().join("scene");
-    synthetic_scene(&scene, &["--seed", "11", "--mapping", "10", "--queries", "4", "--no-depth-preview"]);
+    synthetic_scene(&scene, &["--seed", "11", "--mapping", "10", "--queries", "4", "--no-depth-preview", "--width", "320", "--height", "240"]);
 
     // A float map: the accurate profile's queries with the featuremetric refinement
     // (in float), and the queries of its INT8 variant.
