@@ -21,8 +21,11 @@ This script rewrites the graph without it, computing the same values in another 
   corner pixels so computed, corners outside the image reading zero (grid_sample's zero
   padding).
 Everything else (the backbone, the score head's other layers, non-maximum suppression,
-the top-K, the soft-argmax, the rest of SDDH) is the original graph, node for node. The
-inputs, outputs and their meaning are unchanged.
+the top-K, the soft-argmax, the rest of SDDH) is the original graph, node for node, but
+that the soft-argmax and SDDH run only for the top-K keypoints whose score is above
+ALIKED's detection threshold (0.2), the only ones the toolkit keeps: the outputs have a
+row per such keypoint (at least one), in the source's rank order, instead of K rows.
+The inputs and the outputs' meaning are unchanged.
 
     .venv/bin/python scripts/aliked_sparse_head.py --models ../shared/models-aliked --out DIR [--image PHOTO]
 
@@ -249,9 +252,71 @@ def rewrite(model):
     del g.node[:]
     g.node.extend(kept + gr.new_nodes)
     g.initializer.extend(gr.new_inits)
+    keep_above_threshold(model)
     prune(model)
     onnx.checker.check_model(model)
     return model
+
+
+def keep_above_threshold(model):
+    """Runs the soft-argmax and the descriptor head only for the top-K keypoints whose
+    score is above ALIKED's detection threshold, which is all the toolkit keeps
+    (shared/src/features/aliked.rs): on strecha's photos at 1024 px 25-35 % of the 4,096
+    are under it. The outputs then have a row per such keypoint, in the same rank order
+    (the first always kept, so that no tensor is empty; the decoder drops it when it is
+    under the threshold). The K of the top-K stays the graph's; one broadcast of the
+    descriptor norms to [K, D] becomes [1, D]."""
+    g = model.graph
+    topk = [n for n in g.node if n.op_type == "TopK"]
+    if len(topk) != 1:
+        raise RewriteError(f"expected one TopK (the keypoints' ranking), found {len(topk)}")
+    topk = topk[0]
+    inits = {i.name: i for i in g.initializer}
+    k = numpy_helper.to_array(inits[topk.input[1]]).reshape(-1) if topk.input[1] in inits else None
+    if k is None or k.size != 1:
+        raise RewriteError("the TopK's K is not a constant of the graph")
+    k = int(k[0])
+    expands = [n for n in g.node if n.op_type == "Expand" and n.input[1] in inits
+               and k in numpy_helper.to_array(inits[n.input[1]]).reshape(-1).tolist()]
+    for n in expands:
+        shape = numpy_helper.to_array(inits[n.input[1]]).astype(np.int64)
+        if shape.reshape(-1)[0] != k:
+            raise RewriteError(f"{n.name} broadcasts to {shape.tolist()}, whose first dimension is not the keypoints'")
+        shape = shape.copy()
+        shape.reshape(-1)[0] = 1
+        inits[n.input[1]].CopyFrom(numpy_helper.from_array(shape, n.input[1]))
+    scores, indices = topk.output[0], topk.output[1]
+    ranked_scores, ranked_indices = "threshold_ranked_scores", "threshold_ranked_indices"
+    topk.output[0], topk.output[1] = ranked_scores, ranked_indices
+    for n in g.node:
+        for j, name in enumerate(n.input):
+            if name == scores:
+                n.input[j] = "threshold_scores"
+            elif name == indices:
+                n.input[j] = "threshold_indices"
+    first = np.zeros(k, dtype=bool)
+    first[0] = True
+    g.initializer.extend([
+        numpy_helper.from_array(np.array(0.2, dtype=np.float32), "threshold_value"),
+        numpy_helper.from_array(first, "threshold_first"),
+        numpy_helper.from_array(np.array([0], dtype=np.int64), "threshold_axis"),
+    ])
+    make = helper.make_node
+    g.node.extend([
+        make("Greater", [ranked_scores, "threshold_value"], ["threshold_above"], name="threshold_above"),
+        make("Or", ["threshold_above", "threshold_first"], ["threshold_kept"], name="threshold_kept"),
+        make("NonZero", ["threshold_kept"], ["threshold_rows_2d"], name="threshold_rows_2d"),
+        make("Squeeze", ["threshold_rows_2d", "threshold_axis"], ["threshold_rows"], name="threshold_rows"),
+        make("Gather", [ranked_scores, "threshold_rows"], ["threshold_scores"], name="threshold_scores", axis=0),
+        make("Gather", [ranked_indices, "threshold_rows"], ["threshold_indices"], name="threshold_indices", axis=0),
+    ])
+    for o in g.output:
+        if o.name == scores:  # the graph's `scores` output was the TopK's own
+            g.node.append(make("Identity", ["threshold_scores"], [scores], name="threshold_scores_out"))
+        dims = o.type.tensor_type.shape.dim
+        if dims and dims[0].HasField("dim_value") and dims[0].dim_value == k:
+            dims[0].dim_param = "keypoints"
+    del g.value_info[:]  # shapes inferred for K rows no longer hold
 
 
 def prune(model):
@@ -336,7 +401,7 @@ def check(source, rewritten, x):
     cos = np.sort((d0[found] * d1[nearest[found]]).sum(1))
     return {"keypoints_found_within_0.01px": float(found.mean()),
             "descriptor_cosine_min": float(cos[0]), "descriptor_cosine_p1": float(cos[len(cos) // 100]),
-            "score_max_abs_difference": float(np.abs(s0 - s1).max()),
+            "score_max_abs_difference": float(np.abs(s0[kept][found] - s1[nearest[found]]).max()),
             "seconds_source": round(t0, 3), "seconds_rewritten": round(t1, 3)}
 
 
@@ -409,7 +474,8 @@ def main():
         variant["derived_from"] = {"name": spec["name"], "sha256": spec["sha256"].lower()}
         variant["rewrite"] = {
             "method": "scripts/aliked_sparse_head.py: the score head's first layer per scale before upsampling, "
-                      f"the descriptor map read at the keypoints from the four scales; parity on {image.resolve()}",
+                      "the descriptor map read at the keypoints from the four scales, the soft-argmax and descriptor head "
+                      f"run only for the keypoints above the detection threshold; parity on {image.resolve()}",
             "parity": figures,
         }
         entries.append(variant)
