@@ -144,10 +144,12 @@ fn an_update_with_photos_of_another_place_leaves_the_map_unchanged() {
     let mut photos: Vec<String> = std::fs::read_dir(sacre_coeur()).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).filter(|n| n.ends_with(".jpg")).collect();
     photos.sort();
     let elsewhere = dir.path().join("elsewhere");
-    copy_images(&sacre_coeur(), &elsewhere, &photos[..4]);
+    // Two photos: with four, COLMAP spent 113 s (against 42 s) registering them among
+    // themselves, which is what this test must see refused.
+    copy_images(&sacre_coeur(), &elsewhere, &photos[..2]);
     let o = run("mapper", &["update", s(&map), "--add", s(&elsewhere), "--quiet"]);
     let e = stderr(&o);
-    assert!(!o.status.success() && e.contains("none of the 4 new images could be registered") && e.contains("not changed"), "{e}");
+    assert!(!o.status.success() && e.contains("none of the 2 new images could be registered") && e.contains("not changed"), "{e}");
     assert_eq!(std::fs::read(&map).unwrap(), original);
 }
 
