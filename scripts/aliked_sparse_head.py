@@ -58,6 +58,11 @@ except ImportError as e:  # a set-up problem, said plainly
     sys.exit(f"aliked_sparse_head: {e}. Run scripts/setup.sh (it installs scripts/requirements.txt into .venv) and use .venv/bin/python")
 
 
+# ALIKED's detection threshold: the decoder keeps the keypoints scored above it
+# (DETECTION_THRESHOLD in shared/src/features/aliked.rs).
+DETECTION_THRESHOLD = 0.2
+
+
 class RewriteError(Exception):
     pass
 
@@ -279,10 +284,9 @@ def keep_above_threshold(model):
     expands = [n for n in g.node if n.op_type == "Expand" and n.input[1] in inits
                and k in numpy_helper.to_array(inits[n.input[1]]).reshape(-1).tolist()]
     for n in expands:
-        shape = numpy_helper.to_array(inits[n.input[1]]).astype(np.int64)
+        shape = numpy_helper.to_array(inits[n.input[1]]).astype(np.int64)  # a copy
         if shape.reshape(-1)[0] != k:
             raise RewriteError(f"{n.name} broadcasts to {shape.tolist()}, whose first dimension is not the keypoints'")
-        shape = shape.copy()
         shape.reshape(-1)[0] = 1
         inits[n.input[1]].CopyFrom(numpy_helper.from_array(shape, n.input[1]))
     scores, indices = topk.output[0], topk.output[1]
@@ -297,7 +301,7 @@ def keep_above_threshold(model):
     first = np.zeros(k, dtype=bool)
     first[0] = True
     g.initializer.extend([
-        numpy_helper.from_array(np.array(0.2, dtype=np.float32), "threshold_value"),
+        numpy_helper.from_array(np.array(DETECTION_THRESHOLD, dtype=np.float32), "threshold_value"),
         numpy_helper.from_array(first, "threshold_first"),
         numpy_helper.from_array(np.array([0], dtype=np.int64), "threshold_axis"),
     ])
@@ -389,7 +393,7 @@ def check(source, rewritten, x):
         out[tag] = (r, sorted(times)[2])
     (k0, s0, d0), t0 = out["source"]
     (k1, s1, d1), t1 = out["rewritten"]
-    kept = s0 > 0.2
+    kept = s0 > DETECTION_THRESHOLD
     k0, d0 = k0[kept], d0[kept]
     nearest = np.empty(len(k0), dtype=np.int64)
     dist = np.empty(len(k0), dtype=np.float32)

@@ -11,6 +11,7 @@ settings, each the median of --runs runs (docs/speed.md, issue 39).
         [--image ../shared/data/strecha/Herz-Jesus-P25/images/0001.jpg] [--runs 5]
 """
 import argparse
+import os
 import pathlib
 import sys
 import threading
@@ -21,22 +22,9 @@ import numpy as np
 import onnxruntime as ort
 from PIL import Image
 
+from quantize_models import network_input  # the toolkit's input contract, as the quantizer feeds it
+
 ROOT = pathlib.Path(__file__).resolve().parent.parent
-
-
-def network_input(image, longest, multiple, fixed=None):
-    """RGB in [0, 1], NCHW, resized to a longest side (or exactly `fixed` = (h, w)), padded
-    at the right and bottom with edge pixels to multiples of `multiple` (the manifest's
-    contract)."""
-    if fixed:
-        w, h = fixed[1], fixed[0]
-    else:
-        s = longest / max(image.size)
-        w, h = round(image.size[0] * s), round(image.size[1] * s)
-    a = np.asarray(image.resize((w, h), Image.BILINEAR), dtype=np.float32) / 255.0
-    ph, pw = -(-h // multiple) * multiple, -(-w // multiple) * multiple
-    a = np.pad(a, ((0, ph - h), (0, pw - w), (0, 0)), mode="edge")
-    return a.transpose(2, 0, 1)[None].copy()
 
 
 def session(path, threads, spinning):
@@ -73,18 +61,19 @@ def main():
         sys.exit(f"networks_side_by_side: {a.image} is not a file (pass --image PHOTO)")
     entries = {m["name"]: m for m in tomllib.loads(manifest.read_text())["model"]}
     extractor = entries.get(f"{a.extractor}-sparse") or entries.get(a.extractor)
-    depth = next(m for m in entries.values() if m.get("task") == "monocular_depth")
-    segmentation = next(m for m in entries.values() if m.get("task") == "semantic_segmentation")
-    if extractor is None:
-        sys.exit(f"networks_side_by_side: no {a.extractor} in {manifest}")
+    depth = next((m for m in entries.values() if m.get("task") == "monocular_depth"), None)
+    segmentation = next((m for m in entries.values() if m.get("task") == "semantic_segmentation"), None)
+    for what, entry in ((a.extractor, extractor), ("a depth model", depth), ("a segmentation model", segmentation)):
+        if entry is None:
+            sys.exit(f"networks_side_by_side: no {what} in {manifest}")
     image = Image.open(a.image).convert("RGB")
     inputs = {
-        "extractor": network_input(image, a.extractor_size, extractor.get("size_multiple", 1)),
-        "depth": network_input(image, a.extractor_size, depth.get("size_multiple", 1), depth.get("fixed_size")),
-        "segmentation": network_input(image, a.segmentation_size, segmentation.get("size_multiple", 1)),
+        "extractor": network_input(image, extractor, a.extractor_size),
+        "depth": network_input(image, depth, a.extractor_size),
+        "segmentation": network_input(image, segmentation, a.segmentation_size),
     }
     path = lambda m: (a.models / m["file"]).resolve()
-    cores = len(__import__("os").sched_getaffinity(0))
+    cores = len(os.sched_getaffinity(0))
     print(f"{extractor['name']} {inputs['extractor'].shape[2:]}, {depth['name']} {inputs['depth'].shape[2:]}, {segmentation['name']} {inputs['segmentation'].shape[2:]}; {cores} cores; median of {a.runs}")
     print("| extractor threads, spinning | depth + segmentation threads, spinning | one after the other, s | side by side, s |")
     print("|---|---|---|---|")

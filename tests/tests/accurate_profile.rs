@@ -1,7 +1,7 @@
 //! The `accurate` profile's own parts end to end, on one R2D2 + DISK map of the synthetic
 //! scene of `localizer_synthetic`, rendered at 320x240 (R2D2's pyramid is the suite's
 //! slowest network: 12 s per 640x480 query on the 2-core machine, 3 s at 320x240; the
-//! test took 730 s at 640x480 and about 230 s at this size):
+//! test took 730 s at 640x480 and 207 s at this size):
 //! - the featuremetric refinement on R2D2's and DISK's descriptor maps;
 //! - INT8 variants: `scripts/quantize_models.py` writes r2d2's, chooses and checks the
 //!   nodes it keeps in float and records the variant in its manifest; a map built with
