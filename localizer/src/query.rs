@@ -12,6 +12,7 @@ use shared::localization::{BadInput, Localized, Localizer, LocalizerConfig, MapI
 use shared::model_runtime::ModelCatalog;
 use shared::network_cache::NetworkOutputCache;
 use shared::profile::Profile;
+use shared::retrieval::PositionPrior;
 
 /// The map, the networks and the settings a query runs with (`localizer query` and
 /// `localizer serve` alike).
@@ -51,11 +52,19 @@ pub struct PipelineArgs {
     /// kept in memory for the next queries.
     #[arg(long, default_value_t = shared::bundle::DEFAULT_CACHE_BYTES >> 20)]
     map_cache_mib: usize,
+    /// Where the queries were taken, `X,Y,R` (horizontal distance) or `X,Y,Z,R`, in the
+    /// map's frame and units: retrieval keeps the map images whose camera lies within R.
+    #[arg(long, value_name = "X,Y[,Z],R", allow_hyphen_values = true)]
+    near: Option<PositionPrior>,
 }
 
 impl PipelineArgs {
     pub fn map_path(&self) -> &Path {
         &self.map
+    }
+
+    pub fn prior(&self) -> Option<PositionPrior> {
+        self.near
     }
 }
 
@@ -156,7 +165,7 @@ pub fn run(args: QueryArgs) -> Result<()> {
     let (mut lines, mut reports, mut bad_input) = (String::new(), Vec::new(), Vec::new());
     for (name, path) in &queries {
         bar.set_message(name.clone());
-        match localizer.localize_file(name, path, &intrinsics, outputs)? {
+        match localizer.localize_file(name, path, &intrinsics, args.pipeline.near.as_ref(), outputs)? {
             Ok(Localized { report, pose, notes, .. }) => {
                 for note in notes {
                     bar.suspend(|| eprintln!("{note}"));

@@ -3,7 +3,9 @@
 //!
 //! - `POST /localize`: the image as the body (`image/*` or `application/octet-stream`),
 //!   or `multipart/form-data` with a field `image` and optional fields `camera`
-//!   (`MODEL width height params...`, used as given) and `name`. The answer is JSON
+//!   (`MODEL width height params...`, used as given), `name` and `near` (a position
+//!   prior `X,Y[,Z],R` in the map's frame, as `--near`; a raw body gives it as the header
+//!   `x-near`; without one the server's `--near`, if any, applies). The answer is JSON
 //!   ([`Answer`]). Status codes: 200 localized; 400 unreadable image or bad camera line;
 //!   413 body or decoded image too large; 415 another content type; 422 read but not
 //!   localized (the reason is in the answer); 500 a failure of the machinery (a panic
@@ -51,6 +53,7 @@ use crate::metrics::ServeMetrics;
 use crate::query::PipelineArgs;
 use shared::localization::{BadInput, Localized, Localizer, QueryOutputs, QueryReport, SccMatches};
 use shared::plan::PlanFrame;
+use shared::retrieval::PositionPrior;
 
 #[derive(Args, Debug)]
 pub struct ServeArgs {
@@ -151,6 +154,7 @@ struct Job {
     name: String,
     bytes: Bytes,
     camera: Option<shared::camera::Camera>,
+    prior: Option<PositionPrior>,
     reply: oneshot::Sender<(StatusCode, Answer)>,
 }
 
@@ -230,6 +234,7 @@ pub fn run(args: ServeArgs) -> Result<()> {
     anyhow::ensure!(args.queue >= 1, "--queue must be at least 1");
     anyhow::ensure!(args.timeout_s > 0.0 && args.timeout_s.is_finite(), "--timeout-s must be a positive number of seconds");
     let (localizer, intrinsics) = crate::query::load(&args.pipeline, None)?;
+    let default_prior = args.pipeline.prior();
     let map = &localizer.map;
     let health = serde_json::json!({
         "map": args.pipeline.map_path().display().to_string(),
@@ -245,7 +250,7 @@ pub fn run(args: ServeArgs) -> Result<()> {
     let (jobs, queue) = mpsc::channel::<Job>(args.queue);
     let board = Arc::new(Mutex::new(Board::default()));
     let worker_board = board.clone();
-    let worker = std::thread::Builder::new().name("localize".into()).spawn(move || work(localizer, intrinsics, frame, queue, &worker_board)).context("cannot start the worker thread")?;
+    let worker = std::thread::Builder::new().name("localize".into()).spawn(move || work(localizer, intrinsics, default_prior, frame, queue, &worker_board)).context("cannot start the worker thread")?;
     let state = Arc::new(AppState { jobs, board, overview, metrics: ServeMetrics::new(), health, started: Instant::now(), timeout: Duration::from_secs_f64(args.timeout_s), max_pixels: args.max_pixels });
     let app = Router::new()
         .route("/", get(page_handler))
@@ -290,7 +295,14 @@ async fn shutdown_signal() {
 
 /// The worker: one localization at a time, in arrival order. The query goes through
 /// `localizer query`'s own code (from a file, so that EXIF is read the same way).
-fn work(localizer: Localizer, given_intrinsics: BTreeMap<String, shared::camera::Camera>, frame: PlanFrame, mut queue: mpsc::Receiver<Job>, board: &Mutex<Board>) {
+fn work(
+    localizer: Localizer,
+    given_intrinsics: BTreeMap<String, shared::camera::Camera>,
+    default_prior: Option<PositionPrior>,
+    frame: PlanFrame,
+    mut queue: mpsc::Receiver<Job>,
+    board: &Mutex<Board>,
+) {
     // A folder for the queries being localized, removed when the worker stops.
     let dir = match tempfile::Builder::new().prefix("semloc-serve-").tempdir() {
         Ok(d) => d,
@@ -309,7 +321,8 @@ fn work(localizer: Localizer, given_intrinsics: BTreeMap<String, shared::camera:
             if let Some(camera) = job.camera.clone() {
                 intrinsics.insert(job.name.clone(), camera);
             }
-            let result = localizer.localize_file(&job.name, &path, &intrinsics, QueryOutputs { pictures: None, keep_matches: true });
+            let prior = job.prior.as_ref().or(default_prior.as_ref());
+            let result = localizer.localize_file(&job.name, &path, &intrinsics, prior, QueryOutputs { pictures: None, keep_matches: true });
             let _ = std::fs::remove_file(&path);
             Ok(match result? {
                 Ok(Localized { report, pose, matches: m, notes }) => {
@@ -377,15 +390,16 @@ fn now() -> String {
 /// name once it is queued.
 async fn localize_inner(state: &AppState, request: Request, wait: bool) -> (StatusCode, Answer) {
     let content_type = request.headers().get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").to_ascii_lowercase();
-    let name_header = request.headers().get("x-image-name").and_then(|v| v.to_str().ok()).map(str::to_string);
-    let (bytes, camera_line, name) = if content_type.starts_with("multipart/form-data") {
+    let header_text = |headers: &HeaderMap, name: &str| headers.get(name).and_then(|v| v.to_str().ok()).map(str::to_string);
+    let (name_header, near_header) = (header_text(request.headers(), "x-image-name"), header_text(request.headers(), "x-near"));
+    let Upload { image: bytes, camera: camera_line, name, near } = if content_type.starts_with("multipart/form-data") {
         match read_multipart(request).await {
             Ok(parts) => parts,
             Err(e) => return e,
         }
     } else if content_type.starts_with("image/") || content_type.starts_with("application/octet-stream") {
         match Bytes::from_request(request, &()).await {
-            Ok(b) => (b, None, name_header),
+            Ok(b) => Upload { image: b, camera: None, name: name_header, near: near_header },
             Err(e) => return body_error(e.status(), e.body_text()),
         }
     } else {
@@ -413,13 +427,20 @@ async fn localize_inner(state: &AppState, request: Request, wait: bool) -> (Stat
         }
         None => None,
     };
+    let prior = match near.as_deref().map(str::trim).filter(|l| !l.is_empty()) {
+        Some(text) => match text.parse::<PositionPrior>() {
+            Ok(p) => Some(p),
+            Err(why) => return (StatusCode::BAD_REQUEST, Answer::refused(&name, why.to_string())),
+        },
+        None => None,
+    };
     let (reply, answer) = oneshot::channel();
     let id = {
         // Queued under the board's lock, so that the board's order is the queue's and the
         // worker cannot start the request before the board knows it.
         let mut board = lock(&state.board);
         let id = board.next_id;
-        match state.jobs.try_send(Job { id, name: name.clone(), bytes, camera, reply }) {
+        match state.jobs.try_send(Job { id, name: name.clone(), bytes, camera, prior, reply }) {
             Ok(()) => {}
             Err(mpsc::error::TrySendError::Full(_)) => return (StatusCode::SERVICE_UNAVAILABLE, Answer::refused(&name, "the queue is full: try again shortly".into())),
             Err(mpsc::error::TrySendError::Closed(_)) => return (StatusCode::SERVICE_UNAVAILABLE, Answer::refused(&name, "the server is shutting down".into())),
@@ -517,10 +538,18 @@ fn body_error(status: StatusCode, text: String) -> (StatusCode, Answer) {
     (status, Answer::refused("", why))
 }
 
-/// The fields `image`, `camera` and `name` of a multipart body.
-async fn read_multipart(request: Request) -> std::result::Result<(Bytes, Option<String>, Option<String>), (StatusCode, Answer)> {
+/// What a request sends: the image, and optionally its camera line, name and position prior.
+struct Upload {
+    image: Bytes,
+    camera: Option<String>,
+    name: Option<String>,
+    near: Option<String>,
+}
+
+/// The fields `image`, `camera`, `name` and `near` of a multipart body.
+async fn read_multipart(request: Request) -> std::result::Result<Upload, (StatusCode, Answer)> {
     let mut multipart = Multipart::from_request(request, &()).await.map_err(|e| body_error(e.status(), e.body_text()))?;
-    let (mut image, mut camera, mut name) = (None, None, None);
+    let (mut image, mut camera, mut name, mut near) = (None, None, None, None);
     loop {
         let field = match multipart.next_field().await {
             Ok(Some(f)) => f,
@@ -539,11 +568,12 @@ async fn read_multipart(request: Request) -> std::result::Result<(Bytes, Option<
             }
             "camera" => camera = Some(String::from_utf8_lossy(&data).into_owned()),
             "name" => name = Some(String::from_utf8_lossy(&data).into_owned()),
-            other => return Err((StatusCode::BAD_REQUEST, Answer::refused("", format!("unknown multipart field '{other}': send `image`, and optionally `camera` and `name`")))),
+            "near" => near = Some(String::from_utf8_lossy(&data).into_owned()),
+            other => return Err((StatusCode::BAD_REQUEST, Answer::refused("", format!("unknown multipart field '{other}': send `image`, and optionally `camera`, `name` and `near`")))),
         }
     }
     let image = image.ok_or_else(|| (StatusCode::BAD_REQUEST, Answer::refused("", "the multipart body has no field `image`".into())))?;
-    Ok((image, camera, name))
+    Ok(Upload { image, camera, name, near })
 }
 
 async fn health_handler(State(state): State<Arc<AppState>>, _headers: HeaderMap) -> Response {

@@ -148,14 +148,80 @@ pub fn top_k_cosine(query: &[f32], database: &[f32], k: usize) -> Vec<(usize, f3
     if dim == 0 {
         return Vec::new();
     }
-    let mut scored: Vec<(usize, f32)> = database
-        .chunks_exact(dim)
-        .enumerate()
-        .map(|(i, row)| (i, row.iter().zip(query).map(|(a, b)| a * b).sum()))
-        .collect();
+    best_k(database.chunks_exact(dim).enumerate().map(|(i, row)| (i, dot(row, query))).collect(), k)
+}
+
+/// [`top_k_cosine`] among the database rows `rows` only (a position prior's images).
+pub fn top_k_cosine_among(query: &[f32], database: &[f32], rows: &[usize], k: usize) -> Vec<(usize, f32)> {
+    let dim = query.len();
+    if dim == 0 {
+        return Vec::new();
+    }
+    best_k(rows.iter().filter_map(|&i| Some((i, dot(database.get(i * dim..(i + 1) * dim)?, query)))).collect(), k)
+}
+
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+/// The `k` highest scores, ties by index.
+fn best_k(mut scored: Vec<(usize, f32)>, k: usize) -> Vec<(usize, f32)> {
     scored.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
     scored.truncate(k);
     scored
+}
+
+/// Where a query is known to have been taken, in the map's frame (`--near X,Y[,Z],R`):
+/// retrieval keeps only the database images whose camera centre lies within `radius` of
+/// `centre`. Given as X,Y,R the distance is horizontal, in the map's X-Y plane (the
+/// ground of a georeferenced east-north-up frame); given as X,Y,Z,R it is in 3D.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub struct PositionPrior {
+    pub centre: [f64; 3],
+    pub radius: f64,
+    /// Only X and Y were given: Z is ignored.
+    pub horizontal: bool,
+}
+
+impl PositionPrior {
+    /// Whether a camera centre lies within the prior.
+    pub fn contains(&self, point: [f64; 3]) -> bool {
+        let axes = if self.horizontal { 2 } else { 3 };
+        (0..axes).map(|k| (point[k] - self.centre[k]).powi(2)).sum::<f64>() <= self.radius * self.radius
+    }
+}
+
+impl std::fmt::Display for PositionPrior {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let [x, y, z] = self.centre;
+        if self.horizontal {
+            write!(f, "{x},{y},{}", self.radius)
+        } else {
+            write!(f, "{x},{y},{z},{}", self.radius)
+        }
+    }
+}
+
+impl std::str::FromStr for PositionPrior {
+    type Err = Error;
+
+    /// `X,Y,R` or `X,Y,Z,R`, in the map's units.
+    fn from_str(text: &str) -> Result<Self> {
+        let bad = |why: &str| Error::Invalid(format!("position prior '{text}': {why}; give X,Y,R or X,Y,Z,R in the map's frame and units (e.g. 12.5,-3,20)"));
+        let values: Vec<f64> = text.split(',').map(|v| v.trim().parse::<f64>()).collect::<std::result::Result<_, _>>().map_err(|_| bad("not a list of numbers"))?;
+        if values.iter().any(|v| !v.is_finite()) {
+            return Err(bad("a value is not finite"));
+        }
+        let (centre, radius, horizontal) = match values[..] {
+            [x, y, r] => ([x, y, 0.0], r, true),
+            [x, y, z, r] => ([x, y, z], r, false),
+            _ => return Err(bad(&format!("{} values", values.len()))),
+        };
+        if radius <= 0.0 {
+            return Err(bad("the radius must be positive"));
+        }
+        Ok(PositionPrior { centre, radius, horizontal })
+    }
 }
 
 /// Every unordered pair of `n` images.
@@ -217,6 +283,26 @@ mod tests {
         assert_eq!(exhaustive_pairs(3), vec![(0, 1), (0, 2), (1, 2)]);
         let d = vec![vec![1.0, 0.0], vec![0.9, 0.436], vec![0.0, 1.0], vec![0.1, 0.995]];
         assert_eq!(retrieval_pairs(&d, 1), vec![(0, 1), (2, 3)]);
+    }
+
+    #[test]
+    fn top_k_among_scores_only_the_rows_given() {
+        let db = [1.0, 0.0, 0.0, 1.0, 0.6, 0.8];
+        let r = top_k_cosine_among(&[0.0, 1.0], &db, &[0, 2, 7], 5);
+        assert_eq!(r.iter().map(|x| x.0).collect::<Vec<_>>(), vec![2, 0]);
+        assert!(top_k_cosine_among(&[0.0, 1.0], &db, &[], 5).is_empty());
+    }
+
+    #[test]
+    fn position_prior_parses_and_measures_horizontally_or_in_3d() {
+        let flat: PositionPrior = "10, -2, 5".parse().unwrap();
+        assert!(flat.horizontal && flat.contains([13.0, 2.0, 100.0]) && !flat.contains([14.0, 2.0, 0.0]));
+        let full: PositionPrior = "10,-2,1,5".parse().unwrap();
+        assert!(!full.horizontal && full.contains([13.0, 2.0, 1.0]) && !full.contains([13.0, 2.0, 3.0]));
+        assert_eq!(full.to_string().parse::<PositionPrior>().unwrap(), full);
+        for bad in ["1,2", "1,2,3,4,5", "a,b,c", "1,2,0", "1,2,-3", "1,2,inf"] {
+            assert!(bad.parse::<PositionPrior>().is_err(), "{bad}");
+        }
     }
 
     #[test]

@@ -19,11 +19,19 @@ use std::time::Instant;
 use shared::geometry::read_poses;
 
 fn multipart(image: &[u8], camera: &str) -> (String, Vec<u8>) {
+    multipart_fields(image, &[("camera", camera)])
+}
+
+/// A multipart body of the field `image` and the text fields given.
+fn multipart_fields(image: &[u8], fields: &[(&str, &str)]) -> (String, Vec<u8>) {
     let boundary = "semlocboundary7f3a";
     let mut body = Vec::new();
     body.extend_from_slice(format!("--{boundary}\r\nContent-Disposition: form-data; name=\"image\"; filename=\"query.png\"\r\nContent-Type: image/png\r\n\r\n").as_bytes());
     body.extend_from_slice(image);
-    body.extend_from_slice(format!("\r\n--{boundary}\r\nContent-Disposition: form-data; name=\"camera\"\r\n\r\n{camera}\r\n--{boundary}--\r\n").as_bytes());
+    for (name, value) in fields {
+        body.extend_from_slice(format!("\r\n--{boundary}\r\nContent-Disposition: form-data; name=\"{name}\"\r\n\r\n{value}").as_bytes());
+    }
+    body.extend_from_slice(format!("\r\n--{boundary}--\r\n").as_bytes());
     (format!("multipart/form-data; boundary={boundary}"), body)
 }
 
@@ -82,6 +90,7 @@ fn the_server_answers_as_localizer_query_under_load_and_bad_input() {
     image::RgbImage::new(1, 1).write_to(&mut std::io::Cursor::new(&mut one_pixel), image::ImageFormat::Png).unwrap();
     let random: Vec<u8> = (0..4096u32).map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8).collect();
     let (multipart_type, bad_camera) = multipart(&queries[0].1, "PINHOLE 640 480 576 576 320");
+    let (_, bad_prior) = multipart_fields(&queries[0].1, &[("near", "1,2")]);
     // (kind, content type, body, the words the message must contain)
     let bad: Vec<(&str, &str, Vec<u8>, &str)> = vec![
         ("empty body", "image/png", Vec::new(), "empty body"),
@@ -92,6 +101,7 @@ fn the_server_answers_as_localizer_query_under_load_and_bad_input() {
         ("1x1 image", "image/png", one_pixel, "1x1"),
         ("wrong content type", "text/plain", queries[0].1.clone(), "content type text/plain"),
         ("camera with 3 of 4 parameters", &multipart_type, bad_camera, "PINHOLE takes 4 parameters"),
+        ("position prior of 2 values", &multipart_type, bad_prior, "X,Y,R or X,Y,Z,R"),
     ];
 
     let server = Server::start(&map, Some(&intrinsics), "8");
@@ -185,6 +195,10 @@ fn the_server_answers_as_localizer_query_under_load_and_bad_input() {
     assert_eq!(status, 200, "{metrics}");
     check_metrics(&metrics, &histogram, sequential.len());
     assert!(rss_end as f64 <= 1.10 * rss_10 as f64, "resident memory grew from {rss_10} KiB to {rss_end} KiB");
+    // A position prior a kilometre from every map camera: read, not localized, and why.
+    let (content_type, far) = multipart_fields(&queries[0].1, &[("near", "1000,1000,5")]);
+    let (status, body) = request(&address, "POST", "/localize", Some(&content_type), None, &far);
+    assert!(status == 422 && body.contains("position prior"), "{status}: {body}");
     drop(server);
 
     // A queue of one: of four simultaneous good queries, one is localized while one

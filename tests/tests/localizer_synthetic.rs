@@ -244,6 +244,8 @@ fn synthetic_queries_are_localized_within_a_quarter_metre_and_two_degrees() {
     assert_eq!(localized.len(), entries.iter().filter(|q| q["localized"] == true).count(), "{rc}");
     assert!(localized.iter().all(|q| q["networks_cached"] == true), "{rc}");
 
+    position_prior_keeps_retrieval_to_the_images_within_it(&scene, &map, &dir.path().join("query_cache.sqlite"));
+
     // The featuremetric refinement reads descriptor maps, which ALIKED does not give:
     // asked for, it is refused by name instead of doing nothing.
     let o = run(
@@ -265,4 +267,46 @@ fn synthetic_queries_are_localized_within_a_quarter_metre_and_two_degrees() {
     std::fs::write(&truncated, &bytes[..bytes.len() / 3]).unwrap();
     let o = run("localizer", &["query", "--map", s(&truncated), "--images", s(&queries), "--out", s(&dir.path().join("p3.txt")), "--models", s(&project_models())]);
     assert!(!o.status.success() && stderr(&o).contains("truncated.db"), "{}", stderr(&o));
+}
+
+/// `--near`: retrieval chooses among the map images whose camera lies within the prior,
+/// a prior with none in it fails the query with the reason, and a malformed one is refused.
+fn position_prior_keeps_retrieval_to_the_images_within_it(scene: &Path, map: &Path, cache: &Path) {
+    let truth = shared::geometry::read_poses(&scene.join("queries_poses.txt")).unwrap()["query_000.png"].center();
+    let mapping = shared::geometry::read_poses(&scene.join("mapping_poses.txt")).unwrap();
+    let mut distances: Vec<(f64, String)> = mapping.iter().map(|(n, p)| ((p.center() - truth).norm(), n.clone())).collect();
+    distances.sort_by(|a, b| a.0.total_cmp(&b.0));
+    // A radius that takes the nearest half of the map's cameras.
+    let radius = (distances[distances.len() / 2 - 1].0 + distances[distances.len() / 2].0) / 2.0;
+    let within: Vec<&String> = distances.iter().filter(|(d, _)| *d <= radius).map(|(_, n)| n).collect();
+    let near = format!("{},{},{},{radius}", truth.x, truth.y, truth.z);
+    let query = scene.join("queries/query_000.png");
+    let (poses, report) = (scene.join("prior_poses.txt"), scene.join("prior_report.json"));
+    let intrinsics = scene.join("queries_intrinsics.txt");
+    let args = |near: &str| -> Vec<String> {
+        ["query", "--map", s(map), "--images", s(&query), "--out", s(&poses), "--report", s(&report), "--intrinsics", s(&intrinsics), "--models", s(&project_models()), "--cache", s(cache), "--quiet", "--near", near]
+            .iter()
+            .map(|a| a.to_string())
+            .collect()
+    };
+    let o = run("localizer", &args(&near).iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(o.status.success(), "{}", stderr(&o));
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    let q = &r[0];
+    assert_eq!(q["localized"], true, "{q}");
+    assert_eq!(q["prior"]["images_within"].as_u64().unwrap() as usize, within.len(), "{q}");
+    assert_eq!(q["prior"]["horizontal"], false, "{q}");
+    let candidates = q["candidates"].as_array().unwrap();
+    assert!(!candidates.is_empty() && candidates.iter().all(|c| within.iter().any(|n| **n == c["image"].as_str().unwrap())), "a candidate outside the prior: {q}");
+
+    // A prior a kilometre away holds no map camera: not localized, and why.
+    let o = run("localizer", &args(&format!("{},{},{radius}", truth.x + 1000.0, truth.y)).iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(o.status.success(), "{}", stderr(&o));
+    let r: serde_json::Value = serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    assert_eq!(r[0]["localized"], false);
+    assert!(r[0]["failure"].as_str().unwrap().contains("position prior") && r[0]["prior"]["images_within"] == 0, "{}", r[0]);
+    assert!(std::fs::read_to_string(&poses).unwrap().is_empty());
+
+    let o = run("localizer", &args("1,2").iter().map(String::as_str).collect::<Vec<_>>());
+    assert!(!o.status.success() && stderr(&o).contains("X,Y,R or X,Y,Z,R"), "{}", stderr(&o));
 }

@@ -10,6 +10,7 @@ use crate::camera::{Camera, IntrinsicsSource};
 use crate::geometry::Pose;
 use crate::model_runtime::{sha256_hex, ModelCatalog};
 use crate::network_cache::NetworkOutputCache;
+use crate::retrieval::PositionPrior;
 use crate::{Error, Result};
 
 /// Everything a query runs with, loaded once.
@@ -69,9 +70,17 @@ impl Localizer {
     }
 
     /// Localizes the query file `path`, named `name` (`intrinsics` by name, else its
-    /// EXIF, else the map's camera of that name, else a default focal). An error is a
-    /// failure of the machinery (a network, the cache), which ends a command.
-    pub fn localize_file(&self, name: &str, path: &Path, intrinsics: &BTreeMap<String, Camera>, outputs: QueryOutputs<'_>) -> Result<std::result::Result<Localized, BadInput>> {
+    /// EXIF, else the map's camera of that name, else a default focal), retrieving among
+    /// the map images within `prior` when one is given. An error is a failure of the
+    /// machinery (a network, the cache), which ends a command.
+    pub fn localize_file(
+        &self,
+        name: &str,
+        path: &Path,
+        intrinsics: &BTreeMap<String, Camera>,
+        prior: Option<&PositionPrior>,
+        outputs: QueryOutputs<'_>,
+    ) -> Result<std::result::Result<Localized, BadInput>> {
         let decode_started = std::time::Instant::now();
         let read = std::fs::read(path).map_err(|e| e.to_string()).and_then(|bytes| Ok((crate::image::decode_rgb(&bytes)?, bytes)));
         let decode_ms = decode_started.elapsed().as_secs_f64() * 1e3;
@@ -85,7 +94,7 @@ impl Localizer {
         };
         // The cache key is the file's content, as the mapper's.
         let sha256 = self.models.cache.is_some().then(|| sha256_hex(&bytes));
-        let query = QueryImage { name, image: &image, sha256 };
+        let query = QueryImage { name, image: &image, sha256, prior };
         let given = matches!(source, IntrinsicsSource::File | IntrinsicsSource::Map);
         let (mut report, pose, details) =
             localize(&self.map, &self.models, &self.config, &self.disabled, &query, &camera, given).map_err(|e| e.context(&format!("cannot localize {}", path.display())))?;

@@ -45,7 +45,7 @@ use crate::bundle::{FeatureStore, MapCatalog, OpenedMap};
 use crate::camera::Camera;
 use crate::features::featuremetric;
 use crate::geometry::Pose;
-use crate::retrieval::VladCodebook;
+use crate::retrieval::{PositionPrior, VladCodebook};
 use crate::Result;
 
 pub use config::{LocalizerConfig, Stage};
@@ -65,6 +65,8 @@ pub struct MapIndex {
     pub(crate) codebook: Option<VladCodebook>,
     /// The global descriptors, one row per image (zeros for an image without one).
     pub(crate) global_matrix: Vec<f32>,
+    /// Each image's camera centre in the map's frame (none for an unregistered image).
+    camera_centres: Vec<Option<[f64; 3]>>,
     /// Median camera-to-point distance: the unit of pose clustering distances.
     pub scene_scale: f64,
     /// The row count of every table of the bundle.
@@ -85,7 +87,13 @@ impl MapIndex {
                 global_matrix.extend(std::iter::repeat_n(0.0, dim));
             }
         }
-        Ok(MapIndex { catalog, features, codebook, global_matrix, scene_scale, table_rows })
+        let camera_centres = catalog.images.iter().map(|im| im.pose.as_ref().map(|p| p.center().into())).collect();
+        Ok(MapIndex { catalog, features, codebook, global_matrix, camera_centres, scene_scale, table_rows })
+    }
+
+    /// The images whose camera centre lies within `prior`, in index order.
+    pub fn images_within(&self, prior: &PositionPrior) -> Vec<usize> {
+        self.camera_centres.iter().enumerate().filter(|(_, c)| c.is_some_and(|c| prior.contains(c))).map(|(i, _)| i).collect()
     }
 }
 
@@ -109,7 +117,15 @@ pub fn localize(
     let outputs = networks::run_networks(models, query, on(Stage::Dcv), &mut report)?;
 
     let t = Instant::now();
-    let retrieved = candidates::retrieve(map, &outputs, config.top_k)?;
+    let within = query.prior.map(|prior| map.images_within(prior));
+    if let (Some(prior), Some(images)) = (query.prior, &within) {
+        report.prior = Some(report::PriorReport { near: prior.to_string(), horizontal: prior.horizontal, images_within: images.len() });
+        if images.is_empty() {
+            report.failure = Some(format!("no map image has its camera within the position prior {prior} (X,Y[,Z],R in the map's frame): widen its radius or check its frame"));
+            return Ok((report, None, QueryDetails::default()));
+        }
+    }
+    let retrieved = candidates::retrieve(map, &outputs, config.top_k, within.as_deref())?;
     report.timings_ms.insert("retrieval".into(), outputs.global_ms + ms(t));
 
     let t = Instant::now();

@@ -160,6 +160,8 @@ pub struct QueryImage<'a> {
     pub image: &'a RgbImage,
     /// SHA-256 of the image file, the key of [`QueryModels::cache`] (no caching without it).
     pub sha256: Option<String>,
+    /// Where the query is known to have been taken: retrieval keeps the images within it.
+    pub prior: Option<&'a crate::retrieval::PositionPrior>,
 }
 
 /// What the networks say about a query.

@@ -94,6 +94,19 @@ pub struct QueryReport {
     pub extractors: Vec<String>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub extractor_note: Option<String>,
+    /// The position prior retrieval kept to, when one was given.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub prior: Option<PriorReport>,
+}
+
+/// A position prior and what it left to retrieval.
+#[derive(Clone, Debug, Default, Serialize)]
+pub struct PriorReport {
+    /// As given: `X,Y,R` (horizontal) or `X,Y,Z,R`, in the map's frame.
+    pub near: String,
+    pub horizontal: bool,
+    /// Map images with their camera within it: retrieval chose among these.
+    pub images_within: usize,
 }
 
 /// SCC's and DCV's rules for this map, with the statistics behind them.

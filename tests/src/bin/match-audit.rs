@@ -93,7 +93,7 @@ fn audit_query(map: &MapIndex, models: &QueryModels, query: &QueryImage, camera:
     let depth_rules = DepthRules::for_map(&bundle.network_calibration, config.depth_rules, config);
     let mut report = QueryReport::default();
     let outputs = networks::run_networks(models, query, true, &mut report)?;
-    let retrieved = candidates::retrieve(map, &outputs, config.top_k)?;
+    let retrieved = candidates::retrieve(map, &outputs, config.top_k, None)?;
     let matched = candidates::match_candidates(map, models, &outputs, &retrieved, outputs.features.len(), config)?;
     let kept = candidates::rank_candidates(&matched, true, config);
     let scale = shared::image::resize_factor(camera.width, camera.height, bundle.config.max_image_size);
@@ -163,7 +163,7 @@ fn run() -> Result<()> {
         let bytes = std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
         let image = shared::image::decode_rgb(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
         let (camera, _) = shared::localization::query_camera(&map.catalog, &name, &path, image.width(), image.height(), &intrinsics)?;
-        let query = QueryImage { name: &name, image: &image, sha256: Some(sha256_hex(&bytes)) };
+        let query = QueryImage { name: &name, image: &image, sha256: Some(sha256_hex(&bytes)), prior: None };
         let a = audit_query(&map, &models, &query, &camera, pose, args.threshold_px, &config)?;
         println!("| {name} | {} | {} | {} | {} | {} |", a.scc_dynamic, a.scc_mismatch, a.scc_kept, a.dcv_flagged, a.dcv_removed);
         for (t, x) in [(&mut total.scc_dynamic, a.scc_dynamic), (&mut total.scc_mismatch, a.scc_mismatch), (&mut total.scc_kept, a.scc_kept), (&mut total.dcv_flagged, a.dcv_flagged), (&mut total.dcv_removed, a.dcv_removed)] {
