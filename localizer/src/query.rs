@@ -11,6 +11,7 @@ use shared::geometry::format_pose_line;
 use shared::localization::{BadInput, Localized, Localizer, LocalizerConfig, MapIndex, QueryOutputs, QueryReport, Stage};
 use shared::model_runtime::ModelCatalog;
 use shared::network_cache::NetworkOutputCache;
+use shared::bundle::Retrieval;
 use shared::profile::Profile;
 use shared::retrieval::PositionPrior;
 
@@ -56,6 +57,34 @@ pub struct PipelineArgs {
     /// map's frame and units: retrieval keeps the map images whose camera lies within R.
     #[arg(long, value_name = "X,Y[,Z],R", allow_hyphen_values = true)]
     near: Option<PositionPrior>,
+    /// How retrieval searches the map's global descriptors: `exact` (all of them, held in
+    /// memory), `codes` (their sign codes shortlist `retrieval_shortlist` images, whose
+    /// descriptors are read and ranked; needs a map that stores the codes), or `auto`:
+    /// codes for maps of at least 10,000 images (docs/city-scale.md).
+    #[arg(long, value_enum, default_value_t = RetrievalArg::Auto)]
+    retrieval: RetrievalArg,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum RetrievalArg {
+    Auto,
+    Exact,
+    Codes,
+}
+
+/// The map size from which `--retrieval auto` retrieves by codes: there brute force holds
+/// 160-320 MiB of descriptors and takes 40-120 ms a query, the codes a thirtieth of the
+/// memory and 10-20 ms, finding 0.99 of what brute force finds (docs/city-scale.md).
+const CODES_FROM_IMAGES: usize = 10_000;
+
+impl RetrievalArg {
+    fn mode(self) -> Retrieval {
+        match self {
+            RetrievalArg::Auto => Retrieval::Codes { min_images: CODES_FROM_IMAGES },
+            RetrievalArg::Exact => Retrieval::Exact,
+            RetrievalArg::Codes => Retrieval::Codes { min_images: 0 },
+        }
+    }
 }
 
 impl PipelineArgs {
@@ -138,7 +167,10 @@ fn configuration(args: &PipelineArgs) -> Result<LocalizerConfig> {
 pub fn load(args: &PipelineArgs, cache: Option<NetworkOutputCache>) -> Result<(Localizer, BTreeMap<String, Camera>)> {
     let disabled: BTreeSet<Stage> = args.disable.iter().copied().collect();
     let config = configuration(args)?;
-    let map = MapIndex::open(&args.map)?;
+    let map = MapIndex::open(&args.map, args.retrieval.mode())?;
+    if args.retrieval == RetrievalArg::Codes && map.catalog.retrieval_codes.is_none() {
+        bail!("--retrieval codes: the map {} stores no retrieval codes (maps built before they existed, or whose global descriptors are not a multiple of 64 long); rebuild it, or use --retrieval exact", args.map.display());
+    }
     map.features.set_cache_budget(args.map_cache_mib << 20);
     let held: Vec<&str> = map.catalog.extractors.iter().map(|e| e.name.as_str()).collect();
     if let Some(missing) = args.features.iter().find(|f| !held.contains(&f.as_str())) {

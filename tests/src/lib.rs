@@ -2,6 +2,7 @@
 //! that `bench-report` and the MMA benchmark draw (the pipeline library does not link
 //! plotters; only this crate does), and where `../shared` is.
 
+pub mod graph_index;
 pub mod plot;
 mod shared_dir;
 

@@ -14,9 +14,9 @@ use std::path::Path;
 /// Mutations of each kind, each on a fresh copy of the bundle.
 const MUTATIONS_PER_KIND: usize = 12;
 
-const TABLES: [&str; 11] = ["metadata", "labels", "cameras", "extractors", "images", "keypoints", "descriptors", "points3d", "observations", "global_descriptors", "codebook"];
+const TABLES: [&str; 12] = ["metadata", "labels", "cameras", "extractors", "images", "keypoints", "descriptors", "points3d", "observations", "global_descriptors", "codebook", "retrieval_codes"];
 
-const BLOB_COLUMNS: [(&str, &str); 10] = [
+const BLOB_COLUMNS: [(&str, &str); 11] = [
     ("cameras", "params"),
     ("keypoints", "xy"),
     ("keypoints", "scale"),
@@ -27,9 +27,10 @@ const BLOB_COLUMNS: [(&str, &str); 10] = [
     ("global_descriptors", "data"),
     ("codebook", "data"),
     ("codebook", "data"),
+    ("retrieval_codes", "data"),
 ];
 
-const ID_COLUMNS: [(&str, &str); 15] = [
+const ID_COLUMNS: [(&str, &str); 16] = [
     ("labels", "label_id"),
     ("cameras", "camera_id"),
     ("extractors", "extractor_id"),
@@ -45,6 +46,7 @@ const ID_COLUMNS: [(&str, &str); 15] = [
     ("observations", "extractor_id"),
     ("observations", "keypoint_index"),
     ("global_descriptors", "image_id"),
+    ("retrieval_codes", "image_id"),
 ];
 
 /// A small real bundle (the synthetic scene at its surveyed poses, `classic` features,

@@ -245,6 +245,7 @@ fn synthetic_queries_are_localized_within_a_quarter_metre_and_two_degrees() {
     assert!(localized.iter().all(|q| q["networks_cached"] == true), "{rc}");
 
     position_prior_keeps_retrieval_to_the_images_within_it(&scene, &map, &dir.path().join("query_cache.sqlite"));
+    retrieval_by_codes_finds_what_brute_force_finds(&scene, &map, &dir.path().join("query_cache.sqlite"));
 
     // The featuremetric refinement reads descriptor maps, which ALIKED does not give:
     // asked for, it is refused by name instead of doing nothing.
@@ -309,4 +310,33 @@ fn position_prior_keeps_retrieval_to_the_images_within_it(scene: &Path, map: &Pa
 
     let o = run("localizer", &args("1,2").iter().map(String::as_str).collect::<Vec<_>>());
     assert!(!o.status.success() && stderr(&o).contains("X,Y,R or X,Y,Z,R"), "{}", stderr(&o));
+}
+
+/// `--retrieval codes`: the bundle stores each global descriptor's sign codes, and a
+/// query retrieving by them (shortlist, then the shortlisted descriptors read and ranked)
+/// gives the poses brute force gives; damaged codes are refused by table and row.
+fn retrieval_by_codes_finds_what_brute_force_finds(scene: &Path, map: &Path, cache: &Path) {
+    let db = rusqlite::Connection::open(map).unwrap();
+    let count = |table: &str| db.query_row(&format!("SELECT COUNT(*) FROM {table}"), [], |r| r.get::<_, i64>(0)).unwrap();
+    assert!(count("retrieval_codes") > 0 && count("retrieval_codes") == count("images"), "one code per image");
+    drop(db);
+    let query = |mode: &str, map: &Path, out: &Path| {
+        let o = run(
+            "localizer",
+            &["query", "--map", s(map), "--images", s(&scene.join("queries")), "--out", s(out), "--intrinsics", s(&scene.join("queries_intrinsics.txt")), "--models", s(&project_models()), "--cache", s(cache), "--quiet", "--retrieval", mode],
+        );
+        (o.status.success(), stderr(&o))
+    };
+    let (exact, codes) = (scene.join("exact_poses.txt"), scene.join("codes_poses.txt"));
+    assert!(query("exact", map, &exact).0 && query("codes", map, &codes).0);
+    let exact = std::fs::read_to_string(&exact).unwrap();
+    assert!(!exact.is_empty() && exact == std::fs::read_to_string(&codes).unwrap());
+
+    let damaged = scene.join("damaged_codes.db");
+    std::fs::copy(map, &damaged).unwrap();
+    let db = rusqlite::Connection::open(&damaged).unwrap();
+    db.execute("UPDATE retrieval_codes SET data = x'00' WHERE image_id = 1", []).unwrap();
+    drop(db);
+    let (ok, e) = query("codes", &damaged, &scene.join("damaged_poses.txt"));
+    assert!(!ok && e.contains("retrieval_codes") && e.contains("image 1") && e.contains("damaged_codes.db"), "{e}");
 }

@@ -15,6 +15,7 @@
 //! | `observations` | `point_id`, `image_id`, `extractor_id`, `keypoint_index`: the 2D-3D relations of SfM |
 //! | `global_descriptors` | `image_id` INTEGER PRIMARY KEY, `data` (f32 blob, L2-normalised) |
 //! | `codebook` | `kind` TEXT PRIMARY KEY, `rows`, `dim`, `extractor` , `data` (f32 blob): the VLAD centroids |
+//! | `retrieval_codes` | `image_id` INTEGER PRIMARY KEY, `data` (u64 blob): each global descriptor's signs, 64 to a word ([`crate::retrieval::index::sign_words`]), which a large map's queries scan instead of the descriptors; written when the descriptors' length is a multiple of 64 (absent in bundles written before it existed) |
 //!
 //! Bundles are written to a temporary file beside the target and renamed into place when
 //! complete, so an interrupted write never leaves a partial bundle or damages an old one.
@@ -50,6 +51,15 @@ mod write;
 pub use store::{BulkStatistics, FeatureStore, ImageData, OpenedMap, DEFAULT_CACHE_BYTES};
 
 pub const SCHEMA_VERSION: u32 = 4;
+
+/// How a map opened for queries retrieves: by its global descriptors held in memory, or,
+/// for a map of at least `min_images` images that stores them, by the descriptors' sign
+/// codes, the descriptors themselves read for each query's shortlist only.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Retrieval {
+    Exact,
+    Codes { min_images: usize },
+}
 
 /// How the map was built (the `config` metadata): what the localizer must do the same way.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -327,8 +337,11 @@ pub struct MapCatalog {
     pub images: Vec<MapImage>,
     pub global_descriptor_kind: String,
     pub global_descriptor_dim: usize,
-    /// One row per image.
+    /// One row per image; empty when the map was opened to retrieve by its codes.
     pub global_descriptors: Vec<Vec<f32>>,
+    /// The descriptors' sign codes, when the map was opened to retrieve by them
+    /// ([`MapCatalog::open_with`]); the descriptors are then read for the shortlist only.
+    pub retrieval_codes: Option<crate::retrieval::index::SignCodes>,
     pub codebook: Option<Codebook>,
     /// What the map measured of its networks (SCC and DCV decide with it).
     pub network_calibration: NetworkCalibration,
@@ -391,6 +404,12 @@ impl MapBundle {
         median_camera_distance(samples.filter_map(|o| Some((self.images.get(o.image as usize)?.pose?, self.points.get(o.point_id as usize)?.xyz))))
     }
 
+    /// Whether the bundle writes the sign codes of its global descriptors (they pack 64
+    /// components to a word).
+    fn has_retrieval_codes(&self) -> bool {
+        self.global_descriptor_dim > 0 && self.global_descriptor_dim.is_multiple_of(64)
+    }
+
     /// The row count of each table this bundle writes (the `table_rows` metadata).
     fn table_rows(&self) -> BTreeMap<String, usize> {
         let per_image = self.images.len() * self.extractors.len();
@@ -405,6 +424,7 @@ impl MapBundle {
             ("observations", self.observations.len()),
             ("global_descriptors", self.global_descriptors.iter().filter(|g| !g.is_empty()).count()),
             ("codebook", self.codebook.is_some() as usize),
+            ("retrieval_codes", if self.has_retrieval_codes() { self.global_descriptors.iter().filter(|g| !g.is_empty()).count() } else { 0 }),
         ]
         .into_iter()
         .map(|(t, n)| (t.to_string(), n))

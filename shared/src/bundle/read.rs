@@ -14,11 +14,12 @@ use rusqlite::types::FromSql;
 use rusqlite::{Connection, OpenFlags, OptionalExtension, Row};
 
 use crate::network_calibration::NetworkCalibration;
-use super::{BuildConfig, Codebook, ExtractorRecord, ImageFeatures, MapBundle, MapCatalog, MapImage, MapPoint, ModelRecord, Observation, SCHEMA_VERSION};
+use super::{Retrieval, BuildConfig, Codebook, ExtractorRecord, ImageFeatures, MapBundle, MapCatalog, MapImage, MapPoint, ModelRecord, Observation, SCHEMA_VERSION};
 use crate::blob;
 use crate::camera::{Camera, CameraModel, IntrinsicsSource};
 use crate::features::{FeatureSet, Keypoint};
 use crate::geometry::Pose;
+use crate::retrieval::index::SignCodes;
 use crate::semantics::{LabelSet, UNLABELED};
 use crate::{Error, Result};
 
@@ -26,7 +27,7 @@ use crate::{Error, Result};
 const METADATA_KEYS: [&str; 8] = ["schema_version", "tool_version", "created_at", "config", "models", "global_descriptor_kind", "table_rows", "network_calibration"];
 
 /// The tables the catalog is read from (whole, at open, with their row counts checked).
-const CATALOG_TABLES: [&str; 6] = ["labels", "cameras", "extractors", "images", "global_descriptors", "codebook"];
+const CATALOG_TABLES: [&str; 7] = ["labels", "cameras", "extractors", "images", "global_descriptors", "codebook", "retrieval_codes"];
 
 /// The columns of a 3D point, in the order [`Reader::point_from_row`] reads them.
 const POINT_COLUMNS: &str = "point_id, x, y, z, r, g, b, reprojection_error, label, vote_share, num_observations";
@@ -300,6 +301,57 @@ impl Reader<'_> {
         Ok(out)
     }
 
+    /// The sign codes of the global descriptors (one row per image, as the descriptors'),
+    /// with the descriptors' dimension; none when the bundle has no codes for every image
+    /// (bundles written before they existed have none).
+    fn retrieval_codes(&self, images: usize, rows: &BTreeMap<String, usize>) -> Result<Option<SignCodes>> {
+        if rows.get("retrieval_codes").copied().unwrap_or(0) != images || rows.get("global_descriptors").copied() != Some(images) {
+            return Ok(None);
+        }
+        let place = || "table global_descriptors, image 0".to_string();
+        let bytes: i64 = self.db.query_row("SELECT length(data) FROM global_descriptors WHERE image_id = 0", [], |r| r.get(0)).map_err(|e| self.damaged(place(), e.to_string()))?;
+        let dim = (bytes / 4) as usize;
+        if dim == 0 || !dim.is_multiple_of(64) {
+            return Err(self.damaged(place(), format!("descriptors of {dim} values cannot have sign codes, which the bundle holds")));
+        }
+        let mut words = Vec::with_capacity(images * dim / 64);
+        self.for_each_row("retrieval_codes", "SELECT image_id, data FROM retrieval_codes ORDER BY image_id", |row| {
+            let (_, place) = self.sequential_id(row, "retrieval_codes", "image", words.len() / (dim / 64))?;
+            words.extend(self.array::<u64>(row, 1, Some(dim / 64), &|| place.clone())?);
+            Ok(())
+        })?;
+        SignCodes::from_words(words, dim).map(Some).map_err(|e| self.damaged("table retrieval_codes", e.to_string()))
+    }
+
+    /// The stored sign codes, when there are any, are those of the global descriptors.
+    fn check_retrieval_codes(&self, catalog: &MapCatalog, rows: &BTreeMap<String, usize>) -> Result<()> {
+        if rows.get("retrieval_codes").copied().unwrap_or(0) == 0 {
+            return Ok(());
+        }
+        let codes = self.retrieval_codes(catalog.images.len(), rows)?.ok_or_else(|| self.damaged("table retrieval_codes", "codes for only some of the images"))?;
+        let words = codes.dim() / 64;
+        let stored = codes.words();
+        for (image, g) in catalog.global_descriptors.iter().enumerate() {
+            if g.len() != codes.dim() || crate::retrieval::index::sign_words(g) != stored[image * words..(image + 1) * words] {
+                return Err(self.damaged(format!("table retrieval_codes, image {image}"), "the code is not that of the image's global descriptor"));
+            }
+        }
+        Ok(())
+    }
+
+    /// Image `image`'s global descriptor, of `dim` values.
+    pub(super) fn global_descriptor(&self, image: usize, dim: usize) -> Result<Vec<f32>> {
+        let place = || format!("table global_descriptors, image {image}");
+        let bytes: Vec<u8> = self
+            .db
+            .query_row("SELECT data FROM global_descriptors WHERE image_id = ?1", [image as i64], |r| r.get(0))
+            .map_err(|e| self.damaged(place(), e.to_string()))?;
+        match blob::from_bytes::<f32>(&bytes) {
+            Some(v) if v.len() == dim => Ok(v),
+            _ => Err(self.damaged(place(), format!("a blob of {} bytes where {dim} values are expected", bytes.len()))),
+        }
+    }
+
     /// One global descriptor per image, all of one dimension.
     fn global_descriptors(&self, images: usize) -> Result<(Vec<Vec<f32>>, usize)> {
         let mut out = vec![Vec::new(); images];
@@ -356,7 +408,7 @@ impl Reader<'_> {
 
     /// The catalog, every row of its tables checked, with the row counts of every table
     /// and the recorded scene scale (absent in bundles written before it was recorded).
-    pub(super) fn catalog(&self) -> Result<(MapCatalog, BTreeMap<String, usize>, Option<f64>)> {
+    pub(super) fn catalog(&self, retrieval: Retrieval) -> Result<(MapCatalog, BTreeMap<String, usize>, Option<f64>)> {
         let meta = self.metadata()?;
         let rows = self.table_rows(&meta)?;
         self.check_row_counts(&rows, &CATALOG_TABLES)?;
@@ -375,7 +427,15 @@ impl Reader<'_> {
             None => None,
         };
         let images = self.images()?;
-        let (global_descriptors, global_descriptor_dim) = self.global_descriptors(images.len())?;
+        let codes = match retrieval {
+            Retrieval::Exact => None,
+            Retrieval::Codes { min_images } if images.len() < min_images => None,
+            Retrieval::Codes { .. } => self.retrieval_codes(images.len(), &rows)?,
+        };
+        let (global_descriptors, global_descriptor_dim) = match &codes {
+            Some(c) => (Vec::new(), c.dim()),
+            None => self.global_descriptors(images.len())?,
+        };
         let catalog = MapCatalog {
             tool_version: meta["tool_version"].clone(),
             created_at: meta["created_at"].clone(),
@@ -388,6 +448,7 @@ impl Reader<'_> {
             global_descriptor_kind: meta["global_descriptor_kind"].clone(),
             global_descriptor_dim,
             global_descriptors,
+            retrieval_codes: codes,
             codebook: self.codebook()?,
             network_calibration,
             lineage,
@@ -427,8 +488,9 @@ impl MapBundle {
         if check != "ok" {
             return Err(reader.damaged("the SQLite file", format!("integrity check failed ({check}); the file is truncated or damaged")));
         }
-        let (catalog, table_rows, _) = reader.catalog()?;
+        let (catalog, table_rows, _) = reader.catalog(super::Retrieval::Exact)?;
         reader.check_row_counts(&table_rows, &["keypoints", "descriptors", "points3d", "observations"])?;
+        reader.check_retrieval_codes(&catalog, &table_rows)?;
         let features = (0..catalog.images.len()).map(|i| reader.image_features(i, &catalog.extractors)).collect::<Result<Vec<_>>>()?;
         let bundle = MapBundle { catalog, features, points: reader.points()?, observations: reader.observations()? };
         bundle.validate().map_err(|(place, reason)| reader.damaged(place, reason))?;

@@ -157,6 +157,15 @@ impl FeatureStore {
 }
 
 impl FeatureStore {
+    /// The global descriptors of the images `rows`, each checked to hold `dim` values:
+    /// what a map opened with its retrieval codes reads for a query's shortlist.
+    pub fn global_descriptors(&self, rows: &[usize], dim: usize) -> Result<Vec<(usize, Vec<f32>)>> {
+        let mut db = self.db.lock().map_err(|_| self.poisoned())?;
+        let tx = db.transaction().map_err(|e| Error::Bundle { path: self.path.clone(), place: "table global_descriptors".into(), reason: e.to_string() })?;
+        let reader = Reader { db: &tx, path: &self.path };
+        rows.iter().map(|&image| Ok((image, reader.global_descriptor(image, dim)?))).collect()
+    }
+
     /// At most `max` of the map's 3D points, evenly spread over their ids (every k-th),
     /// each checked as a query's reads are: a thinned point cloud to draw the map with.
     /// One indexed lookup per point, so the cost is that of `max` points whatever the
@@ -216,9 +225,14 @@ impl MapCatalog {
     /// that reads each image's features when they are asked for, in time and memory
     /// that do not grow with the map's other images.
     pub fn open(path: &Path) -> Result<OpenedMap> {
+        Self::open_with(path, super::Retrieval::Exact)
+    }
+
+    /// [`MapCatalog::open`], holding the global descriptors or their codes as `retrieval` says.
+    pub fn open_with(path: &Path, retrieval: super::Retrieval) -> Result<OpenedMap> {
         let db = Reader::connect(path)?;
         let reader = Reader { db: &db, path };
-        let (catalog, table_rows, recorded_scale) = reader.catalog()?;
+        let (catalog, table_rows, recorded_scale) = reader.catalog(retrieval)?;
         let scene_scale = match recorded_scale {
             Some(s) => s,
             None => reader.sampled_scene_scale(&catalog, table_rows.get("observations").copied().unwrap_or(0))?,

@@ -27,6 +27,7 @@ CREATE TABLE points3d (point_id INTEGER PRIMARY KEY, x REAL NOT NULL, y REAL NOT
 CREATE TABLE observations (point_id INTEGER NOT NULL, image_id INTEGER NOT NULL, extractor_id INTEGER NOT NULL, keypoint_index INTEGER NOT NULL);
 CREATE TABLE global_descriptors (image_id INTEGER PRIMARY KEY, data BLOB NOT NULL);
 CREATE TABLE codebook (kind TEXT PRIMARY KEY, extractor TEXT NOT NULL, rows INTEGER NOT NULL, dim INTEGER NOT NULL, data BLOB NOT NULL);
+CREATE TABLE retrieval_codes (image_id INTEGER PRIMARY KEY, data BLOB NOT NULL);
 ";
 
 impl MapBundle {
@@ -82,6 +83,7 @@ impl MapBundle {
         let mut ins_kp = tx.prepare("INSERT INTO keypoints VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8)")?;
         let mut ins_desc = tx.prepare("INSERT INTO descriptors VALUES (?1, ?2, ?3, ?4)")?;
         let mut ins_g = tx.prepare("INSERT INTO global_descriptors VALUES (?1, ?2)")?;
+        let mut ins_codes = tx.prepare("INSERT INTO retrieval_codes VALUES (?1, ?2)")?;
         for (id, (im, features)) in self.images.iter().zip(&self.features).enumerate() {
             let (q, t) = match &im.pose {
                 Some(p) => (p.qvec().map(Some), p.tvec().map(Some)),
@@ -108,6 +110,9 @@ impl MapBundle {
             }
             if let Some(g) = self.global_descriptors.get(id).filter(|g| !g.is_empty()) {
                 ins_g.execute(params![id as i64, blob::to_bytes(g)])?;
+                if self.has_retrieval_codes() {
+                    ins_codes.execute(params![id as i64, blob::to_bytes(&crate::retrieval::index::sign_words(g))])?;
+                }
             }
         }
         Ok(())

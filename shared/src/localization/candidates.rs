@@ -10,6 +10,7 @@ use std::sync::Arc;
 use crate::estimators::{estimate_homography, RansacOptions};
 use crate::features::FeatureSet;
 use crate::matching::{match_feature_sets, Match, MatchOptions};
+use crate::retrieval::index::rerank;
 use crate::retrieval::{top_k_cosine, top_k_cosine_among};
 use crate::semantics::UNLABELED;
 use crate::{Error, Result};
@@ -19,8 +20,9 @@ const HOMOGRAPHY_MAX_ITERATIONS: usize = 2000;
 
 /// The `top_k` database images most similar to the query, with their cosine similarity:
 /// by the global descriptor model's output, else by VLAD over the codebook's extractor;
-/// among the images `among` only when given (a position prior's).
-pub fn retrieve(map: &MapIndex, outputs: &NetworkOutputs, top_k: usize, among: Option<&[usize]>) -> Result<Vec<(usize, f32)>> {
+/// among the images `among` only when given (a position prior's). A map opened with its
+/// sign codes ranks the `shortlist` nearest by code by their descriptors.
+pub fn retrieve(map: &MapIndex, outputs: &NetworkOutputs, top_k: usize, shortlist: usize, among: Option<&[usize]>) -> Result<Vec<(usize, f32)>> {
     let query_global = match (&outputs.global, &map.codebook, &map.catalog.codebook) {
         (Some(v), _, _) => v.clone(),
         (None, Some(cb), Some(record)) => {
@@ -30,6 +32,11 @@ pub fn retrieve(map: &MapIndex, outputs: &NetworkOutputs, top_k: usize, among: O
         }
         _ => return Err(Error::Invalid("the map has no global descriptors and no global model is configured".into())),
     };
+    if let Some(codes) = &map.catalog.retrieval_codes {
+        // The codes shortlist; the shortlisted images' descriptors decide.
+        let shortlist = codes.shortlist(&query_global, shortlist.max(top_k), among)?;
+        return Ok(rerank(&query_global, &map.features.global_descriptors(&shortlist, codes.dim())?, top_k));
+    }
     Ok(match among {
         Some(rows) => top_k_cosine_among(&query_global, &map.global_matrix, rows, top_k),
         None => top_k_cosine(&query_global, &map.global_matrix, top_k),

@@ -32,6 +32,9 @@ pub struct LocalizerConfig {
     pub extractors: Vec<String>,
     /// Database images retrieved by global descriptor.
     pub top_k: usize,
+    /// A map retrieved from by its sign codes: the images their Hamming distance
+    /// shortlists, whose descriptors are read and ranked by exact cosine for the top_k.
+    pub retrieval_shortlist: usize,
     /// Eq. 1 weights of homography inliers (S_c) and same-label matches (S_f).
     pub scw_alpha1: f64,
     pub scw_alpha2: f64,
@@ -134,6 +137,7 @@ impl Default for LocalizerConfig {
         LocalizerConfig {
             extractors: crate::features::DEFAULT_EXTRACTORS.iter().map(|n| n.to_string()).collect(),
             top_k: 10,
+            retrieval_shortlist: 400,
             scw_alpha1: 1.0,
             scw_alpha2: 1.0,
             scw_keep: 5,

@@ -75,6 +75,7 @@ mod tests {
             global_descriptor_kind: String::new(),
             global_descriptor_dim: 0,
             global_descriptors: Vec::new(),
+            retrieval_codes: None,
             codebook: None,
             network_calibration: Default::default(),
             lineage: Vec::new(),

@@ -41,7 +41,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
 use std::time::Instant;
 
-use crate::bundle::{FeatureStore, MapCatalog, OpenedMap};
+use crate::bundle::{FeatureStore, MapCatalog, OpenedMap, Retrieval};
 use crate::camera::Camera;
 use crate::features::featuremetric;
 use crate::geometry::Pose;
@@ -74,9 +74,10 @@ pub struct MapIndex {
 }
 
 impl MapIndex {
-    /// Opens the bundle at `path` for queries ([`MapCatalog::open`]).
-    pub fn open(path: &Path) -> Result<Self> {
-        let OpenedMap { mut catalog, features, scene_scale, table_rows } = MapCatalog::open(path)?;
+    /// Opens the bundle at `path` for queries ([`MapCatalog::open_with`]), retrieving as
+    /// `retrieval` says.
+    pub fn open(path: &Path, retrieval: Retrieval) -> Result<Self> {
+        let OpenedMap { mut catalog, features, scene_scale, table_rows } = MapCatalog::open_with(path, retrieval)?;
         let codebook = catalog.codebook.as_ref().map(|c| VladCodebook { dim: c.dim, centroids: c.centroids.clone() });
         let dim = catalog.global_descriptor_dim;
         let mut global_matrix = Vec::with_capacity(dim * catalog.images.len());
@@ -125,7 +126,7 @@ pub fn localize(
             return Ok((report, None, QueryDetails::default()));
         }
     }
-    let retrieved = candidates::retrieve(map, &outputs, config.top_k, within.as_deref())?;
+    let retrieved = candidates::retrieve(map, &outputs, config.top_k, config.retrieval_shortlist, within.as_deref())?;
     report.timings_ms.insert("retrieval".into(), outputs.global_ms + ms(t));
 
     let t = Instant::now();

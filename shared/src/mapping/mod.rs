@@ -285,6 +285,7 @@ pub fn assemble_bundle(
         global_descriptor_kind: global.kind,
         global_descriptor_dim,
         global_descriptors,
+        retrieval_codes: None,
         codebook: global.codebook,
         network_calibration: Default::default(),
         lineage: Vec::new(),

@@ -93,7 +93,7 @@ fn audit_query(map: &MapIndex, models: &QueryModels, query: &QueryImage, camera:
     let depth_rules = DepthRules::for_map(&bundle.network_calibration, config.depth_rules, config);
     let mut report = QueryReport::default();
     let outputs = networks::run_networks(models, query, true, &mut report)?;
-    let retrieved = candidates::retrieve(map, &outputs, config.top_k, None)?;
+    let retrieved = candidates::retrieve(map, &outputs, config.top_k, config.retrieval_shortlist, None)?;
     let matched = candidates::match_candidates(map, models, &outputs, &retrieved, outputs.features.len(), config)?;
     let kept = candidates::rank_candidates(&matched, true, config);
     let scale = shared::image::resize_factor(camera.width, camera.height, bundle.config.max_image_size);
@@ -145,7 +145,7 @@ fn main() -> std::process::ExitCode {
 
 fn run() -> Result<()> {
     let args = parse_args()?;
-    let map = MapIndex::open(&args.map)?;
+    let map = MapIndex::open(&args.map, shared::bundle::Retrieval::Exact)?;
     let catalog = ModelCatalog::load(&args.models)?;
     let cache = args.cache.as_deref().map(NetworkOutputCache::open).transpose()?;
     let mut config = LocalizerConfig::default();

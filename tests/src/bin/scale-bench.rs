@@ -14,6 +14,15 @@
 //! - `scale-bench retrieval --images N --dim D`: what brute-force retrieval (the
 //!   localizer's `top_k_cosine`) over N random unit descriptors of dimension D costs,
 //!   with the matrix's memory, as JSON.
+//! - `scale-bench index --maps A.db,B.db,... --images N --work DIR [--methods
+//!   scan-signs,graph-signs,graph-i8,graph-f16] [--shortlists 50,100,200]`: brute force
+//!   against the indexes of `shared::retrieval::index` over N global descriptors: the real rows of the maps
+//!   given, then keyed copies of them (as `tile` keys them) up to N. The queries are the
+//!   real rows, each leaving itself out; the descriptors are read back from an SQLite
+//!   table of N rows for the re-ranking, as the localizer reads them from a bundle. Per
+//!   method and shortlist: build time, the index's memory, query time (median), the
+//!   retrieval recall@10 (the share of the top 10 that are the query's own map's images)
+//!   beside brute force's, and the share of brute force's top 10 found; as JSON lines.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -46,7 +55,12 @@ fn run() -> Result<()> {
         Some("tile") => tile(Path::new(&value("--map")?), number("--images")?, Path::new(&value("--out")?)),
         Some("open") => open(Path::new(&value("--map")?)),
         Some("retrieval") => retrieval(number("--images")?, number("--dim")?),
-        _ => bail!("usage: scale-bench tile --map SRC --images N --out OUT | open --map MAP | retrieval --images N --dim D"),
+        Some("index") => {
+            let list = |flag: &str, default: &str| -> Vec<String> { value(flag).unwrap_or_else(|_| default.to_string()).split(',').map(str::to_string).collect() };
+            let shortlists = list("--shortlists", "50,100,200").iter().map(|v| v.parse::<usize>().with_context(|| format!("--shortlists: '{v}' is not a whole number"))).collect::<Result<Vec<_>>>()?;
+            index_bench(&list("--maps", ""), number("--images")?, Path::new(&value("--work")?), &list("--methods", "scan-signs,graph-signs,graph-i8"), &shortlists)
+        }
+        _ => bail!("usage: scale-bench tile --map SRC --images N --out OUT | open --map MAP | retrieval --images N --dim D | index --maps A,B --images N --work DIR"),
     }
 }
 
@@ -59,7 +73,7 @@ fn memory_mib() -> (f64, f64) {
 
 fn open(map: &Path) -> Result<()> {
     let started = Instant::now();
-    let index = shared::localization::MapIndex::open(map)?;
+    let index = shared::localization::MapIndex::open(map, shared::bundle::Retrieval::Exact)?;
     let open_s = started.elapsed().as_secs_f64();
     let (rss, peak) = memory_mib();
     let out = serde_json::json!({
@@ -98,6 +112,137 @@ fn retrieval(images: usize, dim: usize) -> Result<()> {
     times.sort_by(f64::total_cmp);
     let out = serde_json::json!({ "images": images, "dim": dim, "matrix_mib": (matrix.len() * 4) as f64 / (1 << 20) as f64, "rss_growth_mib": held, "median_query_s": times[times.len() / 2] });
     println!("{out}");
+    Ok(())
+}
+
+/// A descriptor with its components permuted and sign-flipped by the generator's key:
+/// copies keyed alike relate as their sources do, copies keyed apart are unrelated.
+fn keyed_copy(g: &[f32], rng: &mut ChaCha8Rng) -> Vec<f32> {
+    let mut order: Vec<usize> = (0..g.len()).collect();
+    order.shuffle(rng);
+    let signs: Vec<f32> = (0..g.len()).map(|_| if rng.random_bool(0.5) { 1.0 } else { -1.0 }).collect();
+    order.iter().zip(&signs).map(|(&k, s)| g[k] * s).collect()
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+}
+
+/// Brute force against the indexes over `images` descriptors (see the module's notes).
+fn index_bench(maps: &[String], images: usize, work: &Path, methods: &[String], shortlists: &[usize]) -> Result<()> {
+    use integration_tests::graph_index::{DescriptorIndex, IndexCoding, IndexSettings};
+    use shared::retrieval::index::{rerank, SignCodes};
+    // The real rows, each with the map it comes from: a query's relevant images are its
+    // own map's others.
+    let (mut real, mut scene): (Vec<Vec<f32>>, Vec<usize>) = (Vec::new(), Vec::new());
+    for (k, m) in maps.iter().filter(|m| !m.is_empty()).enumerate() {
+        let db = Connection::open_with_flags(m, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY).with_context(|| format!("cannot open {m}"))?;
+        let rows: Vec<Vec<u8>> = db.prepare("SELECT data FROM global_descriptors ORDER BY image_id")?.query_map([], |r| r.get(0))?.collect::<rusqlite::Result<_>>()?;
+        for r in rows {
+            real.push(shared::blob::from_bytes::<f32>(&r).with_context(|| format!("a global descriptor of {m}"))?);
+            scene.push(k);
+        }
+    }
+    let dim = real.first().map(Vec::len).context("--maps gave no global descriptors")?;
+    if real.iter().any(|g| g.len() != dim) {
+        bail!("the maps' global descriptors differ in length: give maps of one extractor and codebook size");
+    }
+    std::fs::create_dir_all(work)?;
+    let rows_path = work.join(format!("descriptors_{images}_{dim}.sqlite"));
+    let mut matrix: Vec<f32> = Vec::with_capacity(images * dim);
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    for copy in 0..images.div_ceil(real.len()) {
+        for g in &real {
+            if matrix.len() < images * dim {
+                matrix.extend(if copy == 0 { g.clone() } else { keyed_copy(g, &mut rng) });
+            }
+        }
+    }
+    if !rows_path.exists() {
+        let tmp = rows_path.with_extension("partial");
+        let _ = std::fs::remove_file(&tmp);
+        let mut db = Connection::open(&tmp)?;
+        db.execute_batch("PRAGMA journal_mode = OFF; PRAGMA synchronous = OFF; CREATE TABLE global_descriptors (image_id INTEGER PRIMARY KEY, data BLOB NOT NULL);")?;
+        let tx = db.transaction()?;
+        {
+            let mut ins = tx.prepare("INSERT INTO global_descriptors VALUES (?1, ?2)")?;
+            for (i, row) in matrix.chunks_exact(dim).enumerate() {
+                ins.execute(params![i as i64, shared::blob::to_bytes(row)])?;
+            }
+        }
+        tx.commit()?;
+        drop(db);
+        std::fs::rename(&tmp, &rows_path)?;
+    }
+    let rows_db = Connection::open_with_flags(&rows_path, rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY)?;
+    let read_rows = |ids: &[usize]| -> Result<Vec<(usize, Vec<f32>)>> {
+        let mut stmt = rows_db.prepare_cached("SELECT data FROM global_descriptors WHERE image_id = ?1")?;
+        ids.iter().map(|&i| Ok((i, shared::blob::from_bytes::<f32>(&stmt.query_row([i as i64], |r| r.get::<_, Vec<u8>>(0))?).context("a stored descriptor")?))).collect()
+    };
+    // Retrieval recall@10: the share of a query's top 10 that are its own map's images, of
+    // as many as it has (at most 10).
+    let relevant_share = |q: usize, top: &[usize]| -> f64 {
+        let own = scene.iter().filter(|&&k| k == scene[q]).count() - 1;
+        top.iter().filter(|&&i| i < real.len() && i != q && scene[i] == scene[q]).count() as f64 / own.clamp(1, 10) as f64
+    };
+    let queries: Vec<usize> = (0..real.len()).collect();
+    let (mut truth, mut brute_s, mut brute_recall) = (Vec::new(), Vec::new(), 0.0);
+    for &q in &queries {
+        let query = &matrix[q * dim..(q + 1) * dim];
+        let t = Instant::now();
+        let top: Vec<usize> = shared::retrieval::top_k_cosine(query, &matrix, 11).into_iter().map(|x| x.0).filter(|&i| i != q).take(10).collect();
+        brute_s.push(t.elapsed().as_secs_f64());
+        brute_recall += relevant_share(q, &top) / queries.len() as f64;
+        truth.push(top);
+    }
+    let brute_mib = (matrix.len() * 4) as f64 / (1 << 20) as f64;
+    println!("{}", serde_json::json!({"method": "brute force", "images": images, "dim": dim, "queries": queries.len(), "memory_mib": brute_mib, "median_query_s": median(brute_s), "retrieval_recall_at_10": brute_recall}));
+    for method in methods {
+        enum Built {
+            Graph(DescriptorIndex),
+            Scan(SignCodes),
+        }
+        let t = Instant::now();
+        let built = match method.as_str() {
+            "scan-signs" => Built::Scan(SignCodes::build(&matrix, dim)?),
+            other => {
+                let coding = IndexCoding::parse(other.strip_prefix("graph-").with_context(|| format!("unknown method {other}: scan-signs, graph-signs, graph-i8 or graph-f16"))?)?;
+                Built::Graph(DescriptorIndex::build(&matrix, dim, IndexSettings { coding, ..Default::default() })?)
+            }
+        };
+        let build_s = t.elapsed().as_secs_f64();
+        let memory = match &built {
+            Built::Graph(g) => g.memory_bytes(),
+            Built::Scan(c) => c.memory_bytes(),
+        };
+        for &shortlist in shortlists {
+            let (mut times, mut shortlist_times, mut same, mut recall) = (Vec::new(), Vec::new(), 0usize, 0.0);
+            for (&q, truth) in queries.iter().zip(&truth) {
+                let query = &matrix[q * dim..(q + 1) * dim];
+                let t = Instant::now();
+                let list = match &built {
+                    Built::Graph(g) => g.shortlist(query, shortlist + 1)?,
+                    Built::Scan(c) => c.shortlist(query, shortlist + 1, None)?,
+                };
+                shortlist_times.push(t.elapsed().as_secs_f64());
+                let list: Vec<usize> = list.into_iter().filter(|&i| i != q).collect();
+                let top: Vec<usize> = rerank(query, &read_rows(&list)?, 10).into_iter().map(|x| x.0).collect();
+                times.push(t.elapsed().as_secs_f64());
+                same += top.iter().filter(|i| truth.contains(i)).count();
+                recall += relevant_share(q, &top) / queries.len() as f64;
+            }
+            println!(
+                "{}",
+                serde_json::json!({
+                    "method": method, "images": images, "dim": dim, "shortlist": shortlist, "build_s": build_s,
+                    "memory_mib": memory as f64 / (1 << 20) as f64, "median_query_s": median(times), "median_shortlist_s": median(shortlist_times),
+                    "retrieval_recall_at_10": recall, "retrieval_recall_of_brute_force": recall / brute_recall,
+                    "top10_shared_with_brute_force": same as f64 / (10 * queries.len()) as f64,
+                })
+            );
+        }
+    }
     Ok(())
 }
 
@@ -158,6 +303,9 @@ fn tile(src: &Path, images: usize, out: &Path) -> Result<()> {
         db.prepare("SELECT point_id, image_id, extractor_id, keypoint_index FROM observations")?.query_map([], |r| Ok([r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?]))?.collect::<rusqlite::Result<_>>()?;
     let globals: Vec<(i64, Vec<u8>)> = db.prepare("SELECT image_id, data FROM global_descriptors")?.query_map([], |r| Ok((r.get(0)?, r.get(1)?)))?.collect::<rusqlite::Result<_>>()?;
 
+    // A source that stores retrieval codes gets them for every tile's descriptors too.
+    let with_codes: bool = db.query_row("SELECT COUNT(*) FROM sqlite_master WHERE name = 'retrieval_codes'", [], |r| r.get::<_, i64>(0))? > 0
+        && db.query_row("SELECT COUNT(*) FROM retrieval_codes", [], |r| r.get::<_, i64>(0))? == globals.len() as i64;
     let tx = db.transaction()?;
     {
         let mut ins_img = tx.prepare("INSERT INTO images VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8, ?9, ?10, ?11, ?12, ?13, ?14)")?;
@@ -195,11 +343,11 @@ fn tile(src: &Path, images: usize, out: &Path) -> Result<()> {
             let mut rng = ChaCha8Rng::seed_from_u64(t as u64);
             for (img, data) in &globals {
                 let g = shared::blob::from_bytes::<f32>(data).context("a global descriptor of the source")?;
-                let mut order: Vec<usize> = (0..g.len()).collect();
-                order.shuffle(&mut rng);
-                let signs: Vec<f32> = (0..g.len()).map(|_| if rng.random_bool(0.5) { 1.0 } else { -1.0 }).collect();
-                let keyed: Vec<f32> = order.iter().zip(&signs).map(|(&k, s)| g[k] * s).collect();
+                let keyed = keyed_copy(&g, &mut rng);
                 ins_g.execute(params![img + image_base, shared::blob::to_bytes(&keyed)])?;
+                if with_codes {
+                    tx.execute("INSERT INTO retrieval_codes VALUES (?1, ?2)", params![img + image_base, shared::blob::to_bytes(&shared::retrieval::index::sign_words(&keyed))])?;
+                }
             }
             if t % 50 == 0 {
                 eprintln!("tile {t} of {tiles}");
@@ -207,7 +355,7 @@ fn tile(src: &Path, images: usize, out: &Path) -> Result<()> {
         }
         let rows: serde_json::Value = serde_json::from_str(&tx.query_row("SELECT value FROM metadata WHERE key = 'table_rows'", [], |r| r.get::<_, String>(0))?)?;
         let mut rows = rows.as_object().cloned().context("table_rows is not an object")?;
-        for table in ["images", "keypoints", "descriptors", "points3d", "observations", "global_descriptors"] {
+        for table in ["images", "keypoints", "descriptors", "points3d", "observations", "global_descriptors"].into_iter().chain(with_codes.then_some("retrieval_codes")) {
             let count: i64 = tx.query_row(&format!("SELECT COUNT(*) FROM {table}"), [], |r| r.get(0))?;
             rows.insert(table.into(), count.into());
         }

@@ -3,6 +3,8 @@
 //! image to one D-vector plugs in through the manifest (`task = "global_descriptor"`).
 
 
+pub mod index;
+
 use crate::image::ImageSizes;
 use crate::model_runtime::{ModelCatalog, Precision, Task, TaskNetwork};
 use crate::{Error, Result};
