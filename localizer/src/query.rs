@@ -72,15 +72,10 @@ pub enum RetrievalArg {
     Codes,
 }
 
-/// The map size from which `--retrieval auto` retrieves by codes: there brute force holds
-/// 160-320 MiB of descriptors and takes 40-120 ms a query, the codes a thirtieth of the
-/// memory and 10-20 ms, finding 0.99 of what brute force finds (docs/city-scale.md).
-const CODES_FROM_IMAGES: usize = 10_000;
-
 impl RetrievalArg {
     fn mode(self) -> Retrieval {
         match self {
-            RetrievalArg::Auto => Retrieval::Codes { min_images: CODES_FROM_IMAGES },
+            RetrievalArg::Auto => Retrieval::AUTO,
             RetrievalArg::Exact => Retrieval::Exact,
             RetrievalArg::Codes => Retrieval::Codes { min_images: 0 },
         }

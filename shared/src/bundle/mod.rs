@@ -61,6 +61,13 @@ pub enum Retrieval {
     Codes { min_images: usize },
 }
 
+impl Retrieval {
+    /// The localizer's default: codes from 10,000 images, where brute force holds 160-320
+    /// MiB of descriptors and takes 40-120 ms a query, and the codes a thirtieth of the
+    /// memory and 10-30 ms with the recall of brute force (docs/city-scale.md).
+    pub const AUTO: Retrieval = Retrieval::Codes { min_images: 10_000 };
+}
+
 /// How the map was built (the `config` metadata): what the localizer must do the same way.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct BuildConfig {

@@ -9,8 +9,9 @@
 //!   tile they relate as SRC's do, across tiles they are unrelated, as other streets'
 //!   would be. The result is labelled in its metadata (`tiled_from`). It is a synthetic
 //!   district of real-sized rows, not a real district.
-//! - `scale-bench open --map MAP`: opens MAP as the localizer does and prints the time
-//!   and the process's resident memory, as JSON.
+//! - `scale-bench open --map MAP`: opens MAP as the localizer does (`--retrieval auto`)
+//!   and prints the time, the process's resident memory and whether it holds the
+//!   retrieval codes, as JSON.
 //! - `scale-bench retrieval --images N --dim D`: what brute-force retrieval (the
 //!   localizer's `top_k_cosine`) over N random unit descriptors of dimension D costs,
 //!   with the matrix's memory, as JSON.
@@ -73,13 +74,14 @@ fn memory_mib() -> (f64, f64) {
 
 fn open(map: &Path) -> Result<()> {
     let started = Instant::now();
-    let index = shared::localization::MapIndex::open(map, shared::bundle::Retrieval::Exact)?;
+    let index = shared::localization::MapIndex::open(map, shared::bundle::Retrieval::AUTO)?;
     let open_s = started.elapsed().as_secs_f64();
     let (rss, peak) = memory_mib();
     let out = serde_json::json!({
         "map": map.display().to_string(),
         "images": index.catalog.images.len(),
         "global_descriptor_dim": index.catalog.global_descriptor_dim,
+        "retrieval_codes": index.catalog.retrieval_codes.is_some(),
         "points3d": index.table_rows.get("points3d"),
         "observations": index.table_rows.get("observations"),
         "file_bytes": std::fs::metadata(map)?.len(),
