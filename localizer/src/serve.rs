@@ -241,6 +241,8 @@ pub fn run(args: ServeArgs) -> Result<()> {
         "images": map.catalog.images.len(),
         "registered_images": map.catalog.images.iter().filter(|im| im.pose.is_some()).count(),
         "points": map.table_rows.get("points3d").copied().unwrap_or(0),
+        // How retrieval searches: the descriptors held in memory, or their sign codes.
+        "retrieval": if map.catalog.retrieval_codes.is_some() { "codes" } else { "exact" },
         "models": localizer.models.records.iter().map(|r| serde_json::json!({"name": r.describe(), "task": r.task, "sha256": r.sha256})).collect::<Vec<_>>(),
     });
     let map_name = args.pipeline.map_path().file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();

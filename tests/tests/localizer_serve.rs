@@ -191,6 +191,9 @@ fn the_server_answers_as_localizer_query_under_load_and_bad_input() {
     // Still up, and it says so.
     let (status, body) = request(&address, "GET", "/health", None, None, b"");
     assert_eq!(status, 200, "{body}");
+    // A small map is searched whole (retrieval codes from 10,000 images).
+    let health: serde_json::Value = serde_json::from_str(&body).unwrap();
+    assert_eq!(health["retrieval"], "exact", "{body}");
     let (status, metrics) = request(&address, "GET", "/metrics", None, None, b"");
     assert_eq!(status, 200, "{metrics}");
     check_metrics(&metrics, &histogram, sequential.len());
