@@ -192,7 +192,7 @@ pub fn run(args: QueryArgs) -> Result<()> {
     let (mut lines, mut reports, mut bad_input) = (String::new(), Vec::new(), Vec::new());
     for (name, path) in &queries {
         bar.set_message(name.clone());
-        match localizer.localize_file(name, path, &intrinsics, args.pipeline.near.as_ref(), outputs)? {
+        match localizer.localize_file(name, path, &intrinsics, args.pipeline.prior().as_ref(), outputs)? {
             Ok(Localized { report, pose, notes, .. }) => {
                 for note in notes {
                     bar.suspend(|| eprintln!("{note}"));

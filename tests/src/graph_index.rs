@@ -3,6 +3,7 @@
 //! scan (`shared::retrieval::index`); not used by the product (docs/city-scale.md).
 
 use anyhow::Result;
+use shared::retrieval::index::sign_words;
 use usearch::ffi::{IndexOptions, MetricKind, ScalarKind};
 
 /// How the index stores each descriptor.
@@ -62,9 +63,10 @@ fn usearch_error(doing: &str, e: impl std::fmt::Display) -> anyhow::Error {
     anyhow::anyhow!("the graph index: {doing}: {e}")
 }
 
-/// The descriptor's signs, packed 8 per byte (bit set for a positive component).
-pub fn sign_bits(descriptor: &[f32]) -> Vec<u8> {
-    descriptor.chunks(8).map(|c| c.iter().enumerate().fold(0u8, |b, (i, &v)| if v > 0.0 { b | (0x80 >> i) } else { b })).collect()
+/// The descriptor's signs as USearch's bit vectors: the product's codes
+/// ([`sign_words`]) as bytes, so that both indexes compare the same bits.
+fn sign_bytes(descriptor: &[f32]) -> Vec<u8> {
+    sign_words(descriptor).iter().flat_map(|w| w.to_le_bytes()).collect()
 }
 
 impl DescriptorIndex {
@@ -87,8 +89,8 @@ impl DescriptorIndex {
 
     /// An empty index for descriptors of `dim`, with room for `capacity` of them.
     pub fn new(dim: usize, capacity: usize, settings: IndexSettings) -> Result<Self> {
-        if dim == 0 || (settings.coding == IndexCoding::Signs && !dim.is_multiple_of(8)) {
-            return Err(anyhow::anyhow!("the graph index: descriptors of {dim} dimensions (need a positive multiple of 8)"));
+        if dim == 0 || (settings.coding == IndexCoding::Signs && !dim.is_multiple_of(64)) {
+            return Err(anyhow::anyhow!("the graph index: descriptors of {dim} dimensions (need a positive multiple of 64)"));
         }
         let index = usearch::Index::new(&Self::options(dim, &settings)).map_err(|e| usearch_error("cannot create it", e))?;
         index.reserve(capacity).map_err(|e| usearch_error("cannot reserve room", e))?;
@@ -102,7 +104,7 @@ impl DescriptorIndex {
         }
         let key = row as u64;
         match self.settings.coding {
-            IndexCoding::Signs => self.index.add(key, usearch::b1x8::from_u8s(&sign_bits(descriptor))),
+            IndexCoding::Signs => self.index.add(key, usearch::b1x8::from_u8s(&sign_bytes(descriptor))),
             IndexCoding::I8 | IndexCoding::F16 => self.index.add(key, descriptor),
         }
         .map_err(|e| usearch_error("cannot add a descriptor", e))
@@ -141,7 +143,7 @@ impl DescriptorIndex {
             return Err(anyhow::anyhow!("the graph index: a query of {} values in an index of {}", query.len(), self.dim));
         }
         let found = match self.settings.coding {
-            IndexCoding::Signs => self.index.search(usearch::b1x8::from_u8s(&sign_bits(query)), count),
+            IndexCoding::Signs => self.index.search(usearch::b1x8::from_u8s(&sign_bytes(query)), count),
             IndexCoding::I8 | IndexCoding::F16 => self.index.search(query, count),
         }
         .map_err(|e| usearch_error("search failed", e))?;
@@ -212,9 +214,4 @@ mod tests {
         assert!(DescriptorIndex::from_bytes(&bytes[..bytes.len() / 2], 64, IndexSettings::default()).is_err());
         assert!(DescriptorIndex::from_bytes(&bytes, 128, IndexSettings::default()).is_err());
     }
-    #[test]
-    fn sign_bits_pack_the_first_component_in_the_high_bit() {
-        assert_eq!(sign_bits(&[1.0, -1.0, 0.0, 2.0, -3.0, 0.5, 0.5, -0.1, 0.3]), vec![0b1001_0110, 0b1000_0000]);
-    }
-
 }

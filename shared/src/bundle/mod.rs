@@ -420,6 +420,7 @@ impl MapBundle {
     /// The row count of each table this bundle writes (the `table_rows` metadata).
     fn table_rows(&self) -> BTreeMap<String, usize> {
         let per_image = self.images.len() * self.extractors.len();
+        let described = self.global_descriptors.iter().filter(|g| !g.is_empty()).count();
         [
             ("labels", self.labels.names.len()),
             ("cameras", self.cameras.len()),
@@ -429,9 +430,9 @@ impl MapBundle {
             ("descriptors", per_image),
             ("points3d", self.points.len()),
             ("observations", self.observations.len()),
-            ("global_descriptors", self.global_descriptors.iter().filter(|g| !g.is_empty()).count()),
+            ("global_descriptors", described),
             ("codebook", self.codebook.is_some() as usize),
-            ("retrieval_codes", if self.has_retrieval_codes() { self.global_descriptors.iter().filter(|g| !g.is_empty()).count() } else { 0 }),
+            ("retrieval_codes", if self.has_retrieval_codes() { described } else { 0 }),
         ]
         .into_iter()
         .map(|(t, n)| (t.to_string(), n))

@@ -342,14 +342,12 @@ impl Reader<'_> {
     /// Image `image`'s global descriptor, of `dim` values.
     pub(super) fn global_descriptor(&self, image: usize, dim: usize) -> Result<Vec<f32>> {
         let place = || format!("table global_descriptors, image {image}");
-        let bytes: Vec<u8> = self
-            .db
-            .query_row("SELECT data FROM global_descriptors WHERE image_id = ?1", [image as i64], |r| r.get(0))
-            .map_err(|e| self.damaged(place(), e.to_string()))?;
-        match blob::from_bytes::<f32>(&bytes) {
-            Some(v) if v.len() == dim => Ok(v),
-            _ => Err(self.damaged(place(), format!("a blob of {} bytes where {dim} values are expected", bytes.len()))),
-        }
+        let mut found = None;
+        self.for_each_row("global_descriptors", &format!("SELECT data FROM global_descriptors WHERE image_id = {image}"), |row| {
+            found = Some(self.array::<f32>(row, 0, Some(dim), &place)?);
+            Ok(())
+        })?;
+        found.ok_or_else(|| self.damaged(place(), "no such row"))
     }
 
     /// One global descriptor per image, all of one dimension.

@@ -112,10 +112,7 @@ fn hamming_kernel() -> fn(&[u64], &[u64]) -> u32 {
 
 /// The `k` of `shortlisted` (row, descriptor) most similar to `query` by exact cosine.
 pub fn rerank(query: &[f32], shortlisted: &[(usize, Vec<f32>)], k: usize) -> Vec<(usize, f32)> {
-    let mut scored: Vec<(usize, f32)> = shortlisted.iter().map(|(row, d)| (*row, d.iter().zip(query).map(|(a, b)| a * b).sum())).collect();
-    scored.sort_by(|a, b| b.1.total_cmp(&a.1).then(a.0.cmp(&b.0)));
-    scored.truncate(k);
-    scored
+    super::best_k(shortlisted.iter().map(|(row, d)| (*row, super::dot(d, query))).collect(), k)
 }
 
 #[cfg(test)]
@@ -128,6 +125,16 @@ mod tests {
         let mut v: Vec<f32> = (0..n * dim).map(|_| rng.random::<f32>() - 0.5).collect();
         crate::features::l2_normalize_rows(&mut v, dim);
         v
+    }
+
+    #[test]
+    fn sign_words_put_the_first_component_in_the_lowest_bit() {
+        let mut d = vec![-1.0f32; 128];
+        for &t in &[0usize, 3, 5, 6, 64] {
+            d[t] = 0.5;
+        }
+        d[1] = 0.0;
+        assert_eq!(sign_words(&d), vec![0b0110_1001, 0b1]);
     }
 
     #[test]
