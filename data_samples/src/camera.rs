@@ -62,6 +62,13 @@ impl Camera {
         Camera { width, height, fx, fy, cx, cy, rotation: uq.to_rotation_matrix(), translation: V3::from(t) }
     }
 
+    /// The same camera in a frame whose origin is at `-offset` of this one's
+    /// (`x' = x + offset`): `x_cam = R x + t = R x' + (t - R offset)`. A street rendered
+    /// in its own frame is placed in a district this way.
+    pub fn moved_by(&self, offset: V3) -> Camera {
+        Camera { translation: self.translation - self.rotation * offset, ..self.clone() }
+    }
+
     /// Camera centre in world coordinates.
     pub fn centre(&self) -> V3 {
         -(self.rotation.inverse() * self.translation)

@@ -51,11 +51,15 @@ pub struct Options {
     /// facades (one per side) repainted ([`scene::change_scene`], listed in `changes.json`), walked from other
     /// viewpoints (`mapping/surveyS_NNN.png`) and queried anew.
     pub survey: u32,
+    /// Where the street lies in a larger frame (X, Y in metres): the pose files are
+    /// written in that frame (the street's own frame moved by it), so that several streets
+    /// rendered apart make one district. `scene.json` keeps the street's own frame.
+    pub origin: [f64; 2],
 }
 
 impl Default for Options {
     fn default() -> Self {
-        Options { seed: 7, width: 640, height: 480, mapping: 12, queries: 8, supersample: 2, depth_preview: true, label_preview: false, survey: 1 }
+        Options { seed: 7, width: 640, height: 480, mapping: 12, queries: 8, supersample: 2, depth_preview: true, label_preview: false, survey: 1, origin: [0.0, 0.0] }
     }
 }
 
@@ -194,6 +198,7 @@ struct SceneJson<'a> {
     intrinsics: serde_json::Value,
     convention: &'static str,
     world_frame: &'static str,
+    origin: [f64; 3],
     labels: serde_json::Value,
     mapping_cars: &'a [Car],
     query_cars: &'a [Car],
@@ -255,16 +260,17 @@ pub fn generate(out_dir: &Path, opts: &Options) -> Result<Summary> {
     })?;
     let render_wall = t_render.elapsed().as_secs_f64();
 
+    let origin = geom::V3::new(opts.origin[0], opts.origin[1], 0.0);
     let mut mp = String::new();
     let mut mi = String::new();
     for (pl, cam) in &map {
-        mp.push_str(&pose_line(&pl.name, cam));
+        mp.push_str(&pose_line(&pl.name, &cam.moved_by(origin)));
         mi.push_str(&intrinsics_line(&pl.name, cam));
     }
     let mut qp = String::new();
     let mut qi = String::new();
     for (pl, cam) in &qry {
-        qp.push_str(&pose_line(&pl.name, cam));
+        qp.push_str(&pose_line(&pl.name, &cam.moved_by(origin)));
         qi.push_str(&intrinsics_line(&pl.name, cam));
     }
     std::fs::write(out_dir.join("mapping_poses.txt"), mp)?;
@@ -289,7 +295,8 @@ pub fn generate(out_dir: &Path, opts: &Options) -> Result<Summary> {
         supersample: opts.supersample,
         intrinsics: serde_json::json!({"model": "PINHOLE", "fx": fx, "fy": fy, "cx": cx, "cy": cy}),
         convention: "COLMAP world-to-camera: x_cam = R(q) x_world + t, q = (qw,qx,qy,qz); camera x right, y down, z forward; pixel centres at +0.5",
-        world_frame: "X along the street, Y across (left), Z up, metres, ground Z = 0",
+        world_frame: "X along the street, Y across (left), Z up, metres, ground Z = 0; the geometry and camera placements below are in this frame, the pose files in it moved by `origin`",
+        origin: [opts.origin[0], opts.origin[1], 0.0],
         labels: serde_json::json!({"road": 0, "sidewalk": 1, "building": 2, "vegetation": 8, "sky": 10, "car": 13, "other": 255}),
         mapping_cars: &scene.mapping_cars,
         query_cars: &scene.query_cars,

@@ -36,6 +36,17 @@ struct Args {
     /// (one per side that both walks see well; listed in changes.json), walked from other viewpoints (mapping/survey2_NNN.png).
     #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
     survey: u32,
+    /// `X,Y`: where the street lies in a district (metres); the pose files are written in
+    /// that frame, so that streets rendered apart (other seeds) make one map together.
+    #[arg(long, value_parser = parse_origin, default_value = "0,0")]
+    origin: [f64; 2],
+}
+
+fn parse_origin(text: &str) -> Result<[f64; 2], String> {
+    match text.split(',').map(|v| v.trim().parse::<f64>()).collect::<Result<Vec<f64>, _>>() {
+        Ok(v) if v.len() == 2 && v.iter().all(|x| x.is_finite()) => Ok([v[0], v[1]]),
+        _ => Err(format!("'{text}': give the street's place as X,Y in metres, e.g. 0,70")),
+    }
 }
 
 fn main() -> anyhow::Result<()> {
@@ -50,6 +61,7 @@ fn main() -> anyhow::Result<()> {
         depth_preview: !a.no_depth_preview,
         label_preview: a.label_preview,
         survey: a.survey,
+        origin: a.origin,
     };
     let s = data_samples::generate(&a.out, &opts)?;
     println!(

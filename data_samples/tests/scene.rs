@@ -441,3 +441,32 @@ fn a_later_survey_repaints_facades_both_walks_see_well_and_walks_other_viewpoint
     generate(&dir, &small()).unwrap();
     assert!(!dir.join("changes.json").exists());
 }
+
+/// A street placed in a district (`origin`) renders the same pixels; only its pose files
+/// move: every camera centre by the origin, every rotation as it was.
+#[test]
+fn origin_moves_the_poses_and_nothing_else() {
+    let ((_ta, a), (_tb, b)) = (tmpdir("origin_a"), tmpdir("origin_b"));
+    let o = Options { mapping: 2, queries: 1, ..small() };
+    generate(&a, &o).unwrap();
+    generate(&b, &Options { origin: [12.5, -70.0], ..o.clone() }).unwrap();
+    let (fa, fb) = (all_files(&a), all_files(&b));
+    for name in ["mapping/map_001.png", "queries/query_000.png", "labels/map_000.png", "depth/map_000.bin", "intrinsics.txt"] {
+        assert!(fa[name] == fb[name], "{name} differs with an origin");
+    }
+    for file in ["mapping_poses.txt", "queries_poses.txt"] {
+        let (pa, pb) = (read_poses(&a.join(file)).unwrap(), read_poses(&b.join(file)).unwrap());
+        assert_eq!(pa.len(), pb.len());
+        for ((na, qa, ta), (nb, qb, tb)) in pa.iter().zip(&pb) {
+            assert_eq!(na, nb);
+            let (ca, cb) = (Camera::from_pose(200, 150, 1.0, 1.0, 0.0, 0.0, *qa, *ta), Camera::from_pose(200, 150, 1.0, 1.0, 0.0, 0.0, *qb, *tb));
+            for k in 0..4 {
+                assert!((qa[k] - qb[k]).abs() < 1e-9, "{file} {na}: rotation changed");
+            }
+            let moved = cb.centre() - ca.centre();
+            assert!((moved - V3::new(12.5, -70.0, 0.0)).norm() < 1e-6, "{file} {na}: centre moved by {moved:?}");
+        }
+    }
+    let js: serde_json::Value = serde_json::from_slice(&fb["scene.json"]).unwrap();
+    assert_eq!(js["origin"], serde_json::json!([12.5, -70.0, 0.0]));
+}

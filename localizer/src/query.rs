@@ -13,6 +13,7 @@ use shared::model_runtime::ModelCatalog;
 use shared::network_cache::NetworkOutputCache;
 use shared::bundle::Retrieval;
 use shared::profile::Profile;
+use shared::localization::QueryPrior;
 use shared::retrieval::PositionPrior;
 
 /// The map, the networks and the settings a query runs with (`localizer query` and
@@ -55,6 +56,9 @@ pub struct PipelineArgs {
     map_cache_mib: usize,
     /// Where the queries were taken, `X,Y,R` (horizontal distance) or `X,Y,Z,R`, in the
     /// map's frame and units: retrieval keeps the map images whose camera lies within R.
+    /// Without it, on a georeferenced map (`mapper align --geodetic-origin`), each query's
+    /// EXIF GPS fix does the same within `gps_prior_radius` metres (`--set
+    /// use_exif_gps=false` ignores the fixes).
     #[arg(long, value_name = "X,Y[,Z],R", allow_hyphen_values = true)]
     near: Option<PositionPrior>,
     /// How retrieval searches the map's global descriptors: `exact` (all of them, held in
@@ -87,8 +91,9 @@ impl PipelineArgs {
         &self.map
     }
 
-    pub fn prior(&self) -> Option<PositionPrior> {
-        self.near
+    /// The prior given on the command line.
+    pub fn prior(&self) -> Option<QueryPrior> {
+        self.near.map(QueryPrior::given)
     }
 }
 

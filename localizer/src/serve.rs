@@ -5,7 +5,10 @@
 //!   or `multipart/form-data` with a field `image` and optional fields `camera`
 //!   (`MODEL width height params...`, used as given), `name` and `near` (a position
 //!   prior `X,Y[,Z],R` in the map's frame, as `--near`; a raw body gives it as the header
-//!   `x-near`; without one the server's `--near`, if any, applies). The answer is JSON
+//!   `x-near`; without one the server's `--near`, if any, applies) and `geolocation`
+//!   (`LAT,LON,ACCURACY` from the browser, header `x-geolocation`: on a georeferenced
+//!   map, a horizontal prior around it, as a photo's EXIF GPS fix gives one). A given
+//!   `near` wins over a geolocation, a geolocation over the photo's own fix. The answer is JSON
 //!   ([`Answer`]). Status codes: 200 localized; 400 unreadable image or bad camera line;
 //!   413 body or decoded image too large; 415 another content type; 422 read but not
 //!   localized (the reason is in the answer); 500 a failure of the machinery (a panic
@@ -53,6 +56,8 @@ use crate::metrics::ServeMetrics;
 use crate::query::PipelineArgs;
 use shared::localization::{BadInput, Localized, Localizer, QueryOutputs, QueryReport, SccMatches};
 use shared::plan::PlanFrame;
+use shared::georeference::GpsFix;
+use shared::localization::QueryPrior;
 use shared::retrieval::PositionPrior;
 
 #[derive(Args, Debug)]
@@ -155,6 +160,7 @@ struct Job {
     bytes: Bytes,
     camera: Option<shared::camera::Camera>,
     prior: Option<PositionPrior>,
+    geolocation: Option<GpsFix>,
     reply: oneshot::Sender<(StatusCode, Answer)>,
 }
 
@@ -243,6 +249,9 @@ pub fn run(args: ServeArgs) -> Result<()> {
         "points": map.table_rows.get("points3d").copied().unwrap_or(0),
         // How retrieval searches: the descriptors held in memory, or their sign codes.
         "retrieval": if map.catalog.retrieval_codes.is_some() { "codes" } else { "exact" },
+        // Where the map's east-north-up frame is on the Earth (null: not georeferenced,
+        // so a geolocation cannot be used).
+        "geodetic_origin": map.catalog.geodetic_origin(),
         "models": localizer.models.records.iter().map(|r| serde_json::json!({"name": r.describe(), "task": r.task, "sha256": r.sha256})).collect::<Vec<_>>(),
     });
     let map_name = args.pipeline.map_path().file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
@@ -300,7 +309,7 @@ async fn shutdown_signal() {
 fn work(
     localizer: Localizer,
     given_intrinsics: BTreeMap<String, shared::camera::Camera>,
-    default_prior: Option<PositionPrior>,
+    default_prior: Option<QueryPrior>,
     frame: PlanFrame,
     mut queue: mpsc::Receiver<Job>,
     board: &Mutex<Board>,
@@ -323,8 +332,21 @@ fn work(
             if let Some(camera) = job.camera.clone() {
                 intrinsics.insert(job.name.clone(), camera);
             }
-            let prior = job.prior.as_ref().or(default_prior.as_ref());
-            let result = localizer.localize_file(&job.name, &path, &intrinsics, prior, QueryOutputs { pictures: None, keep_matches: true });
+            // A region the request gives, else its geolocation, else the server's --near;
+            // without any, the photo's own EXIF fix (in localize_file).
+            let (mut geolocation_note, mut prior) = (None, job.prior.map(QueryPrior::given));
+            if let (None, Some(fix)) = (&prior, job.geolocation) {
+                match localizer.geolocation_prior(fix) {
+                    Ok(p) => prior = Some(p),
+                    Err(why) => geolocation_note = Some(why),
+                }
+            }
+            let prior = prior.as_ref().or(default_prior.as_ref());
+            let mut result = localizer.localize_file(&job.name, &path, &intrinsics, prior, QueryOutputs { pictures: None, keep_matches: true });
+            if let (Ok(Ok(localized)), Some(note)) = (&mut result, geolocation_note) {
+                eprintln!("{}: {note}", job.name);
+                localized.report.prior_note = Some(note);
+            }
             let _ = std::fs::remove_file(&path);
             Ok(match result? {
                 Ok(Localized { report, pose, matches: m, notes }) => {
@@ -393,15 +415,15 @@ fn now() -> String {
 async fn localize_inner(state: &AppState, request: Request, wait: bool) -> (StatusCode, Answer) {
     let content_type = request.headers().get(header::CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").to_ascii_lowercase();
     let header_text = |headers: &HeaderMap, name: &str| headers.get(name).and_then(|v| v.to_str().ok()).map(str::to_string);
-    let (name_header, near_header) = (header_text(request.headers(), "x-image-name"), header_text(request.headers(), "x-near"));
-    let Upload { image: bytes, camera: camera_line, name, near } = if content_type.starts_with("multipart/form-data") {
+    let (name_header, near_header, geolocation_header) = (header_text(request.headers(), "x-image-name"), header_text(request.headers(), "x-near"), header_text(request.headers(), "x-geolocation"));
+    let Upload { image: bytes, camera: camera_line, name, near, geolocation } = if content_type.starts_with("multipart/form-data") {
         match read_multipart(request).await {
             Ok(parts) => parts,
             Err(e) => return e,
         }
     } else if content_type.starts_with("image/") || content_type.starts_with("application/octet-stream") {
         match Bytes::from_request(request, &()).await {
-            Ok(b) => Upload { image: b, camera: None, name: name_header, near: near_header },
+            Ok(b) => Upload { image: b, camera: None, name: name_header, near: near_header, geolocation: geolocation_header },
             Err(e) => return body_error(e.status(), e.body_text()),
         }
     } else {
@@ -436,13 +458,20 @@ async fn localize_inner(state: &AppState, request: Request, wait: bool) -> (Stat
         },
         None => None,
     };
+    let geolocation = match geolocation.as_deref().map(str::trim).filter(|l| !l.is_empty()) {
+        Some(text) => match text.parse::<GpsFix>() {
+            Ok(fix) => Some(fix),
+            Err(why) => return (StatusCode::BAD_REQUEST, Answer::refused(&name, why.to_string())),
+        },
+        None => None,
+    };
     let (reply, answer) = oneshot::channel();
     let id = {
         // Queued under the board's lock, so that the board's order is the queue's and the
         // worker cannot start the request before the board knows it.
         let mut board = lock(&state.board);
         let id = board.next_id;
-        match state.jobs.try_send(Job { id, name: name.clone(), bytes, camera, prior, reply }) {
+        match state.jobs.try_send(Job { id, name: name.clone(), bytes, camera, prior, geolocation, reply }) {
             Ok(()) => {}
             Err(mpsc::error::TrySendError::Full(_)) => return (StatusCode::SERVICE_UNAVAILABLE, Answer::refused(&name, "the queue is full: try again shortly".into())),
             Err(mpsc::error::TrySendError::Closed(_)) => return (StatusCode::SERVICE_UNAVAILABLE, Answer::refused(&name, "the server is shutting down".into())),
@@ -540,18 +569,20 @@ fn body_error(status: StatusCode, text: String) -> (StatusCode, Answer) {
     (status, Answer::refused("", why))
 }
 
-/// What a request sends: the image, and optionally its camera line, name and position prior.
+/// What a request sends: the image, and optionally its camera line, name, position prior
+/// and geolocation.
 struct Upload {
     image: Bytes,
     camera: Option<String>,
     name: Option<String>,
     near: Option<String>,
+    geolocation: Option<String>,
 }
 
-/// The fields `image`, `camera`, `name` and `near` of a multipart body.
+/// The fields `image`, `camera`, `name`, `near` and `geolocation` of a multipart body.
 async fn read_multipart(request: Request) -> std::result::Result<Upload, (StatusCode, Answer)> {
     let mut multipart = Multipart::from_request(request, &()).await.map_err(|e| body_error(e.status(), e.body_text()))?;
-    let (mut image, mut camera, mut name, mut near) = (None, None, None, None);
+    let (mut image, mut camera, mut name, mut near, mut geolocation) = (None, None, None, None, None);
     loop {
         let field = match multipart.next_field().await {
             Ok(Some(f)) => f,
@@ -571,11 +602,12 @@ async fn read_multipart(request: Request) -> std::result::Result<Upload, (Status
             "camera" => camera = Some(String::from_utf8_lossy(&data).into_owned()),
             "name" => name = Some(String::from_utf8_lossy(&data).into_owned()),
             "near" => near = Some(String::from_utf8_lossy(&data).into_owned()),
-            other => return Err((StatusCode::BAD_REQUEST, Answer::refused("", format!("unknown multipart field '{other}': send `image`, and optionally `camera`, `name` and `near`")))),
+            "geolocation" => geolocation = Some(String::from_utf8_lossy(&data).into_owned()),
+            other => return Err((StatusCode::BAD_REQUEST, Answer::refused("", format!("unknown multipart field '{other}': send `image`, and optionally `camera`, `name`, `near` and `geolocation`")))),
         }
     }
     let image = image.ok_or_else(|| (StatusCode::BAD_REQUEST, Answer::refused("", "the multipart body has no field `image`".into())))?;
-    Ok(Upload { image, camera, name, near })
+    Ok(Upload { image, camera, name, near, geolocation })
 }
 
 async fn health_handler(State(state): State<Arc<AppState>>, _headers: HeaderMap) -> Response {

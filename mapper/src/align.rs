@@ -10,7 +10,7 @@ use shared::bundle::MapBundle;
 use shared::mapping::{self, AlignmentReferences};
 
 #[derive(Args, Debug)]
-#[command(group = clap::ArgGroup::new("reference").required(true).args(["poses", "gcp"]))]
+#[command(group = clap::ArgGroup::new("reference").required(true).args(["poses", "gcp", "exif_gps"]))]
 pub struct AlignArgs {
     /// The bundle to align; replaced when complete unless --out is given.
     bundle: PathBuf,
@@ -25,9 +25,21 @@ pub struct AlignArgs {
     /// top-left pixel at 0,0); each point needs at least 2 registered images.
     #[arg(long, requires = "gcp")]
     gcp_observations: Option<PathBuf>,
-    /// RANSAC's inlier distance in survey units (default: 2% of the references' extent).
+    /// The GPS fixes in the map photos' EXIF: the photos in this folder (without a
+    /// folder: where the map recorded them), each registered camera fitted to its fix.
+    /// The map becomes georeferenced, in east-north-up metres at the fixes' mean position.
+    #[arg(long, value_name = "FOLDER", num_args = 0..=1, default_missing_value = "")]
+    exif_gps: Option<PathBuf>,
+    /// RANSAC's inlier distance in survey units (default: 2% of the references' extent;
+    /// with --exif-gps, 3 times the fixes' median reported accuracy, else 15 m).
     #[arg(long)]
     max_error: Option<f64>,
+    /// `LAT,LON[,ALT]`: the survey's frame is the local east-north-up frame (metres; X
+    /// east, Y north, Z up) at this WGS84 point. The aligned map is then georeferenced:
+    /// the localizer turns a query's EXIF GPS fix, or a phone's geolocation, into a
+    /// position prior in it.
+    #[arg(long, value_name = "LAT,LON[,ALT]")]
+    geodetic_origin: Option<shared::georeference::GeodeticPoint>,
     /// Write the aligned bundle here instead of replacing BUNDLE.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -38,18 +50,33 @@ pub struct AlignArgs {
 
 pub fn run(args: AlignArgs) -> Result<()> {
     let bundle = MapBundle::open(&args.bundle)?;
+    let mut geodetic_origin = args.geodetic_origin;
+    let mut default_threshold = None;
     let refs: AlignmentReferences = match (&args.poses, &args.gcp, &args.gcp_observations) {
+        _ if args.exif_gps.is_some() => {
+            anyhow::ensure!(args.geodetic_origin.is_none(), "--exif-gps places the map at its photos' fixes: it takes no --geodetic-origin");
+            let folder = args.exif_gps.clone().filter(|f| !f.as_os_str().is_empty());
+            let photos = match &folder {
+                Some(dir) => bundle.images.iter().map(|im| (im.name.clone(), dir.join(&im.name))).collect(),
+                None => bundle.image_paths(),
+            };
+            let shown = folder.clone().unwrap_or_else(|| bundle.config.images_folder.clone());
+            let (refs, origin) = mapping::gps_references(&bundle, &photos, &shown);
+            geodetic_origin = origin;
+            default_threshold = Some(mapping::gps_inlier_threshold(&photos, &refs));
+            refs
+        }
         (Some(poses), _, _) => mapping::camera_references(&bundle, &shared::geometry::read_poses(poses)?, poses),
         (None, Some(points), Some(observations)) => {
             let files = [points.clone(), observations.clone()];
             mapping::control_point_references(&bundle, &mapping::read_control_points(points)?, &mapping::read_control_observations(observations)?, &files)
         }
-        _ => anyhow::bail!("give --poses, or --gcp with --gcp-observations"),
+        _ => anyhow::bail!("give --poses, --exif-gps, or --gcp with --gcp-observations"),
     };
     if let Some(max_error) = args.max_error {
         anyhow::ensure!(max_error > 0.0 && max_error.is_finite(), "--max-error must be a positive distance in survey units, not {max_error}");
     }
-    let alignment = mapping::fit_alignment(&refs, args.max_error).with_context(|| format!("cannot align {}; the bundle was not changed", args.bundle.display()))?;
+    let alignment = mapping::fit_alignment(&refs, args.max_error.or(default_threshold), geodetic_origin).with_context(|| format!("cannot align {}; the bundle was not changed", args.bundle.display()))?;
     let parent = shared::files::sha256_of_file(&args.bundle)?;
     let aligned = mapping::apply_alignment(&bundle, &alignment, parent);
     let out = args.out.as_ref().unwrap_or(&args.bundle);
@@ -74,6 +101,9 @@ pub fn run(args: AlignArgs) -> Result<()> {
         record.scale,
         out.display()
     );
+    if let Some(origin) = &record.geodetic_origin {
+        println!("the map's frame is now east-north-up metres at {origin} (WGS84 latitude, longitude, altitude): it is georeferenced");
+    }
     println!("{:<32} {:>12}  inlier", "reference", "residual");
     for r in &record.residuals {
         println!("{:<32} {:>12.6}  {}", r.name, r.residual, if r.inlier { "yes" } else { "no" });

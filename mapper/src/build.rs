@@ -1,5 +1,6 @@
 //! `mapper build`: the mapping pipeline of `shared::mapping`, with progress and a report.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
@@ -7,6 +8,7 @@ use clap::builder::NonEmptyStringValueParser;
 use clap::Args;
 
 use shared::camera::read_intrinsics;
+use shared::geometry::Pose;
 use shared::image::file_name;
 use shared::features::ExtractionConfig;
 use shared::mapping::{self, KnownPoses, MapSettings, MappingModels, MappingObserver, PairSelection, StageClock};
@@ -97,7 +99,10 @@ impl NetworkArgs {
 /// Which image pairs are matched, for `build` and the `match` tasks.
 #[derive(Args, Debug)]
 pub struct PairArgs {
-    /// `exhaustive`, `retrieval:K` or `auto` (exhaustive up to 40 images).
+    /// `exhaustive`, `retrieval:K` (the K most similar by global descriptor), `poses:K`
+    /// (the K nearest cameras looking the same way; known poses only) or `auto`:
+    /// exhaustive up to 40 images, else 20 per image by pose at known poses and by
+    /// retrieval otherwise.
     #[arg(long, default_value = "auto")]
     pub pairs: PairSelection,
     /// Words of the VLAD codebook (when no global descriptor model is configured).
@@ -106,9 +111,10 @@ pub struct PairArgs {
 }
 
 impl PairArgs {
-    /// The global descriptor of every image (stage 3) and the pairs they choose (stage 4).
-    pub fn select(&self, images: &mut [mapping::DescribedImage], models: &MappingModels) -> Result<(mapping::GlobalDescriptors, Vec<(usize, usize)>)> {
-        Ok(mapping::global_descriptors_and_pairs(images, models, self.pairs, self.vlad_words)?)
+    /// The global descriptor of every image (stage 3) and the pairs they, or the known
+    /// `poses`, choose (stage 4).
+    pub fn select(&self, images: &mut [mapping::DescribedImage], models: &MappingModels, poses: Option<&BTreeMap<String, Pose>>) -> Result<(mapping::GlobalDescriptors, Vec<(usize, usize)>)> {
+        Ok(mapping::global_descriptors_and_pairs(images, models, self.pairs, self.vlad_words, poses)?)
     }
 }
 

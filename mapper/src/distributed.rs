@@ -62,6 +62,10 @@ pub struct MatchArgs {
     networks: NetworkArgs,
     #[command(flatten)]
     pairs: PairArgs,
+    /// The build's known poses (`name qw qx qy qz tx ty tz`), by which `auto` and
+    /// `poses:K` pair the images as the build does.
+    #[arg(long)]
+    poses: Option<PathBuf>,
     /// No progress bar or summary.
     #[arg(long)]
     quiet: bool,
@@ -134,7 +138,8 @@ pub fn match_pairs(args: MatchArgs) -> Result<()> {
     if images.len() < 2 {
         bail!("only {} readable images in {}; a map needs at least 2", images.len(), args.images.display());
     }
-    let (_, pairs) = args.pairs.select(&mut images, &models)?;
+    let poses = args.poses.as_deref().map(shared::geometry::read_poses).transpose()?;
+    let (_, pairs) = args.pairs.select(&mut images, &models, poses.as_ref())?;
     let share = args.share.of(&pairs);
     let out = NetworkOutputCache::open(&args.out)?;
     let matched = mapping::match_observed(&images, &share, &models, &out, &mut MappingProgress::new(args.quiet))?;

@@ -43,6 +43,7 @@ pub fn statistics(map: &OpenedMap, bulk: &BulkStatistics, bundle_bytes: u64) -> 
         "bundle_bytes": bundle_bytes,
         "network_calibration": bundle.network_calibration,
         "lineage": bundle.lineage,
+        "geodetic_origin": bundle.geodetic_origin(),
         "segmentation_confusion": bundle.network_calibration.segmentation.as_ref().map(|s| s.confusion()),
     })
 }
@@ -109,6 +110,9 @@ fn write_lineage(out: &mut impl Write, lineage: &[shared::bundle::LineageEntry])
             let inliers = a.residuals.iter().filter(|r| r.inlier).collect::<Vec<_>>();
             let worst = inliers.iter().map(|r| r.residual).fold(0.0, f64::max);
             line += &format!(", to {} {} ({} of {} inliers, largest inlier residual {worst:.4}, scale {:.6})", a.residuals.len(), a.reference, inliers.len(), a.residuals.len(), a.scale);
+            if let Some(origin) = &a.geodetic_origin {
+                line += &format!(", into east-north-up metres at {origin} (WGS84)");
+            }
         }
         writeln!(out, "{line}")?;
     }

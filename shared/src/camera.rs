@@ -308,7 +308,7 @@ pub fn format_intrinsics_line(name: &str, c: &Camera) -> String {
     format!("{name} {} {} {} {}", c.model.name(), c.width, c.height, params.join(" "))
 }
 
-fn read_exif(path: &Path) -> Option<exif::Exif> {
+pub(crate) fn read_exif(path: &Path) -> Option<exif::Exif> {
     let file = std::fs::File::open(path).ok()?;
     exif::Reader::new().read_from_container(&mut std::io::BufReader::new(file)).ok()
 }
@@ -407,13 +407,18 @@ pub(crate) mod tests {
     /// A `width` x `height` JPEG whose EXIF names a camera (make, model, focal length), as
     /// a phone or a survey camera writes it.
     pub(crate) fn jpeg_with_exif(path: &Path, width: u32, height: u32, make: &str, model: &str, focal_mm: u32) {
-        use exif::experimental::Writer;
         use exif::{Field, In, Rational, Tag, Value};
         let fields = [
             Field { tag: Tag::Make, ifd_num: In::PRIMARY, value: Value::Ascii(vec![make.as_bytes().to_vec()]) },
             Field { tag: Tag::Model, ifd_num: In::PRIMARY, value: Value::Ascii(vec![model.as_bytes().to_vec()]) },
             Field { tag: Tag::FocalLength, ifd_num: In::PRIMARY, value: Value::Rational(vec![Rational { num: focal_mm, denom: 1 }]) },
         ];
+        jpeg_with_exif_fields(path, width, height, &fields);
+    }
+
+    /// A `width` x `height` JPEG with these EXIF fields (kamadak-exif's writer).
+    pub(crate) fn jpeg_with_exif_fields(path: &Path, width: u32, height: u32, fields: &[exif::Field]) {
+        use exif::experimental::Writer;
         let mut writer = Writer::new();
         fields.iter().for_each(|f| writer.push_field(f));
         let mut tiff = std::io::Cursor::new(Vec::new());

@@ -13,7 +13,8 @@
 //! - [`localization`]: a query image against a bundle to a pose, through retrieval,
 //!   SCW, SCC, pose clustering, weighted RANSAC and DCV.
 //!
-//! [`evaluation`] measures poses and matches; [`viz`] draws what the checks kept, and
+//! A map placed on the Earth ([`georeference`]) turns a photo's GPS fix into a position
+//! prior for retrieval. [`evaluation`] measures poses and matches; [`viz`] draws what the checks kept, and
 //! [`plan`] places a map and a pose on a view from above. The
 //! binaries `mapper` and `localizer` parse arguments and call these.
 
@@ -24,6 +25,7 @@ pub mod blob;
 pub mod cli;
 pub mod image;
 pub mod camera;
+pub mod georeference;
 pub mod geometry;
 pub mod model_runtime;
 pub mod features;

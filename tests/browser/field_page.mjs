@@ -1,16 +1,18 @@
 // Drives the field page of `localizer serve` in Debian's headless Chromium, as a crew
 // would use it: a phone-sized page and a desktop-sized page each upload the same query
 // photo through the form at the same moment (so one of them waits in the queue), then the
-// desktop page uploads a file that is not an image. Prints what the pages showed as JSON
-// on stdout; tests/tests/field_page.rs judges it.
+// desktop page uploads a file that is not an image. With GEOLOCATION (`LAT,LON,ACCURACY`)
+// the phone's browser is allowed to give that location and the phone page ticks "Use this
+// phone's location". Prints what the pages showed as JSON on stdout;
+// tests/tests/field_page.rs judges it.
 //
-//   node field_page.mjs URL PHOTO CAMERA_LINE BAD_FILE SCREENSHOT_DIR
+//   node field_page.mjs URL PHOTO CAMERA_LINE BAD_FILE SCREENSHOT_DIR [GEOLOCATION]
 //   (CHROMIUM: the browser, default /usr/bin/chromium)
 import { chromium } from "playwright-core";
 
-const [url, photo, camera, badFile, shots] = process.argv.slice(2);
+const [url, photo, camera, badFile, shots, geolocation] = process.argv.slice(2);
 if (!shots) {
-  console.error("usage: node field_page.mjs URL PHOTO CAMERA_LINE BAD_FILE SCREENSHOT_DIR");
+  console.error("usage: node field_page.mjs URL PHOTO CAMERA_LINE BAD_FILE SCREENSHOT_DIR [GEOLOCATION]");
   process.exit(2);
 }
 const TIMEOUT_MS = 300_000;
@@ -34,7 +36,12 @@ const watchStatus = () => {
 };
 
 async function open(v) {
-  const context = await browser.newContext({ viewport: v.viewport, isMobile: v.isMobile, hasTouch: v.hasTouch, deviceScaleFactor: v.deviceScaleFactor });
+  const located = geolocation && v.name === "phone";
+  const [latitude, longitude, accuracy] = located ? geolocation.split(",").map(Number) : [];
+  const context = await browser.newContext({
+    viewport: v.viewport, isMobile: v.isMobile, hasTouch: v.hasTouch, deviceScaleFactor: v.deviceScaleFactor,
+    ...(located ? { permissions: ["geolocation"], geolocation: { latitude, longitude, accuracy } } : {}),
+  });
   const page = await context.newPage();
   const errors = [];
   page.on("pageerror", (e) => errors.push(String(e)));
@@ -42,13 +49,14 @@ async function open(v) {
   await page.addInitScript(watchStatus);
   await page.goto(url);
   await page.waitForSelector("#plan[data-ready=true]", { timeout: TIMEOUT_MS });
-  return { v, page, errors };
+  return { v, page, errors, located };
 }
 
 // Fills the form the way a person does: the photo, then the camera line behind its
 // disclosure, opened from the keyboard.
-async function fill(page, file, cameraLine) {
+async function fill(page, file, cameraLine, located) {
   await page.getByLabel("Take a photo or choose a file").setInputFiles(file);
+  if (located) await page.getByLabel("Use this phone's location").check();
   if (cameraLine) {
     await page.locator("summary", { hasText: "Camera (optional)" }).focus();
     await page.keyboard.press("Enter");
@@ -84,12 +92,13 @@ async function report(page) {
       status_texts: window.__statusTexts,
       button_enabled: !document.getElementById("submit").disabled,
       horizontal_overflow: document.documentElement.scrollWidth > window.innerWidth,
+      location_offered: !document.getElementById("location-field").hidden,
     };
   });
 }
 
 const pages = await Promise.all(viewports.map(open));
-for (const { page } of pages) await fill(page, photo, camera);
+for (const { page, located } of pages) await fill(page, photo, camera, located);
 // Both at once: the server localizes one at a time, so one page waits behind the other.
 await Promise.all(pages.map(({ page }) => page.getByRole("button", { name: "Localize" }).click()));
 await Promise.all(pages.map(({ page }) => finished(page)));

@@ -14,11 +14,8 @@ use common::*;
 use std::path::Path;
 
 fn quantize(out: &Path) {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let python = root.join(".venv/bin/python");
-    assert!(python.is_file(), "{} missing: run scripts/setup.sh", python.display());
-    let o = std::process::Command::new(&python)
-        .arg(root.join("scripts/quantize_models.py"))
+    let o = std::process::Command::new(project_python())
+        .arg(project_root().join("scripts/quantize_models.py"))
         .args(["--models", s(&models()), "--out", s(out), "--images", s(&sacre_coeur()), "--only", "r2d2"])
         .args(["--calibration-images", "3", "--calibration-size", "256", "--parity-images", "1", "--parity-size", "320"])
         // What this test checks is the parity search and the record; at 320 px the time

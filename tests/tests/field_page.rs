@@ -7,7 +7,11 @@
 //! says localized and shows the pose `localizer query` gives for the same photo and
 //! camera; the marker stands where the true camera is, on the plan and on the screen;
 //! the matches picture loaded; one page showed its place in the queue; the bad file got
-//! a readable message; no script error. The screenshots go to FIELD_PAGE_SHOTS when set
+//! a readable message; no script error. The map is georeferenced (`mapper align
+//! --geodetic-origin`, the street's metres as east-north-up at a point in Paris), so the
+//! page offers the phone's location: the phone's browser gives the true camera's position
+//! with a 20 m accuracy, and its answer says it searched the map photos within 60 m of it;
+//! the desktop, with no location, searched the whole map. The screenshots go to FIELD_PAGE_SHOTS when set
 //! (scripts/benchmark.sh puts them in the benchmark report), else to a temporary folder.
 
 mod common;
@@ -40,7 +44,12 @@ fn a_photo_uploaded_through_the_page_lands_where_localizer_query_puts_it() {
     assert!(std::path::Path::new(&browser).is_file() && driver.join("node_modules/playwright-core").is_dir(), "the browser test needs Chromium ({browser}) and tests/browser/node_modules: run scripts/setup_browser.sh");
 
     let dir = temp_dir("field-page");
-    let (scene, map) = fast_street_map(dir.path(), "1");
+    let (scene, built) = fast_street_map(dir.path(), "1");
+    let origin: shared::georeference::GeodeticPoint = "48.8867,2.3431,130".parse().unwrap();
+    let map = dir.path().join("map_georeferenced.db");
+    let o = run("mapper", &["align", s(&built), "--poses", s(&scene.join("mapping_poses.txt")), "--geodetic-origin", &origin.to_string(), "--out", s(&map)]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stdout(&o).contains("it is georeferenced"), "{}", stdout(&o));
     let photo = scene.join("queries/query_000.png");
     let intrinsics = scene.join("queries_intrinsics.txt");
     let reference = dir.path().join("reference.txt");
@@ -66,11 +75,13 @@ fn a_photo_uploaded_through_the_page_lands_where_localizer_query_puts_it() {
     let (right, forward) = (axis("right"), axis("forward"));
     let centre = truth.center();
     let (truth_x, truth_y) = (centre.dot(&right), centre.dot(&forward));
+    let at = shared::georeference::GeodeticPoint::from_enu(centre.into(), &origin);
+    let geolocation = format!("{},{},20", at.latitude_deg, at.longitude_deg);
 
     let run_driver = Command::new("node")
         .current_dir(&driver)
         .env("CHROMIUM", &browser)
-        .args(["field_page.mjs", &format!("http://{}/", server.address), s(&photo), &camera_line, s(&bad_file), s(&shots)])
+        .args(["field_page.mjs", &format!("http://{}/", server.address), s(&photo), &camera_line, s(&bad_file), s(&shots), &geolocation])
         .output()
         .expect("run node (scripts/setup_browser.sh)");
     assert!(run_driver.status.success(), "the browser driver failed:\n{}\n{}", stderr(&run_driver), stdout(&run_driver));
@@ -83,7 +94,14 @@ fn a_photo_uploaded_through_the_page_lands_where_localizer_query_puts_it() {
         assert_eq!(page["errors"].as_array().map(Vec::len), Some(0), "{name}: script or load errors: {}", page["errors"]);
         assert!(page["plan_points"].as_u64().unwrap() >= 3 && page["plan_cameras"].as_u64().unwrap() == overview["cameras"].as_array().unwrap().len() as u64, "{name}: the plan lacks the map: {page}");
         assert_eq!((page["verdict_state"].as_str(), page["verdict_status"].as_u64()), (Some("localized"), Some(200)), "{name}: {}", page["verdict_text"]);
-        assert!(page["verdict_text"].as_str().unwrap().contains("inliers"), "{name}: {}", page["verdict_text"]);
+        let verdict = page["verdict_text"].as_str().unwrap();
+        assert!(verdict.contains("inliers"), "{name}: {verdict}");
+        assert_eq!(page["location_offered"], true, "{name}: a georeferenced map, but the page does not offer the location");
+        // 20 m of accuracy: a 60 m region, which holds the whole street, so the pose is
+        // the one found without it.
+        let cameras = overview["cameras"].as_array().unwrap().len();
+        let searched = format!("Searched the {cameras} map photos within 60 m of the phone's location.");
+        assert_eq!(verdict.contains(&searched), name == "phone", "{name}: {verdict}");
         // The same pose as `localizer query` (the file's 12 decimals).
         let shown = numbers(page["pose_line"].as_str().unwrap());
         let expected: Vec<f64> = reference.qvec().into_iter().chain(reference.tvec()).collect();

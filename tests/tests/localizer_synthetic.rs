@@ -245,6 +245,7 @@ fn synthetic_queries_are_localized_within_a_quarter_metre_and_two_degrees() {
     assert!(localized.iter().all(|q| q["networks_cached"] == true), "{rc}");
 
     position_prior_keeps_retrieval_to_the_images_within_it(&scene, &map, &dir.path().join("query_cache.sqlite"));
+    a_geotagged_query_keeps_retrieval_near_its_fix_on_a_georeferenced_map(&scene, &map, &dir.path().join("query_cache.sqlite"));
     retrieval_by_codes_finds_what_brute_force_finds(&scene, &map, &dir.path().join("query_cache.sqlite"));
 
     // The featuremetric refinement reads descriptor maps, which ALIKED does not give:
@@ -310,6 +311,59 @@ fn position_prior_keeps_retrieval_to_the_images_within_it(scene: &Path, map: &Pa
 
     let o = run("localizer", &args("1,2").iter().map(String::as_str).collect::<Vec<_>>());
     assert!(!o.status.success() && stderr(&o).contains("X,Y,R or X,Y,Z,R"), "{}", stderr(&o));
+}
+
+/// A query photo with a GPS fix in its EXIF (written by Pillow, `scripts/geotag.py`, as
+/// a phone would): on a map that is not georeferenced the fix is not used and the report
+/// says why; once `mapper align --geodetic-origin` places the map on the Earth, the fix
+/// becomes a horizontal prior at the true camera (to a millimetre: the script's WGS84
+/// conversion and the toolkit's agree) and retrieval keeps to the map cameras within
+/// `gps_prior_radius` of it; `use_exif_gps=false` ignores it.
+fn a_geotagged_query_keeps_retrieval_near_its_fix_on_a_georeferenced_map(scene: &Path, map: &Path, cache: &Path) {
+    let origin: shared::georeference::GeodeticPoint = "48.8867,2.3431,130".parse().unwrap();
+    let truth = shared::geometry::read_poses(&scene.join("queries_poses.txt")).unwrap()["query_000.png"].center();
+    let mapping = shared::geometry::read_poses(&scene.join("mapping_poses.txt")).unwrap();
+    let mut distances: Vec<f64> = mapping.values().map(|p| (p.center() - truth).xy().norm()).collect();
+    distances.sort_by(f64::total_cmp);
+    let radius = (distances[distances.len() / 2 - 1] + distances[distances.len() / 2]) / 2.0;
+    let at = shared::georeference::GeodeticPoint::from_enu(truth.into(), &origin);
+    let geotagged = scene.join("geotagged");
+    let fixes = scene.join("fixes.txt");
+    std::fs::write(&fixes, format!("query_000.png {} {}\n", at.latitude_deg, at.longitude_deg)).unwrap();
+    let o = std::process::Command::new(project_python())
+        .arg(project_root().join("scripts/geotag.py"))
+        .args([s(&scene.join("queries")), s(&geotagged), "--fixes", s(&fixes)])
+        .output()
+        .expect("run .venv/bin/python (scripts/setup.sh)");
+    assert!(o.status.success(), "{}", stderr(&o));
+    let query = geotagged.join("query_000.png");
+    let (poses, report) = (scene.join("gps_poses.txt"), scene.join("gps_report.json"));
+    let (intrinsics, models) = (scene.join("queries_intrinsics.txt"), project_models());
+    let localize = |map: &Path, extra: &[&str]| -> serde_json::Value {
+        let mut args = vec!["query", "--map", s(map), "--images", s(&query), "--out", s(&poses), "--report", s(&report), "--intrinsics", s(&intrinsics), "--models", s(&models), "--cache", s(cache), "--quiet"];
+        args.extend_from_slice(extra);
+        let o = run("localizer", &args);
+        assert!(o.status.success(), "{}", stderr(&o));
+        serde_json::from_slice::<serde_json::Value>(&std::fs::read(&report).unwrap()).unwrap()[0].clone()
+    };
+    let plain = localize(map, &[]);
+    assert!(plain["prior"].is_null() && plain["prior_note"].as_str().unwrap().contains("not georeferenced"), "{plain}");
+
+    let georeferenced = scene.join("map_georeferenced.db");
+    let o = run("mapper", &["align", s(map), "--poses", s(&scene.join("mapping_poses.txt")), "--geodetic-origin", &origin.to_string(), "--out", s(&georeferenced)]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let radius_setting = format!("gps_prior_radius={radius}");
+    let q = localize(&georeferenced, &["--set", &radius_setting]);
+    assert_eq!(q["localized"], true, "{q}");
+    let prior = &q["prior"];
+    assert_eq!((prior["source"]["kind"].as_str(), prior["horizontal"].as_bool()), (Some("exif_gps"), Some(true)), "{q}");
+    let near: Vec<f64> = prior["near"].as_str().unwrap().split(',').map(|v| v.parse().unwrap()).collect();
+    assert!((near[0] - truth.x).abs() < 1e-3 && (near[1] - truth.y).abs() < 1e-3 && (near[2] - radius).abs() < 1e-9, "the fix lands at {near:?}, the camera is at {truth:?}");
+    assert_eq!(prior["images_within"].as_u64().unwrap() as usize, distances.iter().filter(|d| **d <= radius).count(), "{q}");
+    let within = |name: &str| (mapping[name].center() - truth).xy().norm() <= radius;
+    assert!(q["candidates"].as_array().unwrap().iter().all(|c| within(c["image"].as_str().unwrap())), "a candidate outside the fix's region: {q}");
+    let ignored = localize(&georeferenced, &["--set", &radius_setting, "--set", "use_exif_gps=false"]);
+    assert!(ignored["prior"].is_null() && ignored["prior_note"].is_null(), "{ignored}");
 }
 
 /// `--retrieval codes`: the bundle stores each global descriptor's sign codes, and a

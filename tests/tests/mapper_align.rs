@@ -1,7 +1,8 @@
 //! `mapper align` and `mapper build --from-colmap` on the synthetic scene: a map at the
 //! scene's true poses, a "survey" that is the same scene moved by a known similarity, and
 //! the map brought into it from 5 surveyed cameras or from ground control points seen in
-//! the images; and a map rebuilt from the COLMAP model another map exported.
+//! the images; the map placed on the Earth (`--geodetic-origin`, and `--exif-gps` from
+//! its photos' GPS fixes); and a map rebuilt from the COLMAP model another map exported.
 
 mod common;
 use common::*;
@@ -44,7 +45,7 @@ fn largest_camera_error(bundle: &MapBundle, truth: &MapBundle, sim: &Similarity)
 #[test]
 fn a_map_is_brought_into_a_surveyed_frame_by_cameras_or_control_points() {
     let dir = temp_dir("align");
-    let (_scene, map) = synthetic_map(dir.path());
+    let (scene, map) = synthetic_map(dir.path());
     let original = std::fs::read(&map).unwrap();
     let truth = MapBundle::open(&map).unwrap();
     let sim = survey();
@@ -92,6 +93,50 @@ fn a_map_is_brought_into_a_surveyed_frame_by_cameras_or_control_points() {
     assert_eq!(bundle.lineage[0].operation, LineageOperation::Build);
     let o = run("mapper", &["inspect", s(&aligned)]);
     assert!(stdout(&o).contains("align") && stdout(&o).contains("4 of 5 inliers"), "{}", stdout(&o));
+    assert_eq!(bundle.geodetic_origin(), None, "no --geodetic-origin, no georeference");
+
+    // Declared east-north-up at a WGS84 point: the map is georeferenced, until a later
+    // alignment into a frame that is not.
+    let origin: shared::georeference::GeodeticPoint = "-33.8568,151.2153,12".parse().unwrap();
+    let (georeferenced, realigned) = (dir.path().join("georeferenced.db"), dir.path().join("realigned.db"));
+    let o = run("mapper", &["align", s(&aligned), "--poses", s(&surveyed), "--geodetic-origin", "-33.8568,151.2153,12", "--out", s(&georeferenced)]);
+    assert!(o.status.success() && stdout(&o).contains("it is georeferenced"), "{}", stderr(&o));
+    assert_eq!(MapBundle::open(&georeferenced).unwrap().geodetic_origin(), Some(origin));
+    let o = run("mapper", &["inspect", s(&georeferenced)]);
+    assert!(stdout(&o).contains("into east-north-up metres at -33.8568000,151.2153000,12.00"), "{}", stdout(&o));
+    let o = run("mapper", &["align", s(&georeferenced), "--poses", s(&surveyed), "--out", s(&realigned)]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(MapBundle::open(&realigned).unwrap().geodetic_origin(), None);
+    let o = run("mapper", &["align", s(&aligned), "--poses", s(&surveyed), "--geodetic-origin", "95,2"]);
+    assert!(!o.status.success() && stderr(&o).contains("latitude 95"), "{}", stderr(&o));
+
+    // The photos' own GPS fixes (written by Pillow, scripts/geotag.py; no altitude, 2 m
+    // accuracy): every camera's true centre turned and moved into east-north-up metres
+    // at `origin`. The map lands on them, horizontally within the cameras' own height
+    // spread, in a frame at the fixes' mean.
+    let enu = Similarity { scale: 1.0, rotation: UnitQuaternion::from_euler_angles(0.0, 0.0, 0.7), translation: Vector3::new(250.0, -80.0, 0.0) };
+    let fixes: Vec<(String, Vector3<f64>)> = truth.images.iter().map(|im| (im.name.clone(), enu.apply(&im.pose.unwrap().center()))).collect();
+    let fixes_file = dir.path().join("fixes.txt");
+    std::fs::write(&fixes_file, fixes.iter().map(|(n, p)| format!("{n} {} {} 2\n", p.x, p.y)).collect::<String>()).unwrap();
+    let geotagged = dir.path().join("geotagged");
+    let o = std::process::Command::new(project_python())
+        .arg(project_root().join("scripts/geotag.py"))
+        .args([s(&scene.join("mapping")), s(&geotagged), "--fixes", s(&fixes_file), "--origin", "-33.8568,151.2153,12"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let by_gps = dir.path().join("by_gps.db");
+    let o = run("mapper", &["align", s(&map), "--exif-gps", s(&geotagged), "--out", s(&by_gps)]);
+    assert!(o.status.success() && stdout(&o).contains("GPS fixes") && stdout(&o).contains("it is georeferenced"), "{}\n{}", stdout(&o), stderr(&o));
+    let placed = MapBundle::open(&by_gps).unwrap();
+    let at = placed.geodetic_origin().expect("georeferenced at the fixes' mean");
+    for (im, (name, fix)) in placed.images.iter().zip(&fixes) {
+        let centre = shared::georeference::GeodeticPoint::from_enu(im.pose.unwrap().center().into(), &at).enu_from(&origin);
+        assert!((Vector3::new(centre[0], centre[1], 0.0) - Vector3::new(fix.x, fix.y, 0.0)).norm() < 0.1, "{name}: at {centre:?}, its fix at {fix:?}");
+    }
+    // Without a folder, the photos where the map was built from: they have no fix.
+    let o = run("mapper", &["align", s(&map), "--exif-gps", "--out", s(&by_gps)]);
+    assert!(!o.status.success() && stderr(&o).contains("no GPS fix in the EXIF of"), "{}", stderr(&o));
 
     // Control points: map points projected into every image that sees them, surveyed in
     // the moved frame. Pixel observations are exact, so the fit is too.

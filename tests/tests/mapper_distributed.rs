@@ -7,13 +7,9 @@ mod common;
 use common::*;
 
 use std::os::unix::process::CommandExt;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
-
-fn project_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("the workspace root").to_path_buf()
-}
 
 fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).map(|a| a.port()).expect("a free port")
@@ -144,7 +140,7 @@ fn a_build_spread_over_a_local_ray_cluster_gives_the_single_process_bundle() {
 
     let cluster = LocalCluster::start(dir.path(), 1);
     let (distributed, work) = (dir.path().join("distributed.db"), dir.path().join("work"));
-    let driver = Command::new(project_root().join(".venv/bin/python"))
+    let driver = Command::new(project_python())
         .arg(project_root().join("scripts/ray_map.py"))
         .args(["--images", s(&images), "--out", s(&distributed), "--work", s(&work), "--address", &cluster.address, "--tasks", "2", "--mapper", s(&binary("mapper")), "--"])
         .args(build_options)

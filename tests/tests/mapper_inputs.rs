@@ -67,6 +67,22 @@ fn images_that_do_not_overlap_end_with_a_clear_message_and_no_bundle() {
     assert!(leftovers.is_empty(), "temporary files left: {leftovers:?}");
 }
 
+/// Pairs by pose need the poses: asked for without them, the build says so and writes
+/// nothing.
+#[test]
+fn pairs_by_pose_without_poses_are_refused() {
+    let dir = temp_dir("posepairs");
+    let imgs = dir.path().join("images");
+    std::fs::create_dir_all(&imgs).unwrap();
+    for k in 0..3 {
+        noise_png(&imgs.join(format!("noise{k}.png")), 20 + k);
+    }
+    let out = dir.path().join("map.db");
+    let o = run("mapper", &["build", "--images", s(&imgs), "--out", s(&out), "--features", "classic", "--pairs", "poses:2", "--quiet"]);
+    assert!(!o.status.success() && stderr(&o).contains("pairs by poses need every image's pose"), "{}", stderr(&o));
+    assert!(!out.exists());
+}
+
 #[test]
 fn a_single_readable_image_is_not_a_map() {
     let dir = temp_dir("oneimage");

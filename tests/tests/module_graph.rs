@@ -20,7 +20,7 @@ use syn::visit::Visit;
 const LAYERS: &[&[&str]] = &[
     // Plain types and geometry.
     &["error", "blob", "files", "geometry"],
-    &["camera", "image"],
+    &["camera", "image", "georeference"],
     // Estimators are pure functions on geometry; the ONNX runtime and COLMAP's process
     // are the edges the stages run through.
     &["estimators", "model_runtime", "colmap"],

@@ -241,6 +241,10 @@ pub struct AlignmentRecord {
     /// The bounding-box diagonal of the references in the target frame.
     pub reference_extent: f64,
     pub residuals: Vec<AlignmentResidual>,
+    /// The survey's frame is the local east-north-up frame at this WGS84 point (X east, Y
+    /// north, Z up, metres): the map is georeferenced ([`MapCatalog::geodetic_origin`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub geodetic_origin: Option<crate::georeference::GeodeticPoint>,
 }
 
 /// What an alignment was fitted on.
@@ -252,6 +256,8 @@ pub enum AlignmentReference {
     Cameras,
     /// Surveyed 3D points with their pixel observations.
     ControlPoints,
+    /// The GPS fixes in the map photos' EXIF (the map's frame becomes east-north-up).
+    GpsFixes,
 }
 
 impl std::fmt::Display for AlignmentReference {
@@ -260,6 +266,7 @@ impl std::fmt::Display for AlignmentReference {
         f.write_str(match self {
             AlignmentReference::Cameras => "cameras",
             AlignmentReference::ControlPoints => "control points",
+            AlignmentReference::GpsFixes => "GPS fixes",
         })
     }
 }
@@ -386,6 +393,13 @@ impl std::ops::DerefMut for MapBundle {
 }
 
 impl MapCatalog {
+    /// Where the map's frame is on the Earth: the WGS84 origin of its east-north-up frame,
+    /// set by the latest alignment (a later alignment into another frame unsets it; an
+    /// update keeps the frame), or `None` when the map is not georeferenced.
+    pub fn geodetic_origin(&self) -> Option<crate::georeference::GeodeticPoint> {
+        self.lineage.iter().rev().find(|step| step.operation == LineageOperation::Align).and_then(|step| step.alignment.as_ref()?.geodetic_origin)
+    }
+
     /// Where each image of the map is, by name: in the folder of the step that added it
     /// (the build's, else the latest update's), else in the build's images folder.
     pub fn image_paths(&self) -> BTreeMap<String, PathBuf> {

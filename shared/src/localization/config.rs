@@ -35,6 +35,13 @@ pub struct LocalizerConfig {
     /// A map retrieved from by its sign codes: the images their Hamming distance
     /// shortlists, whose descriptors are read and ranked by exact cosine for the top_k.
     pub retrieval_shortlist: usize,
+    /// On a georeferenced map, a query's EXIF GPS fix keeps retrieval to the map images
+    /// within [`LocalizerConfig::gps_prior_radius`] of it (unless a prior is given).
+    pub use_exif_gps: bool,
+    /// The radius (metres) of the region a GPS fix allows, or three times the error the
+    /// fix reports when that is larger: a phone's fix in a street is usually within
+    /// 5-10 m, and a few tens of metres in a deep urban canyon.
+    pub gps_prior_radius: f64,
     /// Eq. 1 weights of homography inliers (S_c) and same-label matches (S_f).
     pub scw_alpha1: f64,
     pub scw_alpha2: f64,
@@ -138,6 +145,8 @@ impl Default for LocalizerConfig {
             extractors: crate::features::DEFAULT_EXTRACTORS.iter().map(|n| n.to_string()).collect(),
             top_k: 10,
             retrieval_shortlist: 400,
+            use_exif_gps: true,
+            gps_prior_radius: 30.0,
             scw_alpha1: 1.0,
             scw_alpha2: 1.0,
             scw_keep: 5,

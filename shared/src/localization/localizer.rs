@@ -4,14 +4,18 @@
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
+use super::prior::QueryPrior;
 use super::rules::SccVerdict;
 use super::{localize, query_camera, LocalizerConfig, MapIndex, QueryDetails, QueryImage, QueryModels, QueryReport, Stage};
 use crate::camera::{Camera, IntrinsicsSource};
 use crate::geometry::Pose;
+use crate::georeference::GpsFix;
 use crate::model_runtime::{sha256_hex, ModelCatalog};
 use crate::network_cache::NetworkOutputCache;
-use crate::retrieval::PositionPrior;
 use crate::{Error, Result};
+
+/// Why a GPS fix cannot place a query on a map.
+const NOT_GEOREFERENCED: &str = "the map is not georeferenced (mapper align --geodetic-origin brings it into an east-north-up frame on the Earth)";
 
 /// Everything a query runs with, loaded once.
 pub struct Localizer {
@@ -69,16 +73,26 @@ impl Localizer {
         })
     }
 
+    /// The prior a browser's geolocation gives on this map, or why it gives none (the map
+    /// is not georeferenced).
+    pub fn geolocation_prior(&self, fix: GpsFix) -> std::result::Result<QueryPrior, String> {
+        match self.map.catalog.geodetic_origin() {
+            Some(origin) => Ok(QueryPrior::from_fix(fix, &origin, true, &self.config)),
+            None => Err(format!("the geolocation {} was not used: {NOT_GEOREFERENCED}", fix.position)),
+        }
+    }
+
     /// Localizes the query file `path`, named `name` (`intrinsics` by name, else its
     /// EXIF, else the map's camera of that name, else a default focal), retrieving among
-    /// the map images within `prior` when one is given. An error is a failure of the
+    /// the map images within `prior` when one is given, else within the file's EXIF GPS
+    /// fix on a georeferenced map (`use_exif_gps`). An error is a failure of the
     /// machinery (a network, the cache), which ends a command.
     pub fn localize_file(
         &self,
         name: &str,
         path: &Path,
         intrinsics: &BTreeMap<String, Camera>,
-        prior: Option<&PositionPrior>,
+        prior: Option<&QueryPrior>,
         outputs: QueryOutputs<'_>,
     ) -> Result<std::result::Result<Localized, BadInput>> {
         let decode_started = std::time::Instant::now();
@@ -94,14 +108,28 @@ impl Localizer {
         };
         // The cache key is the file's content, as the mapper's.
         let sha256 = self.models.cache.is_some().then(|| sha256_hex(&bytes));
-        let query = QueryImage { name, image: &image, sha256, prior };
+        let (mut notes, mut prior_note) = (Vec::new(), None);
+        let from_exif = match (prior, self.config.use_exif_gps.then(|| crate::georeference::exif_gps(path)).flatten()) {
+            (None, Some(fix)) => match self.map.catalog.geodetic_origin() {
+                Some(origin) => Some(QueryPrior::from_fix(fix, &origin, false, &self.config)),
+                None => {
+                    let why = format!("its EXIF GPS fix {} was not used: {NOT_GEOREFERENCED}", fix.position);
+                    notes.push(format!("{name}: {why}"));
+                    prior_note = Some(why);
+                    None
+                }
+            },
+            _ => None,
+        };
+        let query = QueryImage { name, image: &image, sha256, prior: prior.or(from_exif.as_ref()) };
         let given = matches!(source, IntrinsicsSource::File | IntrinsicsSource::Map);
         let (mut report, pose, details) =
             localize(&self.map, &self.models, &self.config, &self.disabled, &query, &camera, given).map_err(|e| e.context(&format!("cannot localize {}", path.display())))?;
         report.timings_ms.insert("decode".into(), decode_ms);
+        report.prior_note = prior_note;
         // Decode to pose, without the pictures.
         report.timings_ms.insert("total".into(), decode_started.elapsed().as_secs_f64() * 1e3);
-        let (mut matches, mut notes) = (None, Vec::new());
+        let mut matches = None;
         if outputs.pictures.is_some() || outputs.keep_matches {
             match SccMatches::of(&self.map, &details) {
                 Ok(m) => matches = m,

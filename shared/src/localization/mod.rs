@@ -32,6 +32,7 @@ pub mod intrinsics;
 pub mod localizer;
 pub mod networks;
 pub mod pose;
+pub mod prior;
 pub mod report;
 pub mod rules;
 pub mod stages;
@@ -53,6 +54,7 @@ pub use correspondences::Correspondence;
 pub use intrinsics::query_camera;
 pub use localizer::{BadInput, Localized, Localizer, QueryOutputs, SccMatches};
 pub use networks::{QueryImage, QueryModels};
+pub use prior::{PriorSource, QueryPrior};
 pub use report::{CandidateReport, MatchCounts, QueryDetails, QueryReport};
 
 /// The map opened for queries, with what the pipeline derives from it once.
@@ -118,11 +120,16 @@ pub fn localize(
     let outputs = networks::run_networks(models, query, on(Stage::Dcv), &mut report)?;
 
     let t = Instant::now();
-    let within = query.prior.map(|prior| map.images_within(prior));
+    let within = query.prior.map(|prior| map.images_within(&prior.region));
     if let (Some(prior), Some(images)) = (query.prior, &within) {
-        report.prior = Some(report::PriorReport { near: prior.to_string(), horizontal: prior.horizontal, images_within: images.len() });
+        let region = &prior.region;
+        report.prior = Some(report::PriorReport { near: region.to_string(), horizontal: region.horizontal, images_within: images.len(), source: prior.source.clone() });
         if images.is_empty() {
-            report.failure = Some(format!("no map image has its camera within the position prior {prior} (X,Y[,Z],R in the map's frame): widen its radius or check its frame"));
+            let from = match &prior.source {
+                PriorSource::Given => "X,Y[,Z],R in the map's frame): widen its radius or check its frame".to_string(),
+                PriorSource::ExifGps(fix) | PriorSource::Geolocation(fix) => format!("from the {} fix {} in the map's east-north-up frame): the map does not cover where the photo says it was taken", prior.source.name(), fix.position),
+            };
+            report.failure = Some(format!("no map image has its camera within the position prior {region} ({from}"));
             return Ok((report, None, QueryDetails::default()));
         }
     }

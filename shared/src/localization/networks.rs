@@ -161,7 +161,7 @@ pub struct QueryImage<'a> {
     /// SHA-256 of the image file, the key of [`QueryModels::cache`] (no caching without it).
     pub sha256: Option<String>,
     /// Where the query is known to have been taken: retrieval keeps the images within it.
-    pub prior: Option<&'a crate::retrieval::PositionPrior>,
+    pub prior: Option<&'a super::prior::QueryPrior>,
 }
 
 /// What the networks say about a query.

@@ -97,16 +97,22 @@ pub struct QueryReport {
     /// The position prior retrieval kept to, when one was given.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub prior: Option<PriorReport>,
+    /// Why a GPS fix the query came with was not used.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub prior_note: Option<String>,
 }
 
 /// A position prior and what it left to retrieval.
-#[derive(Clone, Debug, Default, Serialize)]
+#[derive(Clone, Debug, Serialize)]
 pub struct PriorReport {
     /// As given: `X,Y,R` (horizontal) or `X,Y,Z,R`, in the map's frame.
     pub near: String,
     pub horizontal: bool,
     /// Map images with their camera within it: retrieval chose among these.
     pub images_within: usize,
+    /// What said where the query was: given, its EXIF GPS fix or the browser's
+    /// geolocation (with the fix).
+    pub source: super::PriorSource,
 }
 
 /// SCC's and DCV's rules for this map, with the statistics behind them.

@@ -13,6 +13,7 @@ use nalgebra::Vector3;
 use crate::bundle::{AlignmentRecord, AlignmentReference, AlignmentResidual, LineageEntry, LineageOperation, MapBundle};
 use crate::estimators::{estimate_similarity, RansacOptions};
 use crate::geometry::{triangulate, Pose, Similarity};
+use crate::georeference::GeodeticPoint;
 use crate::{Error, Result};
 
 /// Fewer references than this cannot fix a similarity (3 points not on a line).
@@ -96,6 +97,56 @@ pub fn camera_references(bundle: &MapBundle, surveyed: &BTreeMap<String, Pose>, 
     refs
 }
 
+/// The map photos' EXIF GPS fixes as references: each registered image's camera centre
+/// against its fix, in the east-north-up frame at the fixes' mean position (returned, to
+/// be recorded as the map's geodetic origin). `photos` gives each image's file (by name;
+/// an image without one, or whose file has no fix, is listed as unusable). Fixes with
+/// an altitude are used in 3D; when some photos lack one, only those with one are used,
+/// and when none has one the fixes lie on the ellipsoid's tangent plane.
+pub fn gps_references(bundle: &MapBundle, photos: &BTreeMap<String, PathBuf>, folder: &Path) -> (AlignmentReferences, Option<GeodeticPoint>) {
+    let mut refs = AlignmentReferences { kind: AlignmentReference::GpsFixes, files: vec![folder.to_path_buf()], ..Default::default() };
+    let mut fixes = Vec::new();
+    for im in &bundle.images {
+        let Some(pose) = im.pose else {
+            refs.unusable.push(format!("{}: not registered in the map", im.name));
+            continue;
+        };
+        match photos.get(&im.name).map(|path| (path, crate::georeference::exif_gps(path))) {
+            Some((_, Some(fix))) => fixes.push((im.name.clone(), pose.center(), fix)),
+            Some((path, None)) => refs.unusable.push(format!("{}: no GPS fix in the EXIF of {}", im.name, path.display())),
+            None => refs.unusable.push(format!("{}: no photo of it in {}", im.name, folder.display())),
+        }
+    }
+    let with_altitude = fixes.iter().filter(|(_, _, f)| f.has_altitude).count();
+    if with_altitude > 0 && with_altitude < fixes.len() {
+        for (name, _, _) in fixes.iter().filter(|(_, _, f)| !f.has_altitude) {
+            refs.unusable.push(format!("{name}: its GPS fix has no altitude, where others have one"));
+        }
+        fixes.retain(|(_, _, f)| f.has_altitude);
+    }
+    if fixes.is_empty() {
+        return (refs, None);
+    }
+    let n = fixes.len() as f64;
+    let mean = |value: fn(&GeodeticPoint) -> f64| fixes.iter().map(|(_, _, f)| value(&f.position)).sum::<f64>() / n;
+    let origin = GeodeticPoint { latitude_deg: mean(|p| p.latitude_deg), longitude_deg: mean(|p| p.longitude_deg), altitude_m: mean(|p| p.altitude_m) };
+    for (name, centre, fix) in fixes {
+        let [e, nth, u] = fix.position.enu_from(&origin);
+        refs.names.push(name);
+        refs.from.push(centre);
+        refs.to.push(Vector3::new(e, nth, u));
+    }
+    (refs, Some(origin))
+}
+
+/// RANSAC's inlier distance for GPS references (metres) when none is given: three
+/// times the median accuracy the fixes report, else three times a phone's usual 5 m.
+pub fn gps_inlier_threshold(photos: &BTreeMap<String, PathBuf>, refs: &AlignmentReferences) -> f64 {
+    let mut errors: Vec<f64> = refs.names.iter().filter_map(|n| photos.get(n)).filter_map(|p| crate::georeference::exif_gps(p)?.horizontal_error_m).filter(|e| *e > 0.0).collect();
+    errors.sort_by(f64::total_cmp);
+    3.0 * errors.get(errors.len() / 2).copied().unwrap_or(5.0)
+}
+
 /// The control points triangulated in the map from their observations in registered
 /// images (at least two each).
 pub fn control_point_references(bundle: &MapBundle, points: &BTreeMap<String, Vector3<f64>>, observations: &[ControlObservation], files: &[PathBuf]) -> AlignmentReferences {
@@ -156,8 +207,10 @@ fn extent(points: &[Vector3<f64>]) -> f64 {
 /// The robust similarity from the map to the survey on `refs`, with inliers within
 /// `inlier_threshold` (target units; default [`DEFAULT_INLIER_FRACTION`] of the
 /// references' extent). Refused with fewer than [`MIN_ALIGNMENT_REFERENCES`] usable
-/// references or inliers, or references on a line.
-pub fn fit_alignment(refs: &AlignmentReferences, inlier_threshold: Option<f64>) -> Result<Alignment> {
+/// references or inliers, or references on a line. `geodetic_origin`: the survey's frame
+/// is the east-north-up frame at that WGS84 point, recorded so that the aligned map is
+/// georeferenced.
+pub fn fit_alignment(refs: &AlignmentReferences, inlier_threshold: Option<f64>, geodetic_origin: Option<crate::georeference::GeodeticPoint>) -> Result<Alignment> {
     let unusable = if refs.unusable.is_empty() { String::new() } else { format!("; not usable: {}", refs.unusable.join(", ")) };
     if refs.names.len() < MIN_ALIGNMENT_REFERENCES {
         return Err(Error::Invalid(format!(
@@ -201,6 +254,7 @@ pub fn fit_alignment(refs: &AlignmentReferences, inlier_threshold: Option<f64>) 
         inlier_threshold: threshold,
         reference_extent,
         residuals,
+        geodetic_origin,
     };
     Ok(Alignment { similarity: sim, record })
 }
@@ -238,7 +292,7 @@ mod tests {
         let from = vec![Vector3::new(0.0, 0.0, 0.0), Vector3::new(1.0, 0.1, 0.0), Vector3::new(2.0, 0.5, 0.1), Vector3::new(0.5, 1.5, 0.2), Vector3::new(1.5, 2.0, -0.1)];
         let mut r = refs(from, &sim);
         r.to[4] += Vector3::new(3.0, 0.0, 0.0);
-        let a = fit_alignment(&r, None).unwrap();
+        let a = fit_alignment(&r, None, None).unwrap();
         assert!((a.record.inlier_threshold - DEFAULT_INLIER_FRACTION * extent(&r.to)).abs() < 1e-12);
         assert_eq!(a.record.residuals.iter().map(|x| x.inlier).collect::<Vec<_>>(), [true, true, true, true, false]);
         assert!((a.record.residuals[4].residual - 3.0).abs() < 1e-6);
@@ -248,10 +302,10 @@ mod tests {
     #[test]
     fn too_few_or_collinear_references_are_refused() {
         let sim = Similarity { scale: 1.0, rotation: UnitQuaternion::identity(), translation: Vector3::zeros() };
-        let e = fit_alignment(&refs(vec![Vector3::zeros(), Vector3::x()], &sim), None).unwrap_err().to_string();
+        let e = fit_alignment(&refs(vec![Vector3::zeros(), Vector3::x()], &sim), None, None).unwrap_err().to_string();
         assert!(e.contains("at least 3") && e.contains("only 2"), "{e}");
         let line = (0..5).map(|k| Vector3::new(k as f64, 0.0, 0.0)).collect();
-        let e = fit_alignment(&refs(line, &sim), None).unwrap_err().to_string();
+        let e = fit_alignment(&refs(line, &sim), None, None).unwrap_err().to_string();
         assert!(e.contains("on a line"), "{e}");
     }
 

@@ -1,6 +1,7 @@
 //! Global descriptors of the database images, the image pairs they choose, and the
 //! matches of those pairs.
 
+use std::collections::BTreeMap;
 use std::fmt;
 use std::str::FromStr;
 
@@ -9,12 +10,13 @@ use crate::bundle::Codebook;
 use crate::features::FeatureSet;
 use crate::matching::{match_pairs, Match, MatchOptions};
 use crate::network_cache::{matches_fingerprint, NetworkOutputCache};
-use crate::retrieval::{exhaustive_pairs, retrieval_pairs, VladCodebook, VLAD_KIND};
+use crate::geometry::Pose;
+use crate::retrieval::{exhaustive_pairs, pose_pairs, retrieval_pairs, VladCodebook, VLAD_KIND};
 use crate::{Error, Result};
 
 /// Above this many images, `auto` pairs by retrieval instead of exhaustively.
 pub const EXHAUSTIVE_PAIRS_MAX_IMAGES: usize = 40;
-/// Neighbours per image of `auto` pairs by retrieval.
+/// Neighbours per image of `auto` pairs by retrieval, or by pose at known poses.
 pub const DEFAULT_RETRIEVAL_PAIRS: usize = 20;
 /// k-means iterations and samples of the VLAD codebook.
 const VLAD_ITERATIONS: usize = 15;
@@ -57,12 +59,15 @@ pub fn global_descriptors(images: &mut [DescribedImage], models: &MappingModels,
 /// Which image pairs are matched.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum PairSelection {
-    /// Exhaustive up to [`EXHAUSTIVE_PAIRS_MAX_IMAGES`] images, else retrieval with
-    /// [`DEFAULT_RETRIEVAL_PAIRS`] neighbours.
+    /// Exhaustive up to [`EXHAUSTIVE_PAIRS_MAX_IMAGES`] images, else
+    /// [`DEFAULT_RETRIEVAL_PAIRS`] neighbours: by pose when every image's pose is known,
+    /// else by retrieval.
     Auto,
     Exhaustive,
     /// Each image with its K most similar by global descriptor.
     Retrieval(usize),
+    /// Each image with its K nearest cameras looking the same way (known poses only).
+    Poses(usize),
 }
 
 impl FromStr for PairSelection {
@@ -72,10 +77,14 @@ impl FromStr for PairSelection {
         match s {
             "auto" => Ok(PairSelection::Auto),
             "exhaustive" => Ok(PairSelection::Exhaustive),
-            other => match other.strip_prefix("retrieval:").and_then(|k| k.parse::<usize>().ok()) {
-                Some(k) if k > 0 => Ok(PairSelection::Retrieval(k)),
-                _ => Err(format!("expected exhaustive, auto or retrieval:K (K > 0), not '{other}'")),
-            },
+            other => {
+                let count = |prefix: &str| other.strip_prefix(prefix).and_then(|k| k.parse::<usize>().ok()).filter(|k| *k > 0);
+                match (count("retrieval:"), count("poses:")) {
+                    (Some(k), _) => Ok(PairSelection::Retrieval(k)),
+                    (_, Some(k)) => Ok(PairSelection::Poses(k)),
+                    _ => Err(format!("expected exhaustive, auto, retrieval:K or poses:K (K > 0), not '{other}'")),
+                }
+            }
         }
     }
 }
@@ -86,19 +95,34 @@ impl fmt::Display for PairSelection {
             PairSelection::Auto => write!(f, "auto"),
             PairSelection::Exhaustive => write!(f, "exhaustive"),
             PairSelection::Retrieval(k) => write!(f, "retrieval:{k}"),
+            PairSelection::Poses(k) => write!(f, "poses:{k}"),
         }
     }
 }
 
-/// The image pairs to match, as (i, j) with i < j.
-pub fn select_pairs(selection: PairSelection, images: &[DescribedImage]) -> Vec<(usize, usize)> {
+/// The image pairs to match, as (i, j) with i < j. `poses`: the images' known poses, by
+/// name, when the map is built at them.
+pub fn select_pairs(selection: PairSelection, images: &[DescribedImage], poses: Option<&BTreeMap<String, Pose>>) -> Result<Vec<(usize, usize)>> {
     let by_retrieval = |k: usize| retrieval_pairs(&images.iter().map(|im| im.global.clone()).collect::<Vec<_>>(), k);
-    match selection {
-        PairSelection::Exhaustive => exhaustive_pairs(images.len()),
-        PairSelection::Auto if images.len() <= EXHAUSTIVE_PAIRS_MAX_IMAGES => exhaustive_pairs(images.len()),
-        PairSelection::Auto => by_retrieval(DEFAULT_RETRIEVAL_PAIRS),
-        PairSelection::Retrieval(k) => by_retrieval(k),
-    }
+    let known: Option<Vec<&Pose>> = poses.and_then(|p| images.iter().map(|im| p.get(&im.name)).collect());
+    let by_poses = |k: usize, known: &[&Pose]| {
+        let centres: Vec<[f64; 3]> = known.iter().map(|p| p.center().into()).collect();
+        // The camera's +z axis in the world: the third row of the world-to-camera rotation.
+        let directions: Vec<[f64; 3]> = known.iter().map(|p| (p.rotation.inverse() * nalgebra::Vector3::z()).into()).collect();
+        pose_pairs(&centres, &directions, k)
+    };
+    Ok(match (selection, &known) {
+        (PairSelection::Exhaustive, _) => exhaustive_pairs(images.len()),
+        (PairSelection::Auto, _) if images.len() <= EXHAUSTIVE_PAIRS_MAX_IMAGES => exhaustive_pairs(images.len()),
+        (PairSelection::Auto, Some(known)) => by_poses(DEFAULT_RETRIEVAL_PAIRS, known),
+        (PairSelection::Auto, None) => by_retrieval(DEFAULT_RETRIEVAL_PAIRS),
+        (PairSelection::Retrieval(k), _) => by_retrieval(k),
+        (PairSelection::Poses(k), Some(known)) => by_poses(k, known),
+        (PairSelection::Poses(_), None) => {
+            let missing: Vec<&str> = images.iter().filter(|im| !poses.is_some_and(|p| p.contains_key(&im.name))).map(|im| im.name.as_str()).take(5).collect();
+            return Err(Error::Invalid(format!("pairs by poses need every image's pose (--poses or --from-colmap); none for {}", missing.join(", "))));
+        }
+    })
 }
 
 /// One of `count` shares of a list of work (the `match` tasks of a distributed build):
@@ -208,10 +232,10 @@ mod tests {
 
     #[test]
     fn pair_selection_parses_what_it_prints() {
-        for s in ["auto", "exhaustive", "retrieval:7"] {
+        for s in ["auto", "exhaustive", "retrieval:7", "poses:3"] {
             assert_eq!(s.parse::<PairSelection>().unwrap().to_string(), s);
         }
-        for bad in ["retrieval:0", "retrieval:", "all", ""] {
+        for bad in ["retrieval:0", "retrieval:", "poses:0", "poses:x", "all", ""] {
             assert!(bad.parse::<PairSelection>().is_err(), "{bad}");
         }
     }

@@ -14,6 +14,7 @@ use super::{
 };
 use crate::bundle::MapBundle;
 use crate::camera::Camera;
+use crate::geometry::Pose;
 use crate::image::file_name;
 use crate::matching::Match;
 use crate::network_cache::NetworkOutputCache;
@@ -132,10 +133,16 @@ pub fn reconstruct_observed(
 }
 
 /// Stages 3 and 4 of a build: the global descriptor of every image, and the pairs they
-/// choose (a distributed build's match tasks choose theirs by it too).
-pub fn global_descriptors_and_pairs(images: &mut [DescribedImage], models: &MappingModels, selection: PairSelection, vlad_words: usize) -> Result<(GlobalDescriptors, Vec<(usize, usize)>)> {
+/// (or the known `poses`) choose (a distributed build's match tasks choose theirs by it too).
+pub fn global_descriptors_and_pairs(
+    images: &mut [DescribedImage],
+    models: &MappingModels,
+    selection: PairSelection,
+    vlad_words: usize,
+    poses: Option<&BTreeMap<String, Pose>>,
+) -> Result<(GlobalDescriptors, Vec<(usize, usize)>)> {
     let global = global_descriptors(images, models, vlad_words, None)?;
-    Ok((global, select_pairs(selection, images)))
+    Ok((global, select_pairs(selection, images, poses)?))
 }
 
 /// Everything `mapper build` is asked for, its files read.
@@ -187,7 +194,7 @@ pub fn build_map(request: BuildRequest<'_>, observer: &mut dyn MappingObserver) 
     clock.done("features");
 
     let mut images = described.images;
-    let (global, pairs) = global_descriptors_and_pairs(&mut images, models, settings.pairs, settings.vlad_words)?;
+    let (global, pairs) = global_descriptors_and_pairs(&mut images, models, settings.pairs, settings.vlad_words, known_poses.as_ref().map(|k| &k.poses))?;
     clock.done("global descriptors");
     let matched = match_observed(&images, &pairs, models, cache, observer)?;
     observer.note(&format!("matches: {} pairs x {} extractors ({} pairs from the cache)", pairs.len(), models.extractors.len(), matched.from_cache));
@@ -290,7 +297,13 @@ pub fn update_map(request: UpdateRequest<'_>, observer: &mut dyn MappingObserver
 
     let global = global_descriptors(&mut images, models, settings.vlad_words, old.codebook.as_ref())?;
     clock.done("global descriptors");
-    let pairs = new_pairs(&select_pairs(settings.pairs, &images), first_new);
+    // The new images' poses may be unknown: an update pairs by retrieval, also for a map
+    // whose build paired by pose.
+    let selection = match settings.pairs {
+        PairSelection::Poses(k) => PairSelection::Retrieval(k),
+        other => other,
+    };
+    let pairs = new_pairs(&select_pairs(selection, &images, None)?, first_new);
     let matches = match_observed(&images, &pairs, models, cache, observer)?.matches;
     clock.done("matching");
 

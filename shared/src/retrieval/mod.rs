@@ -250,9 +250,44 @@ pub fn retrieval_pairs(descriptors: &[Vec<f32>], k: usize) -> Vec<(usize, usize)
     pairs.into_iter().collect()
 }
 
+/// Each camera paired with its `k` nearest others (by camera centre) among those that
+/// look into the same half-space (viewing directions less than 90 degrees apart), as
+/// unordered pairs without duplicates: at known poses, the cameras that can see the same
+/// scene, which global descriptors only guess at. Two cameras of look-alike streets
+/// retrieve each other; they are never near each other (docs/city-scale.md, "Look-alike
+/// streets").
+pub fn pose_pairs(centres: &[[f64; 3]], directions: &[[f64; 3]], k: usize) -> Vec<(usize, usize)> {
+    let dot = |a: &[f64; 3], b: &[f64; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+    let mut pairs = std::collections::BTreeSet::new();
+    for i in 0..centres.len() {
+        let mut near: Vec<(f64, usize)> = (0..centres.len())
+            .filter(|&j| j != i && dot(&directions[i], &directions[j]) > 0.0)
+            .map(|j| ((0..3).map(|a| (centres[i][a] - centres[j][a]).powi(2)).sum::<f64>(), j))
+            .collect();
+        near.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        for &(_, j) in near.iter().take(k) {
+            pairs.insert((i.min(j), i.max(j)));
+        }
+    }
+    pairs.into_iter().collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn pose_pairs_join_near_cameras_that_look_the_same_way() {
+        // Two parallel walks 70 m apart, looking along +x, and one camera on the first
+        // walk turned round.
+        let mut centres: Vec<[f64; 3]> = (0..5).map(|i| [i as f64, 0.0, 1.6]).chain((0..5).map(|i| [i as f64, 70.0, 1.6])).collect();
+        let mut directions = vec![[1.0, 0.0, 0.0]; 10];
+        centres.push([2.0, 0.5, 1.6]);
+        directions.push([-1.0, 0.0, 0.0]);
+        let pairs = pose_pairs(&centres, &directions, 2);
+        assert!(pairs.iter().all(|&(i, j)| (i < 5) == (j < 5) && i != 10 && j != 10), "{pairs:?}");
+        assert!(pairs.contains(&(0, 1)) && pairs.contains(&(0, 2)) && pairs.contains(&(5, 6)) && !pairs.contains(&(0, 3)), "{pairs:?}");
+    }
 
     #[test]
     fn vlad_finds_the_image_with_the_same_descriptors() {

@@ -50,6 +50,18 @@ pub fn project_models() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../target/models")
 }
 
+/// The workspace's root folder (scripts/, .venv/).
+pub fn project_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("the workspace root").to_path_buf()
+}
+
+/// The project's Python (`scripts/setup.sh` creates `.venv`).
+pub fn project_python() -> PathBuf {
+    let python = project_root().join(".venv/bin/python");
+    assert!(python.is_file(), "{} missing: run scripts/setup.sh", python.display());
+    python
+}
+
 /// A fresh temporary folder, removed when dropped.
 pub fn temp_dir(tag: &str) -> tempfile::TempDir {
     tempfile::Builder::new().prefix(&format!("semloc-e2e-{tag}-")).tempdir().expect("a temporary folder")
