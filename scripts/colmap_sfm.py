@@ -420,18 +420,14 @@ def verify_with_poses(pycolmap, inp, keypoints, pairs_written):
     pixels of their epipolar lines under the given relative pose. This replaces
     COLMAP's two-view RANSAC (E, F and H fits with up to 10,000 trials per pair,
     about 70 ms a pair), which would estimate geometry that is already known,
-    with one vectorised check; hloc's triangulation does the same. A pair is
-    verified, as COLMAP's two-view verification accepts one, with at least
-    min_num_matches inliers that are at least COLMAP's min_inlier_ratio of its
-    matches: between two cameras far apart (look-alike facades of two streets)
-    the epipolar band holds a few chance matches of any pair, and without the ratio
-    those few were triangulated into points whose tracks join two streets
+    with one vectorised check; hloc's triangulation does the same. Two cameras
+    far apart at one height, looking the same way (two look-alike streets), pass
+    it with matches along the same rows, and no inlier ratio tells them apart;
+    so at known poses the mapper pairs images by pose, not by global descriptor
     (docs/city-scale.md, "Look-alike streets"). Returns the number of verified
     pairs."""
     opts = inp["options"]
     max_error = opts["max_reprojection_error"]
-    min_ratio = pycolmap.TwoViewGeometryOptions().min_inlier_ratio
-    n_few_inliers = 0
     cameras = {cid: make_camera(pycolmap, c) for cid, c in inp["cameras"].items()}
     images = inp["images"]
     poses = {iid: make_pose(pycolmap, im["cam_from_world"]) for iid, im in images.items()}
@@ -458,9 +454,6 @@ def verify_with_poses(pycolmap, inp, keypoints, pairs_written):
                 inliers = np.isfinite(d1) & np.isfinite(d2) & (np.maximum(d1, d2) <= max_error)
                 if inliers.sum() < opts["min_num_matches"]:
                     continue
-                if inliers.sum() < min_ratio * len(m):
-                    n_few_inliers += 1
-                    continue
                 k1 = np.linalg.inv(cam1.calibration_matrix())
                 k2 = np.linalg.inv(cam2.calibration_matrix())
                 geometry = pycolmap.TwoViewGeometry()
@@ -474,9 +467,8 @@ def verify_with_poses(pycolmap, inp, keypoints, pairs_written):
                 n_inliers += int(inliers.sum())
     finally:
         db.close()
-    log("verification at the known poses: %d of %d pairs verified, %d inlier matches; "
-        "%d pairs with enough inliers but under %.2f of their matches left out"
-        % (n_verified, len(pairs_written), n_inliers, n_few_inliers, min_ratio))
+    log("verification at the known poses: %d of %d pairs verified, %d inlier matches"
+        % (n_verified, len(pairs_written), n_inliers))
     return n_verified
 
 
