@@ -8,7 +8,8 @@ FILE has one line per photo: `name latitude longitude [accuracy_m]` (WGS84 degre
 accuracy becomes GPSHPositioningError). With --origin the two numbers after the name are
 instead east and north in metres in the local east-north-up frame at that WGS84 point (a
 georeferenced map's frame, `mapper align --geodetic-origin`), converted exactly on the
-WGS84 ellipsoid. Each named photo of IN_DIR is written to OUT_DIR under its name, in its
+WGS84 ellipsoid (a southern or western origin is written `--origin=-33.86,151.21,12`,
+so that it is not taken for an option). Each named photo of IN_DIR is written to OUT_DIR under its name, in its
 own format: a PNG keeps its pixels (the fix goes into an eXIf chunk), a JPEG is encoded
 again at quality 95. Photos not in FILE are not copied.
 """

@@ -38,7 +38,7 @@ struct Args {
     survey: u32,
     /// `X,Y`: where the street lies in a district (metres); the pose files are written in
     /// that frame, so that streets rendered apart (other seeds) make one map together.
-    #[arg(long, value_parser = parse_origin, default_value = "0,0")]
+    #[arg(long, value_parser = parse_origin, default_value = "0,0", allow_hyphen_values = true)]
     origin: [f64; 2],
 }
 

@@ -451,19 +451,9 @@ async fn localize_inner(state: &AppState, request: Request, wait: bool) -> (Stat
         }
         None => None,
     };
-    let prior = match near.as_deref().map(str::trim).filter(|l| !l.is_empty()) {
-        Some(text) => match text.parse::<PositionPrior>() {
-            Ok(p) => Some(p),
-            Err(why) => return (StatusCode::BAD_REQUEST, Answer::refused(&name, why.to_string())),
-        },
-        None => None,
-    };
-    let geolocation = match geolocation.as_deref().map(str::trim).filter(|l| !l.is_empty()) {
-        Some(text) => match text.parse::<GpsFix>() {
-            Ok(fix) => Some(fix),
-            Err(why) => return (StatusCode::BAD_REQUEST, Answer::refused(&name, why.to_string())),
-        },
-        None => None,
+    let (prior, geolocation) = match (optional_field::<PositionPrior>(near.as_deref()), optional_field::<GpsFix>(geolocation.as_deref())) {
+        (Ok(prior), Ok(geolocation)) => (prior, geolocation),
+        (Err(why), _) | (_, Err(why)) => return (StatusCode::BAD_REQUEST, Answer::refused(&name, why)),
     };
     let (reply, answer) = oneshot::channel();
     let id = {
@@ -567,6 +557,14 @@ fn body_error(status: StatusCode, text: String) -> (StatusCode, Answer) {
     let status = if status == StatusCode::PAYLOAD_TOO_LARGE { status } else { StatusCode::BAD_REQUEST };
     let why = if status == StatusCode::PAYLOAD_TOO_LARGE { format!("the body is larger than the limit (--max-body-mib): {text}") } else { format!("cannot read the body: {text}") };
     (status, Answer::refused("", why))
+}
+
+/// An optional text field of a request, parsed; `None` when absent or blank.
+fn optional_field<T: std::str::FromStr>(text: Option<&str>) -> std::result::Result<Option<T>, String>
+where
+    T::Err: std::fmt::Display,
+{
+    text.map(str::trim).filter(|t| !t.is_empty()).map(|t| t.parse::<T>().map_err(|e| e.to_string())).transpose()
 }
 
 /// What a request sends: the image, and optionally its camera line, name, position prior

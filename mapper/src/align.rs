@@ -25,11 +25,15 @@ pub struct AlignArgs {
     /// top-left pixel at 0,0); each point needs at least 2 registered images.
     #[arg(long, requires = "gcp")]
     gcp_observations: Option<PathBuf>,
-    /// The GPS fixes in the map photos' EXIF: the photos in this folder (without a
-    /// folder: where the map recorded them), each registered camera fitted to its fix.
-    /// The map becomes georeferenced, in east-north-up metres at the fixes' mean position.
-    #[arg(long, value_name = "FOLDER", num_args = 0..=1, default_missing_value = "")]
-    exif_gps: Option<PathBuf>,
+    /// The GPS fixes in the map photos' EXIF: each registered camera fitted to its
+    /// photo's fix. The map becomes georeferenced, in east-north-up metres at the fixes'
+    /// mean position.
+    #[arg(long)]
+    exif_gps: bool,
+    /// With --exif-gps: the folder of the map's photos (default: where the map recorded
+    /// them).
+    #[arg(long, requires = "exif_gps")]
+    photos: Option<PathBuf>,
     /// RANSAC's inlier distance in survey units (default: 2% of the references' extent;
     /// with --exif-gps, 3 times the fixes' median reported accuracy, else 15 m).
     #[arg(long)]
@@ -38,7 +42,7 @@ pub struct AlignArgs {
     /// east, Y north, Z up) at this WGS84 point. The aligned map is then georeferenced:
     /// the localizer turns a query's EXIF GPS fix, or a phone's geolocation, into a
     /// position prior in it.
-    #[arg(long, value_name = "LAT,LON[,ALT]")]
+    #[arg(long, value_name = "LAT,LON[,ALT]", allow_hyphen_values = true)]
     geodetic_origin: Option<shared::georeference::GeodeticPoint>,
     /// Write the aligned bundle here instead of replacing BUNDLE.
     #[arg(long)]
@@ -53,9 +57,9 @@ pub fn run(args: AlignArgs) -> Result<()> {
     let mut geodetic_origin = args.geodetic_origin;
     let mut default_threshold = None;
     let refs: AlignmentReferences = match (&args.poses, &args.gcp, &args.gcp_observations) {
-        _ if args.exif_gps.is_some() => {
+        _ if args.exif_gps => {
             anyhow::ensure!(args.geodetic_origin.is_none(), "--exif-gps places the map at its photos' fixes: it takes no --geodetic-origin");
-            let folder = args.exif_gps.clone().filter(|f| !f.as_os_str().is_empty());
+            let folder = args.photos.clone();
             let photos = match &folder {
                 Some(dir) => bundle.images.iter().map(|im| (im.name.clone(), dir.join(&im.name))).collect(),
                 None => bundle.image_paths(),

@@ -91,6 +91,7 @@ fn the_server_answers_as_localizer_query_under_load_and_bad_input() {
     let random: Vec<u8> = (0..4096u32).map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8).collect();
     let (multipart_type, bad_camera) = multipart(&queries[0].1, "PINHOLE 640 480 576 576 320");
     let (_, bad_prior) = multipart_fields(&queries[0].1, &[("near", "1,2")]);
+    let (_, bad_geolocation) = multipart_fields(&queries[0].1, &[("geolocation", "48.8867,2.3431")]);
     // (kind, content type, body, the words the message must contain)
     let bad: Vec<(&str, &str, Vec<u8>, &str)> = vec![
         ("empty body", "image/png", Vec::new(), "empty body"),
@@ -102,6 +103,7 @@ fn the_server_answers_as_localizer_query_under_load_and_bad_input() {
         ("wrong content type", "text/plain", queries[0].1.clone(), "content type text/plain"),
         ("camera with 3 of 4 parameters", &multipart_type, bad_camera, "PINHOLE takes 4 parameters"),
         ("position prior of 2 values", &multipart_type, bad_prior, "X,Y,R or X,Y,Z,R"),
+        ("geolocation without its accuracy", &multipart_type, bad_geolocation, "LAT,LON,ACCURACY"),
     ];
 
     let server = Server::start(&map, Some(&intrinsics), "8");
@@ -202,6 +204,12 @@ fn the_server_answers_as_localizer_query_under_load_and_bad_input() {
     let (content_type, far) = multipart_fields(&queries[0].1, &[("near", "1000,1000,5")]);
     let (status, body) = request(&address, "POST", "/localize", Some(&content_type), None, &far);
     assert!(status == 422 && body.contains("position prior"), "{status}: {body}");
+    // A phone's geolocation on a map that is not placed on the Earth: localized without
+    // it, and the answer says why it was not used.
+    let (content_type, located) = multipart_fields(&queries[0].1, &[("geolocation", "48.8867,2.3431,10")]);
+    let (status, body) = request(&address, "POST", "/localize", Some(&content_type), None, &located);
+    let answer: serde_json::Value = serde_json::from_str(&body).unwrap();
+    assert!(status == 200 && answer["report"]["prior"].is_null() && answer["report"]["prior_note"].as_str().is_some_and(|n| n.contains("not georeferenced")), "{status}: {body}");
     drop(server);
 
     // A queue of one: of four simultaneous good queries, one is localized while one
