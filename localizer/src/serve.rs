@@ -336,7 +336,7 @@ fn work(
             // without any, the photo's own EXIF fix (in localize_file).
             let (mut geolocation_note, mut prior) = (None, job.prior.map(QueryPrior::given));
             if let (None, Some(fix)) = (&prior, job.geolocation) {
-                match localizer.geolocation_prior(fix) {
+                match localizer.fix_prior(fix, true) {
                     Ok(p) => prior = Some(p),
                     Err(why) => geolocation_note = Some(why),
                 }
@@ -344,7 +344,7 @@ fn work(
             let prior = prior.as_ref().or(default_prior.as_ref());
             let mut result = localizer.localize_file(&job.name, &path, &intrinsics, prior, QueryOutputs { pictures: None, keep_matches: true });
             if let (Ok(Ok(localized)), Some(note)) = (&mut result, geolocation_note) {
-                eprintln!("{}: {note}", job.name);
+                localized.notes.push(format!("{}: {note}", job.name));
                 localized.report.prior_note = Some(note);
             }
             let _ = std::fs::remove_file(&path);

@@ -54,26 +54,24 @@ pub struct AlignArgs {
 
 pub fn run(args: AlignArgs) -> Result<()> {
     let bundle = MapBundle::open(&args.bundle)?;
-    let mut geodetic_origin = args.geodetic_origin;
-    let mut default_threshold = None;
-    let refs: AlignmentReferences = match (&args.poses, &args.gcp, &args.gcp_observations) {
+    // The references, the frame they are in on the Earth, and RANSAC's default distance
+    // when it is not the references' extent's.
+    let (refs, geodetic_origin, default_threshold): (AlignmentReferences, _, _) = match (&args.poses, &args.gcp, &args.gcp_observations) {
         _ if args.exif_gps => {
             anyhow::ensure!(args.geodetic_origin.is_none(), "--exif-gps places the map at its photos' fixes: it takes no --geodetic-origin");
-            let folder = args.photos.clone();
-            let photos = match &folder {
+            let photos = match &args.photos {
                 Some(dir) => bundle.images.iter().map(|im| (im.name.clone(), dir.join(&im.name))).collect(),
                 None => bundle.image_paths(),
             };
-            let shown = folder.clone().unwrap_or_else(|| bundle.config.images_folder.clone());
-            let (refs, origin) = mapping::gps_references(&bundle, &photos, &shown);
-            geodetic_origin = origin;
-            default_threshold = Some(mapping::gps_inlier_threshold(&photos, &refs));
-            refs
+            let shown = args.photos.clone().unwrap_or_else(|| bundle.config.images_folder.clone());
+            let gps = mapping::gps_references(&bundle, &photos, &shown);
+            (gps.refs, gps.origin, Some(gps.inlier_threshold))
         }
-        (Some(poses), _, _) => mapping::camera_references(&bundle, &shared::geometry::read_poses(poses)?, poses),
+        (Some(poses), _, _) => (mapping::camera_references(&bundle, &shared::geometry::read_poses(poses)?, poses), args.geodetic_origin, None),
         (None, Some(points), Some(observations)) => {
             let files = [points.clone(), observations.clone()];
-            mapping::control_point_references(&bundle, &mapping::read_control_points(points)?, &mapping::read_control_observations(observations)?, &files)
+            let refs = mapping::control_point_references(&bundle, &mapping::read_control_points(points)?, &mapping::read_control_observations(observations)?, &files);
+            (refs, args.geodetic_origin, None)
         }
         _ => anyhow::bail!("give --poses, --exif-gps, or --gcp with --gcp-observations"),
     };

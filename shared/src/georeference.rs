@@ -1,8 +1,8 @@
 //! Maps placed on the Earth, and the GPS fixes phones write into their photos.
 //!
-//! A map is georeferenced when `mapper align --geodetic-origin` brought it into the local
-//! east-north-up (ENU) tangent frame at a WGS84 point: X east, Y north, Z up, metres from
-//! that point. A GPS fix (a photo's EXIF, a browser's geolocation) is then a position in
+//! A map is georeferenced when `mapper align` (`--geodetic-origin`, or `--exif-gps` from
+//! its photos' own fixes) brought it into the local east-north-up (ENU) tangent frame at
+//! a WGS84 point: X east, Y north, Z up, metres from that point. A GPS fix (a photo's EXIF, a browser's geolocation) is then a position in
 //! the map's own frame, and the localizer can keep retrieval to the map images near it
 //! (`retrieval::PositionPrior`). The conversions are `map_3d`'s (a port of pymap3d), on
 //! the WGS84 ellipsoid.
@@ -71,7 +71,7 @@ impl std::str::FromStr for GeodeticPoint {
     /// the WGS84 ellipsoid (0 when not given).
     fn from_str(text: &str) -> Result<Self> {
         let bad = |why: &str| Error::Invalid(format!("geodetic point '{text}': {why}; give LAT,LON or LAT,LON,ALT in decimal degrees and metres (e.g. 48.8867,2.3431,130)"));
-        let values: Vec<f64> = text.split(',').map(|v| v.trim().parse::<f64>()).collect::<std::result::Result<_, _>>().map_err(|_| bad("not a list of numbers"))?;
+        let values = numbers(text).ok_or_else(|| bad("not a list of numbers"))?;
         let (lat, lon, alt) = match values[..] {
             [lat, lon] => (lat, lon, 0.0),
             [lat, lon, alt] => (lat, lon, alt),
@@ -79,6 +79,11 @@ impl std::str::FromStr for GeodeticPoint {
         };
         GeodeticPoint::checked(lat, lon, alt).map_err(|why| bad(&why))
     }
+}
+
+/// The comma-separated numbers of `text`, or `None` if one is not a number.
+fn numbers(text: &str) -> Option<Vec<f64>> {
+    text.split(',').map(|v| v.trim().parse::<f64>().ok()).collect()
 }
 
 /// Where a photo or a phone says it was: a WGS84 position, whether its altitude was
@@ -97,7 +102,7 @@ impl std::str::FromStr for GpsFix {
     /// metres, as `GeolocationCoordinates.accuracy`).
     fn from_str(text: &str) -> Result<Self> {
         let bad = |why: &str| Error::Invalid(format!("geolocation '{text}': {why}; give LAT,LON,ACCURACY in decimal degrees and metres"));
-        let values: Vec<f64> = text.split(',').map(|v| v.trim().parse::<f64>()).collect::<std::result::Result<_, _>>().map_err(|_| bad("not a list of numbers"))?;
+        let values = numbers(text).ok_or_else(|| bad("not a list of numbers"))?;
         let [lat, lon, accuracy] = values[..] else { return Err(bad(&format!("{} values", values.len()))) };
         if !(accuracy.is_finite() && accuracy >= 0.0) {
             return Err(bad("the accuracy must be a distance in metres"));

@@ -330,12 +330,7 @@ fn a_geotagged_query_keeps_retrieval_near_its_fix_on_a_georeferenced_map(scene: 
     let geotagged = scene.join("geotagged");
     let fixes = scene.join("fixes.txt");
     std::fs::write(&fixes, format!("query_000.png {} {}\n", at.latitude_deg, at.longitude_deg)).unwrap();
-    let o = std::process::Command::new(project_python())
-        .arg(project_root().join("scripts/geotag.py"))
-        .args([s(&scene.join("queries")), s(&geotagged), "--fixes", s(&fixes)])
-        .output()
-        .expect("run .venv/bin/python (scripts/setup.sh)");
-    assert!(o.status.success(), "{}", stderr(&o));
+    geotag(&scene.join("queries"), &geotagged, &fixes, None);
     let query = geotagged.join("query_000.png");
     let (poses, report) = (scene.join("gps_poses.txt"), scene.join("gps_report.json"));
     let (intrinsics, models) = (scene.join("queries_intrinsics.txt"), project_models());

@@ -119,12 +119,7 @@ fn a_map_is_brought_into_a_surveyed_frame_by_cameras_or_control_points() {
     let fixes_file = dir.path().join("fixes.txt");
     std::fs::write(&fixes_file, fixes.iter().map(|(n, p)| format!("{n} {} {} 2\n", p.x, p.y)).collect::<String>()).unwrap();
     let geotagged = dir.path().join("geotagged");
-    let o = std::process::Command::new(project_python())
-        .arg(project_root().join("scripts/geotag.py"))
-        .args([s(&scene.join("mapping")), s(&geotagged), "--fixes", s(&fixes_file), "--origin=-33.8568,151.2153,12"])
-        .output()
-        .unwrap();
-    assert!(o.status.success(), "{}", stderr(&o));
+    geotag(&scene.join("mapping"), &geotagged, &fixes_file, Some("-33.8568,151.2153,12"));
     let by_gps = dir.path().join("by_gps.db");
     let o = run("mapper", &["align", s(&map), "--exif-gps", "--photos", s(&geotagged), "--out", s(&by_gps)]);
     assert!(o.status.success() && stdout(&o).contains("GPS fixes") && stdout(&o).contains("it is georeferenced"), "{}\n{}", stdout(&o), stderr(&o));

@@ -15,6 +15,16 @@ fn noise_png(path: &Path, seed: u32) {
     img.save(path).unwrap();
 }
 
+/// `dir/images` holding three noise images (seeds `first_seed`..+2).
+fn noise_images(dir: &Path, first_seed: u32) -> std::path::PathBuf {
+    let imgs = dir.join("images");
+    std::fs::create_dir_all(&imgs).unwrap();
+    for k in 0..3 {
+        noise_png(&imgs.join(format!("noise{k}.png")), first_seed + k);
+    }
+    imgs
+}
+
 #[test]
 fn missing_image_folder_is_one_clear_error_and_writes_nothing() {
     let dir = temp_dir("nofolder");
@@ -29,11 +39,7 @@ fn missing_image_folder_is_one_clear_error_and_writes_nothing() {
 #[test]
 fn missing_models_folder_is_one_clear_error() {
     let dir = temp_dir("nomodels");
-    let imgs = dir.path().join("images");
-    std::fs::create_dir_all(&imgs).unwrap();
-    for k in 0..3 {
-        noise_png(&imgs.join(format!("{k}.png")), k);
-    }
+    let imgs = noise_images(dir.path(), 0);
     let out = dir.path().join("map.db");
     let o = run("mapper", &["build", "--images", s(&imgs), "--out", s(&out), "--models", s(&dir.path().join("nomodels")), "--quiet"]);
     assert!(!o.status.success());
@@ -52,11 +58,7 @@ fn unknown_extractor_names_the_choices() {
 #[test]
 fn images_that_do_not_overlap_end_with_a_clear_message_and_no_bundle() {
     let dir = temp_dir("noverlap");
-    let imgs = dir.path().join("images");
-    std::fs::create_dir_all(&imgs).unwrap();
-    for k in 0..3 {
-        noise_png(&imgs.join(format!("noise{k}.png")), 10 + k);
-    }
+    let imgs = noise_images(dir.path(), 10);
     let out = dir.path().join("map.db");
     let o = run("mapper", &["build", "--images", s(&imgs), "--out", s(&out), "--features", "classic", "--quiet"]);
     assert!(!o.status.success(), "a map of pure noise must fail");
@@ -72,11 +74,7 @@ fn images_that_do_not_overlap_end_with_a_clear_message_and_no_bundle() {
 #[test]
 fn pairs_by_pose_without_poses_are_refused() {
     let dir = temp_dir("posepairs");
-    let imgs = dir.path().join("images");
-    std::fs::create_dir_all(&imgs).unwrap();
-    for k in 0..3 {
-        noise_png(&imgs.join(format!("noise{k}.png")), 20 + k);
-    }
+    let imgs = noise_images(dir.path(), 20);
     let out = dir.path().join("map.db");
     let o = run("mapper", &["build", "--images", s(&imgs), "--out", s(&out), "--features", "classic", "--pairs", "poses:2", "--quiet"]);
     assert!(!o.status.success() && stderr(&o).contains("pairs by poses need every image's pose"), "{}", stderr(&o));

@@ -73,12 +73,12 @@ impl Localizer {
         })
     }
 
-    /// The prior a browser's geolocation gives on this map, or why it gives none (the map
-    /// is not georeferenced).
-    pub fn geolocation_prior(&self, fix: GpsFix) -> std::result::Result<QueryPrior, String> {
+    /// The prior a GPS fix gives on this map (`geolocation`: the browser's, else the
+    /// query photo's EXIF fix), or why it gives none (the map is not georeferenced).
+    pub fn fix_prior(&self, fix: GpsFix, geolocation: bool) -> std::result::Result<QueryPrior, String> {
         match self.map.catalog.geodetic_origin() {
-            Some(origin) => Ok(QueryPrior::from_fix(fix, &origin, true, &self.config)),
-            None => Err(format!("the geolocation {} was not used: {NOT_GEOREFERENCED}", fix.position)),
+            Some(origin) => Ok(QueryPrior::from_fix(fix, &origin, geolocation, &self.config)),
+            None => Err(format!("{} {} was not used: {NOT_GEOREFERENCED}", if geolocation { "the geolocation" } else { "its EXIF GPS fix" }, fix.position)),
         }
     }
 
@@ -109,17 +109,16 @@ impl Localizer {
         // The cache key is the file's content, as the mapper's.
         let sha256 = self.models.cache.is_some().then(|| sha256_hex(&bytes));
         let (mut notes, mut prior_note) = (Vec::new(), None);
-        let from_exif = match (prior, self.config.use_exif_gps.then(|| crate::georeference::exif_gps(path)).flatten()) {
-            (None, Some(fix)) => match self.map.catalog.geodetic_origin() {
-                Some(origin) => Some(QueryPrior::from_fix(fix, &origin, false, &self.config)),
-                None => {
-                    let why = format!("its EXIF GPS fix {} was not used: {NOT_GEOREFERENCED}", fix.position);
-                    notes.push(format!("{name}: {why}"));
-                    prior_note = Some(why);
-                    None
-                }
-            },
-            _ => None,
+        // The file's EXIF fix is read only when no prior is given.
+        let exif_fix = if prior.is_none() && self.config.use_exif_gps { crate::georeference::exif_gps(path) } else { None };
+        let from_exif = match exif_fix.map(|fix| self.fix_prior(fix, false)) {
+            Some(Ok(p)) => Some(p),
+            Some(Err(why)) => {
+                notes.push(format!("{name}: {why}"));
+                prior_note = Some(why);
+                None
+            }
+            None => None,
         };
         let query = QueryImage { name, image: &image, sha256, prior: prior.or(from_exif.as_ref()) };
         let given = matches!(source, IntrinsicsSource::File | IntrinsicsSource::Map);

@@ -97,13 +97,25 @@ pub fn camera_references(bundle: &MapBundle, surveyed: &BTreeMap<String, Pose>, 
     refs
 }
 
+/// The map photos' GPS fixes as alignment references, with what an alignment on them
+/// records and uses ([`gps_references`]).
+pub struct GpsReferences {
+    pub refs: AlignmentReferences,
+    /// The fixes' mean position, the origin of their east-north-up frame: the map's
+    /// geodetic origin once aligned. `None` without a usable fix.
+    pub origin: Option<GeodeticPoint>,
+    /// RANSAC's inlier distance (metres) when none is given: three times the median
+    /// accuracy the used fixes report, else three times a phone's usual 5 m.
+    pub inlier_threshold: f64,
+}
+
 /// The map photos' EXIF GPS fixes as references: each registered image's camera centre
-/// against its fix, in the east-north-up frame at the fixes' mean position (returned, to
-/// be recorded as the map's geodetic origin). `photos` gives each image's file (by name;
-/// an image without one, or whose file has no fix, is listed as unusable). Fixes with
-/// an altitude are used in 3D; when some photos lack one, only those with one are used,
-/// and when none has one the fixes lie on the ellipsoid's tangent plane.
-pub fn gps_references(bundle: &MapBundle, photos: &BTreeMap<String, PathBuf>, folder: &Path) -> (AlignmentReferences, Option<GeodeticPoint>) {
+/// against its fix, in the east-north-up frame at the fixes' mean position. `photos`
+/// gives each image's file (by name; an image without one, or whose file has no fix, is
+/// listed as unusable). Fixes with an altitude are used in 3D; when some photos lack
+/// one, only those with one are used, and when none has one the fixes lie on the
+/// ellipsoid's tangent plane.
+pub fn gps_references(bundle: &MapBundle, photos: &BTreeMap<String, PathBuf>, folder: &Path) -> GpsReferences {
     let mut refs = AlignmentReferences { kind: AlignmentReference::GpsFixes, files: vec![folder.to_path_buf()], ..Default::default() };
     let mut fixes = Vec::new();
     for im in &bundle.images {
@@ -124,8 +136,11 @@ pub fn gps_references(bundle: &MapBundle, photos: &BTreeMap<String, PathBuf>, fo
         }
         fixes.retain(|(_, _, f)| f.has_altitude);
     }
+    let mut errors: Vec<f64> = fixes.iter().filter_map(|(_, _, f)| f.horizontal_error_m).filter(|e| *e > 0.0).collect();
+    errors.sort_by(f64::total_cmp);
+    let inlier_threshold = 3.0 * errors.get(errors.len() / 2).copied().unwrap_or(5.0);
     if fixes.is_empty() {
-        return (refs, None);
+        return GpsReferences { refs, origin: None, inlier_threshold };
     }
     let n = fixes.len() as f64;
     let mean = |value: fn(&GeodeticPoint) -> f64| fixes.iter().map(|(_, _, f)| value(&f.position)).sum::<f64>() / n;
@@ -136,15 +151,7 @@ pub fn gps_references(bundle: &MapBundle, photos: &BTreeMap<String, PathBuf>, fo
         refs.from.push(centre);
         refs.to.push(Vector3::new(e, nth, u));
     }
-    (refs, Some(origin))
-}
-
-/// RANSAC's inlier distance for GPS references (metres) when none is given: three
-/// times the median accuracy the fixes report, else three times a phone's usual 5 m.
-pub fn gps_inlier_threshold(photos: &BTreeMap<String, PathBuf>, refs: &AlignmentReferences) -> f64 {
-    let mut errors: Vec<f64> = refs.names.iter().filter_map(|n| photos.get(n)).filter_map(|p| crate::georeference::exif_gps(p)?.horizontal_error_m).filter(|e| *e > 0.0).collect();
-    errors.sort_by(f64::total_cmp);
-    3.0 * errors.get(errors.len() / 2).copied().unwrap_or(5.0)
+    GpsReferences { refs, origin: Some(origin), inlier_threshold }
 }
 
 /// The control points triangulated in the map from their observations in registered

@@ -39,7 +39,7 @@ mod reconstruct;
 mod update;
 
 pub use align::{
-    apply_alignment, camera_references, control_point_references, fit_alignment, gps_inlier_threshold, gps_references, read_control_observations, read_control_points, Alignment, AlignmentReferences, ControlObservation,
+    apply_alignment, camera_references, control_point_references, fit_alignment, gps_references, read_control_observations, read_control_points, Alignment, AlignmentReferences, ControlObservation, GpsReferences,
     DEFAULT_INLIER_FRACTION, MIN_ALIGNMENT_REFERENCES,
 };
 pub use calibrate::calibrate_networks;

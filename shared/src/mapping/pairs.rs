@@ -11,6 +11,7 @@ use crate::features::FeatureSet;
 use crate::matching::{match_pairs, Match, MatchOptions};
 use crate::network_cache::{matches_fingerprint, NetworkOutputCache};
 use crate::geometry::Pose;
+use crate::plan::camera_viewing_direction;
 use crate::retrieval::{exhaustive_pairs, pose_pairs, retrieval_pairs, VladCodebook, VLAD_KIND};
 use crate::{Error, Result};
 
@@ -107,8 +108,7 @@ pub fn select_pairs(selection: PairSelection, images: &[DescribedImage], poses: 
     let known: Option<Vec<&Pose>> = poses.and_then(|p| images.iter().map(|im| p.get(&im.name)).collect());
     let by_poses = |k: usize, known: &[&Pose]| {
         let centres: Vec<[f64; 3]> = known.iter().map(|p| p.center().into()).collect();
-        // The camera's +z axis in the world: the third row of the world-to-camera rotation.
-        let directions: Vec<[f64; 3]> = known.iter().map(|p| (p.rotation.inverse() * nalgebra::Vector3::z()).into()).collect();
+        let directions: Vec<[f64; 3]> = known.iter().map(|p| camera_viewing_direction(p).into()).collect();
         pose_pairs(&centres, &directions, k)
     };
     Ok(match (selection, &known) {

@@ -62,6 +62,20 @@ pub fn project_python() -> PathBuf {
     python
 }
 
+/// Copies of the photos of `photos` with the GPS fixes of `fixes` in their EXIF, written
+/// by Pillow (`scripts/geotag.py`; `origin`: the fixes are east and north metres from it)
+/// into `out`.
+pub fn geotag(photos: &Path, out: &Path, fixes: &Path, origin: Option<&str>) {
+    let mut command = Command::new(project_python());
+    command.arg(project_root().join("scripts/geotag.py")).args([s(photos), s(out), "--fixes", s(fixes)]);
+    if let Some(origin) = origin {
+        // `=`: a southern or western origin starts with a minus sign.
+        command.arg(format!("--origin={origin}"));
+    }
+    let o = command.output().expect("run .venv/bin/python (scripts/setup.sh)");
+    assert!(o.status.success(), "geotag.py: {}", stderr(&o));
+}
+
 /// A fresh temporary folder, removed when dropped.
 pub fn temp_dir(tag: &str) -> tempfile::TempDir {
     tempfile::Builder::new().prefix(&format!("semloc-e2e-{tag}-")).tempdir().expect("a temporary folder")
