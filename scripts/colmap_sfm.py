@@ -677,6 +677,188 @@ def check_written_model(pycolmap, inp, out_dir):
 
 
 # ----------------------------------------------------------------------------
+# camera audit (after SfM from scratch)
+# ----------------------------------------------------------------------------
+
+# A camera agrees with the model when its pose explains at least this share of the
+# 2D-3D correspondences that a pose estimated afresh from them explains. A camera in the
+# right place explains about as many as the fresh pose (bundle adjustment refined it
+# on the same points); one placed metres off explains almost none.
+AUDIT_MIN_AGREEMENT = 0.5
+
+
+def point_ids_per_keypoint(rec, keypoints):
+    """For each registered image, the 3D point id observed by each keypoint (-1: none),
+    read from the points' tracks (one pass over the points, not over every keypoint)."""
+    ids = {iid: np.full(len(keypoints[iid]), -1, dtype=np.int64) for iid in rec.reg_image_ids()}
+    for pid, point in rec.points3D.items():
+        for el in point.track.elements:
+            row = ids.get(el.image_id)
+            if row is not None:
+                row[el.point2D_idx] = pid
+    return ids
+
+
+def correspondences_2d3d(inp, rec, keypoints, verified):
+    """For each registered image, its (keypoint, 3D point) correspondences: its own
+    observations and, through every verified pair's inlier matches, the points that the
+    matched keypoints of the other image observe. The second kind does not depend on
+    the image's own pose, so a camera placed wrongly still has the correspondences that
+    place it right."""
+    ids = point_ids_per_keypoint(rec, keypoints)
+    found = {iid: [] for iid in ids}
+    for iid, row in ids.items():
+        own = np.flatnonzero(row >= 0)
+        found[iid].append(np.stack([own, row[own]], axis=1))
+    for (i1, i2), m in verified.items():
+        if i1 not in ids or i2 not in ids or not len(m):
+            continue
+        for a, b, ca, cb in ((i1, i2, 0, 1), (i2, i1, 1, 0)):
+            p = ids[b][m[:, cb]]
+            keep = p >= 0
+            found[a].append(np.stack([m[keep, ca].astype(np.int64), p[keep]], axis=1))
+    return {iid: np.unique(np.concatenate(parts), axis=0) for iid, parts in found.items()}
+
+
+def read_verified_matches(pycolmap, db_path):
+    db = pycolmap.Database.open(db_path)
+    try:
+        pair_ids, geometries = db.read_two_view_geometries()
+    finally:
+        db.close()
+    verified = {}
+    for pair_id, g in zip(pair_ids, geometries):
+        m = np.asarray(g.inlier_matches, dtype=np.int64)
+        if len(m):
+            verified[pycolmap.pair_id_to_image_pair(pair_id)] = m
+    return verified
+
+
+def explained(camera, cam_from_world, points2d, points3d, keypoint_ids, max_error):
+    """The keypoints (distinct) whose 3D point the pose projects within max_error px."""
+    r = cam_from_world.rotation.matrix()
+    t = np.asarray(cam_from_world.translation, dtype=np.float64)
+    in_cam = points3d @ r.T + t
+    front = in_cam[:, 2] > 1e-9
+    err = np.full(len(points2d), np.inf)
+    if front.any():
+        proj = camera.img_from_cam(in_cam[front], check_cheirality=False)
+        err[front] = np.linalg.norm(proj - points2d[front], axis=1)
+    return len(np.unique(keypoint_ids[np.isfinite(err) & (err <= max_error)]))
+
+
+def check_camera(pycolmap, rec, iid, corr, keypoints, max_error, seed):
+    """One camera's verdict: the keypoints its pose explains, those a pose estimated
+    afresh (LO-RANSAC PnP and refinement, intrinsics as the model has them) explains,
+    and how far apart the two poses' centres are."""
+    image = rec.images[iid]
+    camera = rec.cameras[image.camera_id]
+    k = corr[iid]
+    points2d = keypoints[iid][k[:, 0]].astype(np.float64)
+    points3d = np.array([rec.points3D[p].xyz for p in k[:, 1]], dtype=np.float64).reshape(-1, 3)
+    current = explained(camera, image.cam_from_world(), points2d, points3d, k[:, 0], max_error)
+    est = pycolmap.AbsolutePoseEstimationOptions()
+    est.ransac.max_error = max_error
+    est.ransac.random_seed = seed
+    fresh = None
+    if len(k) >= 6:
+        fresh = pycolmap.estimate_and_refine_absolute_pose(points2d, points3d, camera, est,
+                                                           pycolmap.AbsolutePoseRefinementOptions())
+    if fresh is None:
+        return dict(current=current, fresh=0, shift=None, pose=None)
+    pose = fresh["cam_from_world"]
+    n_fresh = explained(camera, pose, points2d, points3d, k[:, 0], max_error)
+    shift = float(np.linalg.norm(pose.inverse().translation - image.projection_center()))
+    return dict(current=current, fresh=n_fresh, shift=shift, pose=pose)
+
+
+def disagrees(verdict, min_inliers):
+    return verdict["fresh"] >= min_inliers and verdict["current"] < AUDIT_MIN_AGREEMENT * verdict["fresh"]
+
+
+def audit_cameras(pycolmap, inp, rec, keypoints):
+    """After SfM from scratch, every registered camera is checked against the rest of
+    the model (check_camera). Global SfM places a camera from rotation averaging and
+    global positioning over every pair at once, and at 1,000 views of a street it has
+    put one metres off while its neighbours sat within 1 cm (docs/city-scale.md).
+
+    A camera that disagrees is taken out of the model (its observations with it) and
+    registered again, as COLMAP's incremental mapper registers a new image: PnP from its
+    correspondences with the rest of the model, its points triangulated, local bundle
+    adjustment. A camera that still disagrees after that is dropped. Returns the audit's
+    record: how many were checked, which were registered again (with how far they
+    moved) and which were dropped, by name."""
+    t0 = time.time()
+    opts = inp["options"]
+    max_error = opts["max_reprojection_error"]
+    mapper_options = pycolmap.IncrementalMapperOptions()
+    min_inliers = mapper_options.abs_pose_min_num_inliers
+    verified = read_verified_matches(pycolmap, inp["database_path"])
+    corr = correspondences_2d3d(inp, rec, keypoints, verified)
+    verdicts = {iid: check_camera(pycolmap, rec, iid, corr, keypoints, max_error, opts["seed"]) for iid in corr}
+    suspects = sorted(iid for iid, v in verdicts.items() if disagrees(v, min_inliers))
+    weak = sorted(iid for iid, v in verdicts.items() if v["fresh"] < min_inliers)
+    record = dict(checked=len(verdicts), reregistered=[], dropped=[],
+                  weak=[inp["images"][i]["name"] for i in weak])
+    # the five cameras that agree least, as a measure of how near the threshold a model is
+    ratio = lambda i: verdicts[i]["current"] / max(verdicts[i]["fresh"], 1)
+    record["least_agreeing"] = [dict(name=inp["images"][i]["name"], explained=verdicts[i]["current"],
+                                     of=verdicts[i]["fresh"], shift=verdicts[i]["shift"])
+                                for i in sorted(verdicts, key=ratio)[:5]]
+    for iid in suspects:
+        v = verdicts[iid]
+        log("camera audit: %s explains %d of the %d correspondences a fresh pose explains (%.3g units away); "
+            "registering it again" % (inp["images"][iid]["name"], v["current"], v["fresh"], v["shift"]))
+    if suspects:
+        db = pycolmap.Database.open(inp["database_path"])
+        try:
+            cache_options = pycolmap.DatabaseCacheOptions()
+            cache_options.min_num_matches = opts["min_num_matches"]
+            cache_options.load_all_images = True
+            cache = pycolmap.DatabaseCache.create(db, cache_options)
+        finally:
+            db.close()
+        before = {iid: rec.images[iid].projection_center().copy() for iid in suspects}
+        for iid in suspects:
+            rec.deregister_frame(rec.images[iid].frame_id)
+        mapper = pycolmap.IncrementalMapper(cache)
+        mapper.begin_reconstruction(rec)
+        mapper_options.abs_pose_max_error = max_error
+        mapper_options.abs_pose_refine_focal_length = False
+        mapper_options.abs_pose_refine_extra_params = False
+        mapper_options.num_threads = opts["num_threads"]
+        mapper_options.random_seed = opts["seed"]
+        tri = pycolmap.IncrementalTriangulatorOptions()
+        tri.merge_max_reproj_error = tri.complete_max_reproj_error = max_error
+        ba = pycolmap.BundleAdjustmentOptions()
+        ba.refine_focal_length = ba.refine_extra_params = ba.refine_principal_point = False
+        placed = [iid for iid in suspects if mapper.register_next_image(mapper_options, iid)]
+        for iid in placed:
+            mapper.triangulate_image(tri, iid)
+            mapper.iterative_local_refinement(2, 0.001, mapper_options, ba, tri, iid)
+        mapper.end_reconstruction(False)
+        # the same check again, on the model as it is now
+        corr = correspondences_2d3d(inp, rec, keypoints, verified)
+        for iid in suspects:
+            name = inp["images"][iid]["name"]
+            v = check_camera(pycolmap, rec, iid, corr, keypoints, max_error, opts["seed"]) if iid in corr else None
+            if v is None or disagrees(v, min_inliers) or v["fresh"] < min_inliers:
+                if rec.exists_image(iid) and rec.images[iid].has_pose:
+                    rec.deregister_frame(rec.images[iid].frame_id)
+                record["dropped"].append(name)
+                log("camera audit: %s could not be placed again; dropped from the model" % name)
+            else:
+                moved = float(np.linalg.norm(rec.images[iid].projection_center() - before[iid]))
+                record["reregistered"].append(dict(name=name, moved=moved, explained=v["current"], of=v["fresh"]))
+                log("camera audit: %s registered again: it explains %d of %d, moved %.3g units"
+                    % (name, v["current"], v["fresh"], moved))
+    record["seconds"] = round(time.time() - t0, 3)
+    log("camera audit: %d cameras checked in %.1f s, %d registered again, %d dropped, %d too weakly seen to check"
+        % (record["checked"], record["seconds"], len(record["reregistered"]), len(record["dropped"]), len(weak)))
+    return rec, record
+
+
+# ----------------------------------------------------------------------------
 # main
 # ----------------------------------------------------------------------------
 
@@ -740,6 +922,11 @@ def run(work_dir):
         else:
             rec = run_triangulate(pycolmap, inp, scratch)
         secs["mapping"] = time.time() - t
+        audit = None
+        if inp["mode"] in ("incremental", "global", "hierarchical"):
+            t = time.time()
+            rec, audit = audit_cameras(pycolmap, inp, rec, keypoints)
+            secs["camera_audit"] = time.time() - t
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
 
@@ -752,6 +939,7 @@ def run(work_dir):
         "verified_pairs": int(n_verified),
         "mean_reprojection_error": float(rec.compute_mean_reprojection_error()),
         "seconds": {k: round(v, 3) for k, v in secs.items()},
+        "camera_audit": audit,
         "pycolmap_version": pycolmap.__version__,
     }
     log("done in %.2f s: %d of %d images registered, %d points, mean reprojection error %.3f px -> %s"

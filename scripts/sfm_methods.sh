@@ -39,8 +39,8 @@ bin="$root/target/release"
 [ -x "$bin/mapper" ] || (cd "$root" && cargo build --release --workspace --quiet)
 mkdir -p "$work"
 
-echo "| scene | --sfm | registered | points | reprojection px | COLMAP s | camera error median m | largest m |"
-echo "|---|---|---|---|---|---|---|---|"
+echo "| scene | --sfm | registered | points | reprojection px | COLMAP s (audit s) | build s | registered again / dropped | camera error median m | largest m |"
+echo "|---|---|---|---|---|---|---|---|---|---|"
 for scene in "${scenes[@]}"; do
   if [[ "$scene" == synthetic_* ]]; then
     # The street at its true poses: images, intrinsics and poses as make-scene writes them.
@@ -59,7 +59,7 @@ for scene in "${scenes[@]}"; do
     map="$work/${scene}_${features[1]}_$method.db"
     if ! "$bin/mapper" build --images "$images" --out "$map" --models "$models" "${features[@]}" --intrinsics "$data/intrinsics.txt" \
       --sfm "$method" --cache "$work/network_outputs.sqlite" --report "${map%.db}.json" --quiet 2> "${map%.db}.log"; then
-      echo "| $scene | $method | failed: $(tail -n 1 "${map%.db}.log") | | | | | |"
+      echo "| $scene | $method | failed: $(tail -n 1 "${map%.db}.log") | | | | | | | |"
       continue
     fi
     "$bin/mapper" align "$map" --poses "$poses" --out "${map%.db}_aligned.db" --json > "${map%.db}_aligned.json" 2> "${map%.db}_align.log"
@@ -67,9 +67,12 @@ for scene in "${scenes[@]}"; do
 import json, statistics, sys
 build, aligned = (json.load(open(p)) for p in sys.argv[1:3])
 errors = [r["residual"] for r in aligned["residuals"]]
-print("| %s | %s | %d/%d | %d | %.3f | %.1f | %.4f | %.4f |" % (
+audit = build.get("camera_audit") or {}
+again = ", ".join("%s %.2f" % (c["name"], c["moved"]) for c in audit.get("reregistered", [])) or "0"
+print("| %s | %s | %d/%d | %d | %.3f | %.1f (%.1f) | %.1f | %s / %s | %.4f | %.4f |" % (
     sys.argv[3], sys.argv[4], build["registered_images"], build["images"], build["points3d"],
-    build["mean_reprojection_error_px"], build["stage_seconds"]["COLMAP"], statistics.median(errors), max(errors)))
+    build["mean_reprojection_error_px"], build["stage_seconds"]["COLMAP"], audit.get("seconds", 0.0),
+    build["total_seconds"], again, ", ".join(audit.get("dropped", [])) or "0", statistics.median(errors), max(errors)))
 EOF
   done
 done

@@ -404,6 +404,43 @@ def test_sfm(root, rng, focal_known, models=("PINHOLE", "SIMPLE_RADIAL"), n_extr
     return out, dt, work
 
 
+def test_camera_audit(root, rng):
+    """The camera audit after SfM: on a good model it changes nothing; a camera moved
+    2 units off (the scene's radius is 7) is found, registered again near where SfM had
+    it, and no other camera is touched."""
+    print("== camera audit")
+    res = test_sfm(root, rng, focal_known=True)
+    if res is None:
+        return
+    out, _, work = res
+    audit = out.get("camera_audit") or {}
+    check(audit.get("checked") == out["registered_images"], "audit checked every camera (%s)" % audit.get("checked"))
+    check(audit.get("reregistered") == [] and audit.get("dropped") == [],
+          "audit of a good model registers nothing again and drops nothing: %s" % audit)
+    sys.path.insert(0, HERE)
+    import colmap_sfm
+    import pycolmap
+    pycolmap.logging.minloglevel = 2
+    inp = colmap_sfm.load_input(work)
+    keypoints = {iid: colmap_sfm.read_raw(im["keypoints"], "<f4", im["num_keypoints"], "kp")
+                 for iid, im in inp["images"].items()}
+    rec = pycolmap.Reconstruction(os.path.join(work, "model"))
+    ids = sorted(rec.reg_image_ids())
+    victim = ids[len(ids) // 2]
+    centres = {i: rec.images[i].projection_center().copy() for i in ids}
+    frame = rec.frames[rec.images[victim].frame_id]
+    pose = frame.rig_from_world
+    frame.rig_from_world = pycolmap.Rigid3d(pose.rotation, pose.translation + np.array([2.0, 0.0, 0.0]))
+    rec, record = colmap_sfm.audit_cameras(pycolmap, inp, rec, keypoints)
+    names = [r["name"] for r in record["reregistered"]]
+    check(names == [inp["images"][victim]["name"]] and record["dropped"] == [],
+          "the moved camera and only it is registered again: %s" % record)
+    back = np.linalg.norm(rec.images[victim].projection_center() - centres[victim]) if rec.exists_image(victim) else np.inf
+    check(back < 0.01, "the moved camera is back within %.4f of where SfM had it" % back)
+    others = max(np.linalg.norm(rec.images[i].projection_center() - centres[i]) for i in ids if i != victim)
+    check(others < 0.01, "the other cameras moved at most %.4f" % others)
+
+
 def test_triangulate(root, rng):
     print("== triangulate (true poses)")
     work = os.path.join(root, "tri")
@@ -492,6 +529,7 @@ def main():
     for mode in ("global", "hierarchical"):
         test_sfm(root, rng, focal_known=True, mode=mode)
         test_sfm(root, rng, focal_known=False, mode=mode)
+    test_camera_audit(root, rng)
     test_triangulate(root, rng)
     test_failure(root, rng)
     test_bad_input(root)

@@ -186,6 +186,31 @@ pub struct SfmSummary {
     pub mean_reprojection_error: f64,
     #[serde(default)]
     pub pycolmap_version: Option<String>,
+    /// The check of every camera after SfM from scratch (None at known poses).
+    #[serde(default)]
+    pub camera_audit: Option<CameraAudit>,
+}
+
+/// What the camera audit after SfM from scratch found (colmap_sfm.py's
+/// `audit_cameras`): each camera's pose against a pose estimated afresh from its
+/// correspondences with the rest of the model.
+#[derive(Clone, Debug, Default, Deserialize, serde::Serialize)]
+pub struct CameraAudit {
+    pub checked: usize,
+    /// Cameras that disagreed with the model, taken out and registered again.
+    pub reregistered: Vec<ReRegisteredCamera>,
+    /// Cameras that disagreed and could not be placed again: left out of the model.
+    pub dropped: Vec<String>,
+    /// Cameras with too few correspondences to be checked (kept as SfM placed them).
+    pub weak: Vec<String>,
+    pub seconds: f64,
+}
+
+#[derive(Clone, Debug, Deserialize, serde::Serialize)]
+pub struct ReRegisteredCamera {
+    pub name: String,
+    /// How far the camera moved, in the model's units.
+    pub moved: f64,
 }
 
 /// The Python interpreter of the project's virtual environment and the SfM script,

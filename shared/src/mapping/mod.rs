@@ -147,6 +147,8 @@ pub struct BuildReport {
     pub unreadable_images: Vec<String>,
     /// What came from the network-output cache instead of being computed.
     pub from_cache: CacheUse,
+    /// What the check of every camera after SfM from scratch did.
+    pub camera_audit: Option<crate::sfm::CameraAudit>,
     pub stage_seconds: std::collections::BTreeMap<String, f64>,
     pub total_seconds: f64,
 }
@@ -181,6 +183,7 @@ impl BuildReport {
             depth_rank_correlation: bundle.network_calibration.depth.as_ref().map(|d| d.median_rank_correlation),
             unreadable_images,
             from_cache,
+            camera_audit: reconstruction.summary.camera_audit.clone(),
             stage_seconds: stage_seconds.iter().map(|(n, t)| (n.to_string(), *t)).collect(),
             total_seconds,
         }

@@ -40,6 +40,21 @@ pub trait MappingObserver {
     fn warning(&mut self, _message: &str) {}
 }
 
+/// What the camera audit after SfM did, said so that no camera is changed or left out
+/// silently: those registered again as notes, those dropped or too weakly seen to be
+/// checked as warnings, by name.
+fn tell_camera_audit(audit: &crate::sfm::CameraAudit, observer: &mut dyn MappingObserver) {
+    let names = |list: &[String]| list.iter().take(10).cloned().collect::<Vec<_>>().join(", ");
+    let moved: Vec<String> = audit.reregistered.iter().map(|c| format!("{} (moved {:.3})", c.name, c.moved)).collect();
+    observer.note(&format!("camera audit: {} cameras checked against the rest of the model in {:.1} s, {} registered again{}", audit.checked, audit.seconds, moved.len(), if moved.is_empty() { String::new() } else { format!(": {}", moved.join(", ")) }));
+    if !audit.dropped.is_empty() {
+        observer.warning(&format!("warning: {} cameras disagreed with the rest of the model and could not be placed again; left out of the map: {}", audit.dropped.len(), names(&audit.dropped)));
+    }
+    if !audit.weak.is_empty() {
+        observer.warning(&format!("warning: {} cameras share too few points with the rest of the model to be checked; kept as SfM placed them: {}", audit.weak.len(), names(&audit.weak)));
+    }
+}
+
 /// An observer that hears nothing.
 pub struct Unobserved;
 impl MappingObserver for Unobserved {}
@@ -205,6 +220,9 @@ pub fn build_map(request: BuildRequest<'_>, observer: &mut dyn MappingObserver) 
     let start = known_poses.as_ref().map_or(SfmStart::Scratch(sfm), SfmStart::KnownPoses);
     let mut reconstruction = reconstruct_observed(&images, &pairs, &matches, start, refine_intrinsics, work_dir, observer).map_err(|e| e.context("structure from motion failed; no bundle was written"))?;
     clock.done("COLMAP");
+    if let Some(audit) = &reconstruction.summary.camera_audit {
+        tell_camera_audit(audit, observer);
+    }
     if settings.featuremetric_keypoints {
         let patches_of = |image: usize, extractor: usize| cache.get_patches(&images[image].sha256, &models.extractors[extractor].fingerprint());
         let moves = refine_track_keypoints(&images, &reconstruction.model, patches_of).map_err(|e| e.context("cannot read the descriptor patches from the network-output cache"))?;

@@ -111,6 +111,7 @@ pub fn reconstruct(
             verified_pairs: 0,
             mean_reprojection_error: errors.iter().sum::<f64>() / errors.len().max(1) as f64,
             pycolmap_version: None,
+            camera_audit: None,
         };
         return Ok(Reconstruction { mode, cameras, model: model.clone(), summary });
     }
