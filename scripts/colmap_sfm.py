@@ -517,11 +517,39 @@ def run_global(pycolmap, inp, scratch):
     # This machine has no GPU: the CPU solvers, without trying CUDA first.
     o.mapper.global_positioning.use_gpu = False
     o.mapper.bundle_adjustment.ceres.use_gpu = False
-    err = opts["max_reprojection_error"]
-    o.mapper.retriangulation.merge_max_reproj_error = err
-    o.mapper.retriangulation.complete_max_reproj_error = err
-    recs = pycolmap.global_mapping(inp["database_path"], inp["image_path"], scratch, o)
-    return largest(recs, inp)
+    # GLOMAP ends with its own retriangulation: the incremental triangulator over every
+    # image, then rounds of bundle adjustment over every point, poses and all. Instead,
+    # the points are triangulated at the poses global SfM found (as at known poses), with
+    # the poses held: at 1,000 views of the synthetic street GLOMAP's way took most of
+    # its 1,340 s (docs/city-scale.md, "SfM at district size").
+    o.mapper.skip_retriangulation = True
+    rec = largest(pycolmap.global_mapping(inp["database_path"], inp["image_path"], scratch, o), inp)
+    n_tracks = rec.num_points3D()
+    t = pipeline_options(pycolmap, inp)
+    t.fix_existing_frames = True
+    t.load_all_images = True
+    # One round of merging, completing and filtering the tracks instead of COLMAP's 5:
+    # with the poses held, later rounds only move points (each round about 60 s at
+    # 1,000 views).
+    t.ba_global_max_refinements = 1
+    out = os.path.join(scratch, "triangulated")
+    os.makedirs(out, exist_ok=True)
+    rec = pycolmap.triangulate_points(rec, inp["database_path"], inp["image_path"], out,
+                                      clear_points=False, options=t, refine_intrinsics=False)
+    # Then one bundle adjustment of every pose and point together: the poses were
+    # refined on the global positioning's tracks only (a fifth of the points), and
+    # without this round fountain-P11's largest camera error grew from 5.4 to 8.8 mm.
+    ba = pycolmap.BundleAdjustmentOptions()
+    ba.refine_focal_length = opts["refine_focal_length"]
+    ba.refine_extra_params = opts["refine_extra_params"]
+    ba.refine_principal_point = False
+    ba.ceres.use_gpu = False
+    ba.ceres.solver_options.num_threads = opts["num_threads"]
+    pycolmap.bundle_adjustment(rec, ba)
+    log("global: %d points from the global positioning's tracks, %d after triangulating at its poses; "
+        "bundle adjustment: mean reprojection error %.3f px" % (n_tracks, rec.num_points3D(),
+                                                              rec.compute_mean_reprojection_error()))
+    return rec
 
 
 def run_hierarchical(pycolmap, inp, scratch):
@@ -680,23 +708,30 @@ def check_written_model(pycolmap, inp, out_dir):
 # camera audit (after SfM from scratch)
 # ----------------------------------------------------------------------------
 
-# A camera agrees with the model when its pose explains at least this share of the
-# 2D-3D correspondences that a pose estimated afresh from them explains. A camera in the
-# right place explains about as many as the fresh pose (bundle adjustment refined it
-# on the same points); one placed metres off explains almost none.
-AUDIT_MIN_AGREEMENT = 0.5
+# A camera agrees with the model when its pose explains about as many of its 2D-3D
+# correspondences as a pose estimated afresh from them: bundle adjustment refined both
+# on the same points, so a camera in the right place explains as many. Counted twice:
+# within the model's own mean reprojection error, where a camera some centimetres off
+# already explains fewer (at 1,000 views of the synthetic street the 999 cameras within
+# 1.5 cm explain at least 0.97 of the fresh pose's count, one 6.8 cm off 0.35), and
+# within the reprojection limit, where a camera metres off explains almost none.
+AUDIT_MIN_AGREEMENT = 0.9
+AUDIT_MIN_GROSS_AGREEMENT = 0.5
 
 
-def point_ids_per_keypoint(rec, keypoints):
-    """For each registered image, the 3D point id observed by each keypoint (-1: none),
-    read from the points' tracks (one pass over the points, not over every keypoint)."""
+def points_per_keypoint(rec, keypoints):
+    """For each registered image, the 3D point observed by each keypoint as a row of the
+    returned coordinates (-1: none), read from the points' tracks: one pass over the
+    points, not over every keypoint, and no model lookup per correspondence later."""
     ids = {iid: np.full(len(keypoints[iid]), -1, dtype=np.int64) for iid in rec.reg_image_ids()}
-    for pid, point in rec.points3D.items():
+    xyz = np.empty((rec.num_points3D(), 3), dtype=np.float64)
+    for row, point in enumerate(rec.points3D.values()):
+        xyz[row] = point.xyz
         for el in point.track.elements:
-            row = ids.get(el.image_id)
-            if row is not None:
-                row[el.point2D_idx] = pid
-    return ids
+            seen = ids.get(el.image_id)
+            if seen is not None:
+                seen[el.point2D_idx] = row
+    return ids, xyz
 
 
 def correspondences_2d3d(inp, rec, keypoints, verified):
@@ -704,8 +739,8 @@ def correspondences_2d3d(inp, rec, keypoints, verified):
     observations and, through every verified pair's inlier matches, the points that the
     matched keypoints of the other image observe. The second kind does not depend on
     the image's own pose, so a camera placed wrongly still has the correspondences that
-    place it right."""
-    ids = point_ids_per_keypoint(rec, keypoints)
+    place it right. Returns them as (keypoint, row of xyz) per image, and xyz."""
+    ids, xyz = points_per_keypoint(rec, keypoints)
     found = {iid: [] for iid in ids}
     for iid, row in ids.items():
         own = np.flatnonzero(row >= 0)
@@ -717,7 +752,7 @@ def correspondences_2d3d(inp, rec, keypoints, verified):
             p = ids[b][m[:, cb]]
             keep = p >= 0
             found[a].append(np.stack([m[keep, ca].astype(np.int64), p[keep]], axis=1))
-    return {iid: np.unique(np.concatenate(parts), axis=0) for iid, parts in found.items()}
+    return {iid: np.unique(np.concatenate(parts), axis=0) for iid, parts in found.items()}, xyz
 
 
 def read_verified_matches(pycolmap, db_path):
@@ -747,16 +782,19 @@ def explained(camera, cam_from_world, points2d, points3d, keypoint_ids, max_erro
     return len(np.unique(keypoint_ids[np.isfinite(err) & (err <= max_error)]))
 
 
-def check_camera(pycolmap, rec, iid, corr, keypoints, max_error, seed):
-    """One camera's verdict: the keypoints its pose explains, those a pose estimated
+def check_camera(pycolmap, rec, iid, corr, xyz, keypoints, max_error, tight_error, seed):
+    """One camera's verdict: the keypoints its pose explains and those a pose estimated
     afresh (LO-RANSAC PnP and refinement, intrinsics as the model has them) explains,
-    and how far apart the two poses' centres are."""
+    within max_error and within tight_error pixels, and how far apart the two poses'
+    centres are (model units)."""
     image = rec.images[iid]
     camera = rec.cameras[image.camera_id]
     k = corr[iid]
     points2d = keypoints[iid][k[:, 0]].astype(np.float64)
-    points3d = np.array([rec.points3D[p].xyz for p in k[:, 1]], dtype=np.float64).reshape(-1, 3)
-    current = explained(camera, image.cam_from_world(), points2d, points3d, k[:, 0], max_error)
+    points3d = xyz[k[:, 1]]
+    count = lambda pose, error: explained(camera, pose, points2d, points3d, k[:, 0], error)
+    verdict = dict(current=count(image.cam_from_world(), max_error), current_tight=count(image.cam_from_world(), tight_error),
+                   fresh=0, fresh_tight=0, shift=None, pose=None)
     est = pycolmap.AbsolutePoseEstimationOptions()
     est.ransac.max_error = max_error
     est.ransac.random_seed = seed
@@ -764,16 +802,23 @@ def check_camera(pycolmap, rec, iid, corr, keypoints, max_error, seed):
     if len(k) >= 6:
         fresh = pycolmap.estimate_and_refine_absolute_pose(points2d, points3d, camera, est,
                                                            pycolmap.AbsolutePoseRefinementOptions())
-    if fresh is None:
-        return dict(current=current, fresh=0, shift=None, pose=None)
-    pose = fresh["cam_from_world"]
-    n_fresh = explained(camera, pose, points2d, points3d, k[:, 0], max_error)
-    shift = float(np.linalg.norm(pose.inverse().translation - image.projection_center()))
-    return dict(current=current, fresh=n_fresh, shift=shift, pose=pose)
+    if fresh is not None:
+        pose = fresh["cam_from_world"]
+        verdict.update(fresh=count(pose, max_error), fresh_tight=count(pose, tight_error), pose=pose,
+                       shift=float(np.linalg.norm(pose.inverse().translation - image.projection_center())))
+    return verdict
+
+
+def agreement(verdict):
+    return verdict["current_tight"] / max(verdict["fresh_tight"], 1)
+
+
+def grossly_disagrees(verdict):
+    return verdict["current"] < AUDIT_MIN_GROSS_AGREEMENT * verdict["fresh"]
 
 
 def disagrees(verdict, min_inliers):
-    return verdict["fresh"] >= min_inliers and verdict["current"] < AUDIT_MIN_AGREEMENT * verdict["fresh"]
+    return verdict["fresh"] >= min_inliers and (grossly_disagrees(verdict) or agreement(verdict) < AUDIT_MIN_AGREEMENT)
 
 
 def audit_cameras(pycolmap, inp, rec, keypoints):
@@ -785,7 +830,8 @@ def audit_cameras(pycolmap, inp, rec, keypoints):
     A camera that disagrees is taken out of the model (its observations with it) and
     registered again, as COLMAP's incremental mapper registers a new image: PnP from its
     correspondences with the rest of the model, its points triangulated, local bundle
-    adjustment. A camera that still disagrees after that is dropped. Returns the audit's
+    adjustment. A camera that cannot be registered again, or still explains under half
+    of what a fresh pose explains, is dropped. Returns the audit's
     record: how many were checked, which were registered again (with how far they
     moved) and which were dropped, by name."""
     t0 = time.time()
@@ -794,21 +840,28 @@ def audit_cameras(pycolmap, inp, rec, keypoints):
     mapper_options = pycolmap.IncrementalMapperOptions()
     min_inliers = mapper_options.abs_pose_min_num_inliers
     verified = read_verified_matches(pycolmap, inp["database_path"])
-    corr = correspondences_2d3d(inp, rec, keypoints, verified)
-    verdicts = {iid: check_camera(pycolmap, rec, iid, corr, keypoints, max_error, opts["seed"]) for iid in corr}
+    corr, xyz = correspondences_2d3d(inp, rec, keypoints, verified)
+    # the tight count's limit: the model's own mean reprojection error (SfM's residual
+    # as it is on these images and features), at most max_error
+    tight_error = min(max_error, rec.compute_mean_reprojection_error())
+    check = lambda iid: check_camera(pycolmap, rec, iid, corr, xyz, keypoints, max_error, tight_error, opts["seed"])
+    verdicts = {iid: check(iid) for iid in corr}
     suspects = sorted(iid for iid, v in verdicts.items() if disagrees(v, min_inliers))
     weak = sorted(iid for iid, v in verdicts.items() if v["fresh"] < min_inliers)
     record = dict(checked=len(verdicts), reregistered=[], dropped=[],
                   weak=[inp["images"][i]["name"] for i in weak])
     # the five cameras that agree least, as a measure of how near the threshold a model is
-    ratio = lambda i: verdicts[i]["current"] / max(verdicts[i]["fresh"], 1)
-    record["least_agreeing"] = [dict(name=inp["images"][i]["name"], explained=verdicts[i]["current"],
-                                     of=verdicts[i]["fresh"], shift=verdicts[i]["shift"])
-                                for i in sorted(verdicts, key=ratio)[:5]]
+    record["tight_error_px"] = tight_error
+    record["least_agreeing"] = [dict(name=inp["images"][i]["name"], agreement=agreement(verdicts[i]),
+                                     explained=verdicts[i]["current_tight"], of=verdicts[i]["fresh_tight"],
+                                     shift=verdicts[i]["shift"])
+                                for i in sorted(verdicts, key=lambda i: agreement(verdicts[i]))[:5]]
     for iid in suspects:
         v = verdicts[iid]
-        log("camera audit: %s explains %d of the %d correspondences a fresh pose explains (%.3g units away); "
-            "registering it again" % (inp["images"][iid]["name"], v["current"], v["fresh"], v["shift"]))
+        log("camera audit: %s explains %d of the %d correspondences that a fresh pose explains within %.2f px "
+            "(%d of %d within %.1f px; the fresh pose is %.3g units away); registering it again"
+            % (inp["images"][iid]["name"], v["current_tight"], v["fresh_tight"], tight_error, v["current"], v["fresh"],
+               max_error, v["shift"]))
     if suspects:
         db = pycolmap.Database.open(inp["database_path"])
         try:
@@ -838,20 +891,20 @@ def audit_cameras(pycolmap, inp, rec, keypoints):
             mapper.iterative_local_refinement(2, 0.001, mapper_options, ba, tri, iid)
         mapper.end_reconstruction(False)
         # the same check again, on the model as it is now
-        corr = correspondences_2d3d(inp, rec, keypoints, verified)
+        corr, xyz = correspondences_2d3d(inp, rec, keypoints, verified)
         for iid in suspects:
             name = inp["images"][iid]["name"]
-            v = check_camera(pycolmap, rec, iid, corr, keypoints, max_error, opts["seed"]) if iid in corr else None
-            if v is None or disagrees(v, min_inliers) or v["fresh"] < min_inliers:
+            v = check(iid) if iid in corr else None
+            if v is None or v["fresh"] < min_inliers or grossly_disagrees(v):
                 if rec.exists_image(iid) and rec.images[iid].has_pose:
                     rec.deregister_frame(rec.images[iid].frame_id)
                 record["dropped"].append(name)
                 log("camera audit: %s could not be placed again; dropped from the model" % name)
             else:
                 moved = float(np.linalg.norm(rec.images[iid].projection_center() - before[iid]))
-                record["reregistered"].append(dict(name=name, moved=moved, explained=v["current"], of=v["fresh"]))
+                record["reregistered"].append(dict(name=name, moved=moved, agreement=agreement(v)))
                 log("camera audit: %s registered again: it explains %d of %d, moved %.3g units"
-                    % (name, v["current"], v["fresh"], moved))
+                    % (name, v["current_tight"], v["fresh_tight"], moved))
     record["seconds"] = round(time.time() - t0, 3)
     log("camera audit: %d cameras checked in %.1f s, %d registered again, %d dropped, %d too weakly seen to check"
         % (record["checked"], record["seconds"], len(record["reregistered"]), len(record["dropped"]), len(weak)))
