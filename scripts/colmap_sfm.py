@@ -517,39 +517,15 @@ def run_global(pycolmap, inp, scratch):
     # This machine has no GPU: the CPU solvers, without trying CUDA first.
     o.mapper.global_positioning.use_gpu = False
     o.mapper.bundle_adjustment.ceres.use_gpu = False
-    # GLOMAP ends with its own retriangulation: the incremental triangulator over every
-    # image, then rounds of bundle adjustment over every point, poses and all. Instead,
-    # the points are triangulated at the poses global SfM found (as at known poses), with
-    # the poses held: at 1,000 views of the synthetic street GLOMAP's way took most of
-    # its 1,340 s (docs/city-scale.md, "SfM at district size").
-    o.mapper.skip_retriangulation = True
-    rec = largest(pycolmap.global_mapping(inp["database_path"], inp["image_path"], scratch, o), inp)
-    n_tracks = rec.num_points3D()
-    t = pipeline_options(pycolmap, inp)
-    t.fix_existing_frames = True
-    t.load_all_images = True
-    # One round of merging, completing and filtering the tracks instead of COLMAP's 5:
-    # with the poses held, later rounds only move points (each round about 60 s at
-    # 1,000 views).
-    t.ba_global_max_refinements = 1
-    out = os.path.join(scratch, "triangulated")
-    os.makedirs(out, exist_ok=True)
-    rec = pycolmap.triangulate_points(rec, inp["database_path"], inp["image_path"], out,
-                                      clear_points=False, options=t, refine_intrinsics=False)
-    # Then one bundle adjustment of every pose and point together: the poses were
-    # refined on the global positioning's tracks only (a fifth of the points), and
-    # without this round fountain-P11's largest camera error grew from 5.4 to 8.8 mm.
-    ba = pycolmap.BundleAdjustmentOptions()
-    ba.refine_focal_length = opts["refine_focal_length"]
-    ba.refine_extra_params = opts["refine_extra_params"]
-    ba.refine_principal_point = False
-    ba.ceres.use_gpu = False
-    ba.ceres.solver_options.num_threads = opts["num_threads"]
-    pycolmap.bundle_adjustment(rec, ba)
-    log("global: %d points from the global positioning's tracks, %d after triangulating at its poses; "
-        "bundle adjustment: mean reprojection error %.3f px" % (n_tracks, rec.num_points3D(),
-                                                              rec.compute_mean_reprojection_error()))
-    return rec
+    err = opts["max_reprojection_error"]
+    o.mapper.retriangulation.merge_max_reproj_error = err
+    o.mapper.retriangulation.complete_max_reproj_error = err
+    # GLOMAP's final retriangulation (the incremental triangulator over every image, then
+    # rounds of bundle adjustment over every point) takes most of its time at 1,000
+    # views; triangulating at its poses and one bundle adjustment instead was no faster
+    # (docs/city-scale.md, "SfM at district size").
+    recs = pycolmap.global_mapping(inp["database_path"], inp["image_path"], scratch, o)
+    return largest(recs, inp)
 
 
 def run_hierarchical(pycolmap, inp, scratch):
