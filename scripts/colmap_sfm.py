@@ -57,8 +57,10 @@ index in image_id2). cam_from_world is the world-to-camera transform, quaternion
 
 Output: WORK_DIR/sfm_output.json, {"ok": true, "run_id": .., "registered_images": N,
 "num_points3D": P, "verified_pairs": K, "mean_reprojection_error": e,
-"seconds": {"database": .., "verification": .., "mapping": ..},
-"pycolmap_version": ".."}, or {"ok": false, "run_id": .., "error": "..."} with exit
+"seconds": {"database": .., "verification": .., "mapping": .., "camera_audit": ..},
+"camera_audit": null | {"checked": N, "reregistered": [{"name", "moved", "agreement"}],
+"dropped": [names], "weak": [names], "tight_error_px": e, "least_agreeing": [..],
+"seconds": s} (after SfM from scratch: audit_cameras), "pycolmap_version": ".."}, or {"ok": false, "run_id": .., "error": "..."} with exit
 code 1. The run_id is the input's, so that a caller never takes an output left by
 another run for its own. Progress lines go to stderr as they happen, prefixed
 "colmap_sfm: " ("colmap_sfm: warning: " for warnings). pycolmap's own logging is
@@ -710,7 +712,7 @@ def points_per_keypoint(rec, keypoints):
     return ids, xyz
 
 
-def correspondences_2d3d(inp, rec, keypoints, verified):
+def correspondences_2d3d(rec, keypoints, verified):
     """For each registered image, its (keypoint, 3D point) correspondences: its own
     observations and, through every verified pair's inlier matches, the points that the
     matched keypoints of the other image observe. The second kind does not depend on
@@ -816,7 +818,7 @@ def audit_cameras(pycolmap, inp, rec, keypoints):
     mapper_options = pycolmap.IncrementalMapperOptions()
     min_inliers = mapper_options.abs_pose_min_num_inliers
     verified = read_verified_matches(pycolmap, inp["database_path"])
-    corr, xyz = correspondences_2d3d(inp, rec, keypoints, verified)
+    corr, xyz = correspondences_2d3d(rec, keypoints, verified)
     # the tight count's limit: the model's own mean reprojection error (SfM's residual
     # as it is on these images and features), at most max_error
     tight_error = min(max_error, rec.compute_mean_reprojection_error())
@@ -826,8 +828,8 @@ def audit_cameras(pycolmap, inp, rec, keypoints):
     weak = sorted(iid for iid, v in verdicts.items() if v["fresh"] < min_inliers)
     record = dict(checked=len(verdicts), reregistered=[], dropped=[],
                   weak=[inp["images"][i]["name"] for i in weak])
-    # the five cameras that agree least, as a measure of how near the threshold a model is
     record["tight_error_px"] = tight_error
+    # the five cameras that agree least, as a measure of how near the threshold a model is
     record["least_agreeing"] = [dict(name=inp["images"][i]["name"], agreement=agreement(verdicts[i]),
                                      explained=verdicts[i]["current_tight"], of=verdicts[i]["fresh_tight"],
                                      shift=verdicts[i]["shift"])
@@ -867,7 +869,7 @@ def audit_cameras(pycolmap, inp, rec, keypoints):
             mapper.iterative_local_refinement(2, 0.001, mapper_options, ba, tri, iid)
         mapper.end_reconstruction(False)
         # the same check again, on the model as it is now
-        corr, xyz = correspondences_2d3d(inp, rec, keypoints, verified)
+        corr, xyz = correspondences_2d3d(rec, keypoints, verified)
         for iid in suspects:
             name = inp["images"][iid]["name"]
             v = check(iid) if iid in corr else None
@@ -953,9 +955,8 @@ def run(work_dir):
         secs["mapping"] = time.time() - t
         audit = None
         if inp["mode"] in ("incremental", "global", "hierarchical"):
-            t = time.time()
             rec, audit = audit_cameras(pycolmap, inp, rec, keypoints)
-            secs["camera_audit"] = time.time() - t
+            secs["camera_audit"] = audit["seconds"]
     finally:
         shutil.rmtree(scratch, ignore_errors=True)
 
